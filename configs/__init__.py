@@ -1,0 +1,1 @@
+"""Packaged default configuration files (TOML), read by :mod:`teleonudge.models.config`."""

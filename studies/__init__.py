@@ -1,0 +1,2 @@
+"""teleonudge.studies — experiments, simulated participants, metrics, reports and the
+``teleonudge`` command line (thesis 5, 6)."""

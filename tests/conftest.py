@@ -1,0 +1,50 @@
+"""Shared test configuration.
+
+``--slow-sample N`` keeps N of the collected ``slow`` tests, chosen by a seed that changes each
+day (override with ``TELEONUDGE_SLOW_SEED``), so CI runs a rotating sample of the long cases while
+a full ``pytest -m slow`` runs them all.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import random
+
+import pytest
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--slow-sample",
+        type=int,
+        default=None,
+        help="run only this many of the selected slow tests (deterministic daily sample)",
+    )
+
+
+def _slow_seed() -> int:
+    env = os.environ.get("TELEONUDGE_SLOW_SEED")
+    if env is not None:
+        return int(env)
+    return datetime.date.today().toordinal()
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    n = config.getoption("--slow-sample")
+    if n is None:
+        return
+    slow = [it for it in items if it.get_closest_marker("slow") is not None]
+    if len(slow) <= n:
+        return
+    rng = random.Random(_slow_seed())
+    keep = set(id(it) for it in rng.sample(slow, n))
+    deselected = [it for it in slow if id(it) not in keep]
+    config.hook.pytest_deselected(items=deselected)
+    items[:] = [it for it in items if it.get_closest_marker("slow") is None or id(it) in keep]
+
+
+def pytest_report_header(config: pytest.Config) -> str | None:
+    if config.getoption("--slow-sample") is not None:
+        return f"slow sample: {config.getoption('--slow-sample')} tests, seed {_slow_seed()}"
+    return None

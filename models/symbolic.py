@@ -1,0 +1,227 @@
+"""One expression, two evaluators.
+
+The teleoperation and observation models are written once against the small :class:`Ops`
+interface below and evaluated either symbolically (:class:`CasadiOps`: CasADi SX column vectors,
+from which Functions and exact Jacobians are built) or numerically over a batch
+(:class:`NumpyOps`: arrays of shape (B, n), one row per parameter vector) — so the leader's
+batched rollouts and the compiled CasADi functions cannot drift apart. Tests check the two
+evaluators agree to round-off.
+
+Conventions: a *vector* is CasADi (n, 1) or numpy (B, n); a *scalar* is CasADi (1, 1) or numpy
+(B, 1); a *matrix* (small, for the per-axis exact discretisation) is CasADi (m, m) or numpy
+(B, m, m).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["Ops", "CasadiOps", "NumpyOps", "expm_taylor", "expm_squarings"]
+
+
+class Ops:
+    """The operations the model expressions use."""
+
+    def rotate(self, rot: np.ndarray, v: Any) -> Any:  # rot: numeric (n, n)
+        raise NotImplementedError
+
+    def sumsq(self, v: Any) -> Any:
+        raise NotImplementedError
+
+    def split(self, v: Any, sizes: Sequence[int]) -> list[Any]:
+        raise NotImplementedError
+
+    def concat(self, parts: Sequence[Any]) -> Any:
+        raise NotImplementedError
+
+    def component(self, v: Any, i: int) -> Any:
+        raise NotImplementedError
+
+    def stack_scalars(self, parts: Sequence[Any]) -> Any:
+        raise NotImplementedError
+
+    def zeros(self, n: int, like: Any) -> Any:
+        raise NotImplementedError
+
+    def const(self, values: np.ndarray, like: Any) -> Any:
+        """A numeric n-vector broadcast like ``like`` (vector)."""
+        raise NotImplementedError
+
+    def matrix(self, rows: Sequence[Sequence[Any]], like: Any) -> Any:
+        raise NotImplementedError
+
+    def entry(self, m: Any, r: int, c: int) -> Any:
+        raise NotImplementedError
+
+    def matmul(self, a: Any, b: Any) -> Any:
+        raise NotImplementedError
+
+    def eye(self, m: int, like: Any) -> Any:
+        raise NotImplementedError
+
+    # elementwise functions
+    sqrt: Any
+    exp: Any
+    tanh: Any
+    log1p: Any
+    fabs: Any
+
+    def fmax(self, a: Any, b: Any) -> Any:
+        raise NotImplementedError
+
+    # smooth helpers shared by the models -------------------------------------------------
+
+    def sigmoid(self, s: Any) -> Any:
+        """Logistic function, written with tanh so that it is stable for large |s|."""
+        return 0.5 * (1.0 + self.tanh(0.5 * s))
+
+    def softplus(self, s: Any, width: float) -> Any:
+        """width * log(1 + exp(s / width)), evaluated stably (never overflows)."""
+        z = s / width
+        return width * (self.fmax(z, 0.0) + self.log1p(self.exp(-self.fabs(z))))
+
+
+class CasadiOps(Ops):
+    sqrt = staticmethod(ca.sqrt)
+    exp = staticmethod(ca.exp)
+    tanh = staticmethod(ca.tanh)
+    log1p = staticmethod(ca.log1p)
+    fabs = staticmethod(ca.fabs)
+
+    def fmax(self, a: Any, b: Any) -> Any:
+        return ca.fmax(a, b)
+
+    def rotate(self, rot: np.ndarray, v: Any) -> Any:
+        if rot.shape == (1, 1):
+            return float(rot[0, 0]) * v
+        return ca.mtimes(ca.DM(rot), v)
+
+    def sumsq(self, v: Any) -> Any:
+        return ca.sumsqr(v)
+
+    def split(self, v: Any, sizes: Sequence[int]) -> list[Any]:
+        out, i = [], 0
+        for s in sizes:
+            out.append(v[i : i + s])
+            i += s
+        return out
+
+    def concat(self, parts: Sequence[Any]) -> Any:
+        return ca.vertcat(*parts)
+
+    def component(self, v: Any, i: int) -> Any:
+        return v[i]
+
+    def stack_scalars(self, parts: Sequence[Any]) -> Any:
+        return ca.vertcat(*parts)
+
+    def zeros(self, n: int, like: Any) -> Any:
+        return ca.SX.zeros(n, 1)
+
+    def const(self, values: np.ndarray, like: Any) -> Any:
+        return ca.DM(np.asarray(values, dtype=float).reshape(-1, 1))
+
+    def matrix(self, rows: Sequence[Sequence[Any]], like: Any) -> Any:
+        return ca.vertcat(*[ca.horzcat(*r) for r in rows])
+
+    def entry(self, m: Any, r: int, c: int) -> Any:
+        return m[r, c]
+
+    def matmul(self, a: Any, b: Any) -> Any:
+        return ca.mtimes(a, b)
+
+    def eye(self, m: int, like: Any) -> Any:
+        return ca.SX.eye(m)
+
+
+class NumpyOps(Ops):
+    sqrt = staticmethod(np.sqrt)
+    exp = staticmethod(np.exp)
+    tanh = staticmethod(np.tanh)
+    log1p = staticmethod(np.log1p)
+    fabs = staticmethod(np.abs)
+
+    def fmax(self, a: Any, b: Any) -> Any:
+        return np.maximum(a, b)
+
+    def rotate(self, rot: np.ndarray, v: Any) -> Any:
+        if rot.shape == (1, 1):
+            return float(rot[0, 0]) * v
+        return v @ rot.T
+
+    def sumsq(self, v: Any) -> Any:
+        return np.sum(v * v, axis=-1, keepdims=True)
+
+    def split(self, v: Any, sizes: Sequence[int]) -> list[Any]:
+        out, i = [], 0
+        for s in sizes:
+            out.append(v[:, i : i + s])
+            i += s
+        return out
+
+    def concat(self, parts: Sequence[Any]) -> Any:
+        batch = max(np.shape(p)[0] for p in parts)
+        return np.concatenate([np.broadcast_to(p, (batch, np.shape(p)[1])) for p in parts], axis=1)
+
+    def component(self, v: Any, i: int) -> Any:
+        return v[:, i : i + 1]
+
+    def stack_scalars(self, parts: Sequence[Any]) -> Any:
+        return self.concat(parts)
+
+    def zeros(self, n: int, like: Any) -> Any:
+        return np.zeros((np.shape(like)[0], n))
+
+    def const(self, values: np.ndarray, like: Any) -> Any:
+        return np.asarray(values, dtype=float).reshape(1, -1)
+
+    def matrix(self, rows: Sequence[Sequence[Any]], like: Any) -> Any:
+        batch = np.shape(like)[0]
+        m = len(rows)
+        out = np.empty((batch, m, len(rows[0])))
+        for r, row in enumerate(rows):
+            for c, val in enumerate(row):
+                out[:, r, c] = np.broadcast_to(np.asarray(val, dtype=float).reshape(-1), (batch,))
+        return out
+
+    def entry(self, m: Any, r: int, c: int) -> Any:
+        return m[:, r, c : c + 1]
+
+    def matmul(self, a: Any, b: Any) -> Any:
+        return np.matmul(a, b)
+
+    def eye(self, m: int, like: Any) -> Any:
+        return np.broadcast_to(np.eye(m), (np.shape(like)[0], m, m)).copy()
+
+
+def expm_squarings(norm_bound: float, target: float = 0.25) -> int:
+    """Number of squarings s so that ``norm_bound / 2**s <= target``."""
+    if norm_bound <= target:
+        return 0
+    return int(math.ceil(math.log2(norm_bound / target)))
+
+
+def expm_taylor(ops: Ops, a: Any, squarings: int, order: int = 12, like: Any = None) -> Any:
+    """exp(a) by scaling and squaring with a Taylor polynomial, written in ``ops`` so that it is
+    differentiable symbolically (CasADi) and batched (numpy).
+
+    With ``||a|| / 2**squarings <= 1/4`` and order 12 the truncation error is below
+    (1/4)^13 / 13! ~ 2e-18 relative before squaring; the squarings amplify round-off by about
+    2**squarings. ``squarings`` is fixed at build time from a bound on ||a|| over the parameter
+    box (see :func:`expm_squarings`), which keeps the expression graph branch-free.
+    """
+    m = a.shape[-1]
+    scaled = a * (1.0 / 2.0**squarings)
+    eye = ops.eye(m, like)
+    # Horner form: I + X (I + X/2 (I + X/3 (...)))
+    acc = eye
+    for k in range(order, 0, -1):
+        acc = eye + ops.matmul(scaled, acc) * (1.0 / k)
+    for _ in range(squarings):
+        acc = ops.matmul(acc, acc)
+    return acc

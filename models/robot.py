@@ -85,6 +85,8 @@ __all__ = [
     "add_perception_camera",
     "build_platform_spec",
     "solve_ik",
+    "solve_top_down_ik",
+    "IkResult",
     "top_down_rotation",
     "ROBOT_CONTYPE",
     "ROBOT_CONAFFINITY",
@@ -157,7 +159,7 @@ def _vec(field: str, value: Sequence[float], n: int) -> np.ndarray:
 class HeadConfig:
     """Pan-tilt head (3.3.3): pan about {W} z, tilt about the pan link's y."""
 
-    pan_xyz: tuple[float, float, float] = (-0.02, 0.62, 0.78)  # [m] in {W}
+    pan_xyz: tuple[float, float, float] = (-0.30, 0.56, 0.82)  # [m] in {W}
     tilt_offset: tuple[float, float, float] = (0.0, 0.0, 0.06)  # [m] in the pan link
     pan_range: tuple[float, float] = (-1.57, 1.57)  # [rad]
     tilt_range: tuple[float, float] = (-1.2, 0.5)  # [rad]
@@ -195,7 +197,7 @@ class MountConfig:
     workspace_min: tuple[float, float, float]
     workspace_max: tuple[float, float, float]
     wall: bool = False
-    wall_x: float = -0.10
+    wall_x: float = -0.40
     head: HeadConfig | None = None
 
     def __post_init__(self) -> None:
@@ -528,6 +530,7 @@ def add_panda(
     for j in urdf.joints:
         children.setdefault(j.parent, []).append(j)
 
+    spec.compiler.degree = False  # joint ranges in radians (MjSpec's default is degrees)
     spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
     spec.compiler.balanceinertia = False
     spec.compiler.boundmass = 0.0
@@ -1080,3 +1083,29 @@ def solve_ik(
             dq *= step_limit / n
         q = np.clip(q + dq, arm.limits.lower, arm.limits.upper)
     return IkResult(q, False, float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:])), max_iterations)
+
+
+def solve_top_down_ik(
+    arm: ArmModel,
+    position: np.ndarray,
+    q_seed: np.ndarray,
+    *,
+    yaw: float = 0.0,
+    q_posture: np.ndarray | None = None,
+    max_iterations: int = 300,
+) -> IkResult:
+    """IK for the TCP at ``position`` [m, {W}] pointing straight down. A parallel gripper is the
+    same at ``yaw`` and ``yaw + pi``: both are tried and the converged solution with the wider
+    joint-limit margin is returned (the better unconverged one otherwise)."""
+    lo, hi = arm.limits.lower, arm.limits.upper
+    best: IkResult | None = None
+    best_key = (-1.0, -math.inf)
+    for y in (yaw, yaw + math.pi):
+        T = G.transform(top_down_rotation(y), position)
+        r = solve_ik(arm, T, q_seed, q_posture=q_posture, max_iterations=max_iterations)
+        margin = float(np.min(np.minimum(r.q - lo, hi - r.q) / (hi - lo)))
+        key = (1.0 if r.converged else 0.0, margin if r.converged else -r.position_error)
+        if key > best_key:
+            best, best_key = r, key
+    assert best is not None
+    return best

@@ -375,8 +375,7 @@ class _NumericalDuration(DurationModel):
                 best, best_val = s0, v0
             # smooth objective in <= 2 unconstrained coordinates: quasi-Newton with
             # finite-difference gradients converges in a few dozen evaluations
-            res = optimize.minimize(negll, z0, method="L-BFGS-B",
-                                    options={"ftol": 1e-12, "gtol": 1e-8, "maxiter": 500})
+            res = optimize.minimize(negll, z0, method="BFGS", options={"gtol": 1e-6, "maxiter": 200})
             if res.fun < best_val:
                 cand = cls._from_free(res.x)
                 best, best_val = cand, float(res.fun)
@@ -908,61 +907,110 @@ def _initial_joint(model: HSMM) -> np.ndarray:
 
 
 class _ForwardPass(NamedTuple):
-    alpha: np.ndarray  # (T, K, D) filtered joints
-    w: np.ndarray  # (T, K) scaled emissions
-    s: np.ndarray  # (T,) scale factors
-    log_likelihood: float
+    """A batch of N sequences padded to length T (padding has log emissions 0 = no
+    observation, which leaves the likelihood unchanged and the backward messages at 1)."""
+
+    alpha: np.ndarray  # (N, T, K, D) filtered joints
+    w: np.ndarray  # (N, T, K) scaled emissions
+    s: np.ndarray  # (N, T) scale factors
+    log_likelihood: np.ndarray  # (N,)
+    lengths: np.ndarray  # (N,)
 
 
-def _forward_pass(model: HSMM, log_b: np.ndarray) -> _ForwardPass:
-    n = log_b.shape[0]
-    k, dm = model.n_phases, model.d_max
-    alpha = np.empty((n, k, dm))
-    w = np.empty((n, k))
-    s = np.empty(n)
-    ll = 0.0
-    pred = _initial_joint(model)
+def _forward_pass(model: HSMM, log_b: np.ndarray, lengths: np.ndarray) -> _ForwardPass:
+    """Scaled forward recursion over a padded batch ``log_b`` (N, T, K)."""
+    n, steps, k = log_b.shape
+    dm = model.d_max
     hz, a = model.hazards, model.transition
-    for t in range(n):
-        alpha[t], inc, w[t], s[t] = correct_joint(pred, log_b[t])
-        ll += inc
-        if t + 1 < n:
-            pred = predict_joint(alpha[t], hz, a)
-    return _ForwardPass(alpha, w, s, ll)
+    alpha = np.empty((n, steps, k, dm))
+    w = np.empty((n, steps, k))
+    s = np.empty((n, steps))
+    ll = np.zeros(n)
+    pred = np.broadcast_to(_initial_joint(model), (n, k, dm)).copy()
+    for t in range(steps):
+        lb = log_b[:, t]
+        m = lb.max(axis=1)
+        wt = np.exp(lb - m[:, None])
+        post = pred * wt[:, :, None]
+        st = post.sum(axis=(1, 2))
+        bad = np.flatnonzero(~(st > 1e-280))
+        for i in bad:  # rare: see correct_joint
+            post[i], inc, wt[i], st[i] = correct_joint(pred[i], lb[i])
+            post[i] *= st[i]
+            m[i] = inc - math.log(st[i])
+        post /= st[:, None, None]
+        ll += m + np.log(st)  # padded steps add exactly 0 (m = 0, s = 1)
+        alpha[:, t], w[:, t], s[:, t] = post, wt, st
+        if t + 1 < steps:
+            ending = post * hz
+            stay = post - ending
+            pred = np.empty_like(post)
+            pred[:, :, 0] = ending.sum(axis=2) @ a
+            pred[:, :, 1:] = stay[:, :, :-1]
+            pred[:, :, -1] += stay[:, :, -1]
+    return _ForwardPass(alpha, w, s, ll, lengths)
 
 
 def _backward_pass(model: HSMM, fp: _ForwardPass) -> np.ndarray:
-    """Scaled backward messages beta (T, K, D) with gamma_t = alpha_t * beta_t summing to 1."""
-    n = fp.alpha.shape[0]
+    """Scaled backward messages beta (N, T, K, D) with gamma_t = alpha_t * beta_t summing to 1."""
+    steps = fp.alpha.shape[1]
     hz, a = model.hazards, model.transition
-    beta = np.empty_like(fp.alpha)
-    beta[-1] = 1.0
     one_minus_h = 1.0 - hz
-    for t in range(n - 2, -1, -1):
-        wb = fp.w[t + 1][:, None] * beta[t + 1]  # (K, D)
-        enter = a @ wb[:, 0]  # (K,) sum_j A_kj w_j beta(j, 1)
+    beta = np.empty_like(fp.alpha)
+    beta[:, -1] = 1.0
+    for t in range(steps - 2, -1, -1):
+        wb = fp.w[:, t + 1, :, None] * beta[:, t + 1]  # (N, K, D)
+        enter = wb[:, :, 0] @ a.T  # (N, K): sum_j A_kj w_j beta(j, 1)
         nxt = np.empty_like(wb)
-        nxt[:, :-1] = wb[:, 1:]
-        nxt[:, -1] = wb[:, -1]
-        beta[t] = (hz * enter[:, None] + one_minus_h * nxt) / fp.s[t + 1]
+        nxt[:, :, :-1] = wb[:, :, 1:]
+        nxt[:, :, -1] = wb[:, :, -1]
+        beta[:, t] = (hz * enter[:, :, None] + one_minus_h * nxt) / fp.s[:, t + 1, None, None]
     return beta
+
+
+#: largest (N T K d_max) of one forward-backward batch (two float64 arrays of that size)
+_BATCH_ELEMENTS = 4_000_000
+
+
+def _batches(model: HSMM, features: Sequence[np.ndarray]) -> list[tuple[list[int], np.ndarray, np.ndarray]]:
+    """Group sequences of similar length into padded batches of log emissions."""
+    order = sorted(range(len(features)), key=lambda i: features[i].shape[0])
+    per = model.n_phases * model.d_max
+    out = []
+    cur: list[int] = []
+    for i in order:
+        longest = features[i].shape[0]
+        if cur and (len(cur) + 1) * longest * per > _BATCH_ELEMENTS:
+            out.append(cur)
+            cur = []
+        cur.append(i)
+    if cur:
+        out.append(cur)
+    result = []
+    for idx in out:
+        lengths = np.array([features[i].shape[0] for i in idx])
+        lb = np.zeros((len(idx), int(lengths.max()), model.n_phases))
+        for r, i in enumerate(idx):
+            lb[r, : lengths[r]] = model.log_emission(features[i])
+        result.append((idx, lb, lengths))
+    return result
 
 
 def forward(model: HSMM, features: np.ndarray) -> tuple[np.ndarray, float]:
     """Filtered phase posteriors P(p_t | y_0..t), shape (T, K), and log p(y_0..T-1)."""
     y = _features_2d(model, features, "features")
-    fp = _forward_pass(model, model.log_emission(y))
-    return fp.alpha.sum(axis=2), fp.log_likelihood
+    fp = _forward_pass(model, model.log_emission(y)[None], np.array([y.shape[0]]))
+    return fp.alpha[0].sum(axis=2), float(fp.log_likelihood[0])
 
 
 def smooth(model: HSMM, features: np.ndarray) -> tuple[np.ndarray, float]:
     """Smoothed phase posteriors P(p_t | y_0..T-1), shape (T, K), and log p(y_0..T-1) — for
     labelling recorded logs offline."""
     y = _features_2d(model, features, "features")
-    fp = _forward_pass(model, model.log_emission(y))
+    fp = _forward_pass(model, model.log_emission(y)[None], np.array([y.shape[0]]))
     beta = _backward_pass(model, fp)
-    g = (fp.alpha * beta).sum(axis=2)
-    return g / g.sum(axis=1, keepdims=True), fp.log_likelihood
+    g = (fp.alpha[0] * beta[0]).sum(axis=2)
+    return g / g.sum(axis=1, keepdims=True), float(fp.log_likelihood[0])
 
 
 def _features_2d(model: HSMM, features: Any, field: str) -> np.ndarray:
@@ -1313,18 +1361,20 @@ class EMResult:
 
 def _pair_statistics(model: HSMM, fp: _ForwardPass, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Expected (K, K) phase switches, (K, D) segment ends and (K, D) survivals per age, summed
-    over the consecutive step pairs (t, t+1) of one demonstration."""
+    over the consecutive step pairs (t, t+1) inside each sequence of a batch."""
     hz, a = model.hazards, model.transition
-    alpha = fp.alpha[:-1] / fp.s[1:, None, None]  # alpha_t / s_{t+1}
-    wb = fp.w[1:, :, None] * beta[1:]  # (T-1, K, D)
-    enter = wb[:, :, 0] @ a.T  # (T-1, K): sum_j A_kj w_j beta(j, 1)
-    ending = (alpha * hz).sum(axis=2)  # (T-1, K)
-    switches = a * (ending.T @ wb[:, :, 0])  # (K, K)
-    ends = (alpha * enter[:, :, None]).sum(axis=0) * hz
+    steps = fp.alpha.shape[1]
+    valid = np.arange(steps - 1)[None, :] + 1 < fp.lengths[:, None]  # (N, T-1) pairs inside
+    alpha = fp.alpha[:, :-1] * (valid / fp.s[:, 1:])[:, :, None, None]  # alpha_t / s_{t+1}
+    wb = fp.w[:, 1:, :, None] * beta[:, 1:]  # (N, T-1, K, D)
+    enter = wb[..., 0] @ a.T  # (N, T-1, K): sum_j A_kj w_j beta(j, 1)
+    ending = (alpha * hz).sum(axis=3)  # (N, T-1, K)
+    switches = a * np.einsum("ntk,ntj->kj", ending, wb[..., 0])
+    ends = np.einsum("ntkd,ntk->kd", alpha, enter) * hz
     nxt = np.empty_like(wb)
-    nxt[:, :, :-1] = wb[:, :, 1:]
-    nxt[:, :, -1] = wb[:, :, -1]
-    surv = (alpha * nxt).sum(axis=0) * (1.0 - hz)
+    nxt[..., :-1] = wb[..., 1:]
+    nxt[..., -1] = wb[..., -1]
+    surv = np.einsum("ntkd,ntkd->kd", alpha, nxt) * (1.0 - hz)
     return switches, ends, surv
 
 
@@ -1356,16 +1406,17 @@ def fit_em(
         trans_c = np.zeros((k, k))
         ends = np.zeros((k, dm))
         surv = np.zeros((k, dm))
-        gammas = []
+        gammas: list[np.ndarray] = [np.empty(0)] * len(demos)
         ll = 0.0
-        for demo in demos:
-            fp = _forward_pass(model, model.log_emission(demo.features))
+        for idx, log_b, lengths in _batches(model, [d.features for d in demos]):
+            fp = _forward_pass(model, log_b, lengths)
             beta = _backward_pass(model, fp)
-            ll += fp.log_likelihood
-            g = fp.alpha * beta  # (T, K, D)
-            gammas.append(g.sum(axis=2))
-            init_c += g[0, :, 0]
-            if fp.alpha.shape[0] > 1:
+            ll += float(fp.log_likelihood.sum())
+            g = (fp.alpha * beta).sum(axis=3)  # (N, T, K)
+            for r, i in enumerate(idx):
+                gammas[i] = g[r, : lengths[r]]
+            init_c += (fp.alpha[:, 0, :, 0] * beta[:, 0, :, 0]).sum(axis=0)
+            if log_b.shape[1] > 1:
                 stats = _pair_statistics(model, fp, beta)
                 trans_c += stats[0]
                 ends += stats[1]

@@ -63,6 +63,7 @@ from .config import ConfigError, ParameterError, build, load_toml, require_finit
 __all__ = [
     "EE_FRAME",
     "ARM_JOINTS",
+    "FINGERTIP_BELOW_TCP",
     "FINGER_JOINTS",
     "panda_urdf_path",
     "HeadConfig",
@@ -101,6 +102,10 @@ FINGER_JOINTS: tuple[str, ...] = ("panda_finger_joint1", "panda_finger_joint2")
 #: Name of the MuJoCo tendon (sum of both finger slides = opening width) and its actuator.
 GRIPPER_TENDON = "gripper_width"
 GRIPPER_ACTUATOR = "gripper"
+#: How far the finger pads reach below the TCP [m]: pad box centre 0.0584 + 0.04525 and half
+#: height 0.00925 below the hand, TCP at 0.1034 (panda.urdf). Grasp heights keep pads clear
+#: of what lies under the grasped feature.
+FINGERTIP_BELOW_TCP = 0.0584 + 0.04525 + 0.00925 - 0.1034
 HEAD_JOINTS: tuple[str, ...] = ("head_pan", "head_tilt")
 HEAD_CAMERA = "head_camera"
 HEAD_MICROPHONE = "head_microphone"

@@ -9,7 +9,7 @@ immediate. Rows (:meth:`ObservationModel.row_names`)::
     handle_position (n)        proprioception of the handle                 std sigma_p
     robot_visual (n)           the robot pose relative to the target, seen   std sigma_v0 + sigma_v1 * dist
                                in the video: noisier the farther away (4.1.2)
-    contact_force (m<=3)       contact force felt at the handle              std sqrt(c s_c^2 + (1-c) s_f^2),
+    contact_force (m<=3)       contact force felt at the handle              log var = c log s_c^2 + (1-c) log s_f^2,
                                (informative in contact, ~useless in free     c = |F|^2/(|F|^2 + F0^2)
                                space; absent if the model renders no contact force)
     distance (1)               cue: the displayed distance to the target     cue-dependent
@@ -196,7 +196,8 @@ class ObservationModel:
             visual.append(rep(one * p.visual_orientation_std**2, 3))
         if self._renders_contact:
             c = q["force_sq"] / (q["force_sq"] + p.contact_force_scale**2)
-            force_var = c * p.force_std_contact**2 + (1.0 - c) * p.force_std_free**2
+            log_free, log_contact = math.log(p.force_std_free**2), math.log(p.force_std_contact**2)
+            force_var = ops.exp(log_free + c * (log_contact - log_free))
         else:
             force_var = one * p.inactive_std**2
         phis = [ops.component(phi, i) for i in range(len(INFO_CUES))]

@@ -80,6 +80,10 @@ class Ops:
         """Logistic function, written with tanh so that it is stable for large |s|."""
         return 0.5 * (1.0 + self.tanh(0.5 * s))
 
+    def softmin(self, a: Any, b: Any, width: float) -> Any:
+        """-width * log(exp(-a/width) + exp(-b/width)): a smooth min(a, b), evaluated stably."""
+        return 0.5 * (a + b - self.fabs(a - b)) - width * self.log1p(self.exp(-self.fabs(a - b) / width))
+
     def softplus(self, s: Any, width: float) -> Any:
         """width * log(1 + exp(s / width)), evaluated stably (never overflows)."""
         z = s / width

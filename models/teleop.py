@@ -278,8 +278,8 @@ class TeleopModel:
         the spring force is minus the gradient of the potential, so contact is passive; the
         damping force (if ``vel`` is given) is added to the first output.
 
-        Each primitive's potential is 0.5 k softplus(penetration)^2, gated smoothly where the
-        primitive applies (outside / inside the hole); see :class:`~teleonudge.models.params`.
+        Each primitive's potential is 0.5 k softplus(penetration, w)^2 with k the contact
+        stiffness and w the smoothing width; see :class:`~teleonudge.models.params`.
         """
         env = self.params.environment
         c = self.params.contact
@@ -313,28 +313,26 @@ class TeleopModel:
             rho = ops.sqrt(dx * dx + dy * dy + w * w)  # smooth radial distance from the axis
             ez = ops.const(unit(2), p)
             radial = ops.concat([dx / rho, dy / rho, 0.0 * pz])
-            # top surface outside the hole
-            sp_t = ops.softplus(hole.top - pz, w)
-            sg_t = ops.sigmoid((hole.top - pz) / w)
-            g_out = ops.sigmoid((rho - hole.clearance) / w)
-            force = force + k * sp_t * sg_t * g_out * ez - 0.5 * k * sp_t * sp_t * g_out * (1.0 - g_out) / w * radial
-            potential = potential + 0.5 * k * sp_t * sp_t * g_out
-            # hole wall below the top surface
-            sp_r = ops.softplus(rho - hole.clearance, w)
-            sg_r = ops.sigmoid((rho - hole.clearance) / w)
-            g_in = ops.sigmoid((hole.top - pz) / w)
-            force = force - k * sp_r * sg_r * g_in * radial + 0.5 * k * sp_r * sp_r * g_in * (1.0 - g_in) / w * ez
-            potential = potential + 0.5 * k * sp_r * sp_r * g_in
-            # hole bottom
+            # The solid around the hole is {z < top and rho > clearance}; a point inside it
+            # penetrates by the distance to its nearest exit, up (top - z) or radially inwards
+            # (rho - clearance), taken as a smooth minimum so that the rim is rounded over w.
+            up, inward = hole.top - pz, rho - hole.clearance
+            pen = ops.softmin(up, inward, w)
+            lam = ops.sigmoid((inward - up) / w)  # d pen / d up; 1 - lam = d pen / d inward
+            normal = lam * ez - (1.0 - lam) * radial  # -grad pen: the way out of the solid
+            sp = ops.softplus(pen, w)
+            gate = ops.sigmoid(pen / w)
+            force = force + k * sp * gate * normal
+            potential = potential + 0.5 * k * sp * sp
+            # the bottom of the hole
             bottom = hole.top - hole.depth
             sp_b = ops.softplus(bottom - pz, w)
             sg_b = ops.sigmoid((bottom - pz) / w)
             force = force + k * sp_b * sg_b * ez
             potential = potential + 0.5 * k * sp_b * sp_b
             if v is not None:
-                vz = ops.component(v, 2)
-                vr = self._dot_radial(ops, v, radial)
-                force = force - d_e * (sg_t * g_out + sg_b) * vz * ez - d_e * sg_r * g_in * vr * radial
+                vn = self._dot_vec(ops, v, normal)
+                force = force - d_e * gate * vn * normal - d_e * sg_b * ops.component(v, 2) * ez
         return self._pad_translation(ops, force, pos), potential
 
     @staticmethod
@@ -346,8 +344,8 @@ class TeleopModel:
         return total
 
     @staticmethod
-    def _dot_radial(ops: Ops, v: Any, radial: Any) -> Any:
-        return ops.component(v, 0) * ops.component(radial, 0) + ops.component(v, 1) * ops.component(radial, 1)
+    def _dot_vec(ops: Ops, a: Any, b: Any) -> Any:
+        return sum(ops.component(a, i) * ops.component(b, i) for i in range(3))
 
     def _lateral(self, ops: Ops, f: Any) -> Any:
         """The part of a contact force perpendicular to the robot z axis (hole axis)."""
@@ -667,6 +665,21 @@ class TeleopModel:
         theta = np.broadcast_to(theta, (batch, self.ntheta))
         return self._step_expr(self._np, x, u, theta)
 
+    def rest_state(self, theta: np.ndarray, handle_position: Sequence[float] | None = None) -> np.ndarray:
+        """The consistent state at rest for a handle position (default: the handle origin): the
+        robot at the command s_ws R x_h + p, zero velocities, the channel histories filled."""
+        x_h = np.zeros(self.n) if handle_position is None else np.asarray(handle_position, dtype=float)
+        s_ws = float(theta[1])
+        scale = np.array([s_ws] * min(self.n, 3) + [1.0] * (self.n - min(self.n, 3)))
+        x_r = scale * (self._rot @ x_h) + self._offset
+        x = np.zeros(self.nx)
+        lay = self.layout
+        x[lay["handle_position"]] = x_h
+        x[lay["robot_position"]] = x_r
+        x[lay["handle_history"]] = np.tile(x_h, self.d)
+        x[lay["robot_history"]] = np.tile(x_r, self.d)
+        return x
+
     def rollout(self, x0: np.ndarray, inputs: np.ndarray, theta: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
         """States x_0..x_T for inputs (T, nu); optional additive process noise (T, nx)."""
         traj = np.empty((inputs.shape[0] + 1, self.nx))
@@ -770,11 +783,13 @@ class TeleopModel:
 
     def free_loop_eigenvalues(self, theta: np.ndarray, delay_steps: int | None = None) -> np.ndarray:
         """Eigenvalues of the discrete coupled loop with no human force (u_h = 0) at theta,
-        linearised at the origin; ``delay_steps`` overrides the configured delay."""
+        linearised at the rest state of the handle origin (:meth:`rest_state`; pass a theta whose
+        target is that rest pose to linearise guidance at its centre); ``delay_steps``
+        overrides the configured delay."""
         if delay_steps is not None and delay_steps != self.d:
             other = dataclasses.replace(self.params, delay=delay_steps * self.params.dt)
             return TeleopModel(other).free_loop_eigenvalues(theta)
-        a, _, _ = self.jacobians(np.zeros(self.nx), np.zeros(self.nu), theta)
+        a, _, _ = self.jacobians(self.rest_state(theta), np.zeros(self.nu), theta)
         return np.linalg.eigvals(a)
 
     def max_stable_delay(self, theta: np.ndarray, max_steps: int = 60, tol: float = 1e-9) -> tuple[int | None, list[float]]:

@@ -296,7 +296,9 @@ class GeometricDuration(DurationModel):
     def log_pmf(self, d_max):
         d = np.arange(1, d_max + 1)
         q = self.end_probability
-        return math.log(q) + (d - 1) * (math.log1p(-q) if q < 1 else -np.inf)
+        if q == 1.0:
+            return np.where(d == 1, 0.0, -np.inf)
+        return math.log(q) + (d - 1) * math.log1p(-q)
 
     def hazard(self, d_max):
         return np.full(d_max, float(self.end_probability))
@@ -889,9 +891,10 @@ def correct_joint(pred: np.ndarray, log_b: np.ndarray) -> tuple[np.ndarray, floa
     if not s > 1e-280:
         # the most likely phase under the emissions has (almost) no predicted mass: shift by
         # the maximum over the phases that can be occupied, so the scale stays representable
+        # (phases without predicted mass get w = 0: every transition into them has weight 0)
         live = pred.sum(axis=1) > 0
         m = log_b[live].max()
-        w = np.exp(log_b - m)
+        w = np.where(live, np.exp(np.where(live, log_b - m, 0.0)), 0.0)
         post = pred * w[:, None]
         s = post.sum()
         if not (s > 0 and math.isfinite(s)):

@@ -540,3 +540,39 @@ def test_duration_and_input_errors():
         HSMMTrainingConfig(covariance_floor=0.0)
     with pytest.raises(ConfigError, match="unknown key"):
         build(HSMMTrainingConfig, {"max_iter": 3})
+
+
+# --------------------------------------------------------------------------------------------
+# numerical robustness
+# --------------------------------------------------------------------------------------------
+
+
+def test_filter_survives_outliers_and_impossible_looking_observations():
+    # durations of exactly 3 steps, a fixed cycle, start in phase a: the first observations sit
+    # 100 sigma from a's mean at b's mean, where the predicted mass is 0 -> the scaled step
+    # must fall back to the shift over occupiable phases instead of dividing 0 by 0
+    exact3 = NonparametricDuration((0.0, 0.0, 1.0))
+    model = HSMM(("a", "b", "c"), np.array([1.0, 0.0, 0.0]), CYCLE3, np.array([[0.0], [100.0], [-100.0]]),
+                 np.ones((3, 1)), (exact3,) * 3, 3, "diagonal")
+    f = HSMMFilter(model)
+    for t, y in enumerate([100.0, 100.0, 100.0, 0.0, 1e4, 0.0]):
+        est = f.update([y])
+        # the phase is fully determined by the clock: a a a b b b
+        assert est.phase == "ab"[t // 3] and est.confidence == 1.0
+        assert math.isfinite(f.log_likelihood)
+    post, ll = H.forward(model, np.array([[100.0], [100.0], [100.0], [0.0], [1e4], [0.0]]))
+    assert ll == pytest.approx(f.log_likelihood, rel=1e-12)
+    np.testing.assert_array_equal(post.argmax(axis=1), [0, 0, 0, 1, 1, 1])
+
+
+def test_long_sequence_stays_normalised_and_labels_by_name_fit_alike():
+    model = three_phase_model(KNOWN_DURATIONS)
+    demo = model.sample(20000, np.random.default_rng(9))
+    post, ll = H.forward(model, demo.features)
+    np.testing.assert_allclose(post.sum(axis=1), 1.0, atol=1e-12)
+    assert math.isfinite(ll) and ll < 0
+    spec = HSMMSpec(model.phases, 80, "full", "poisson")
+    by_index = H.fit_supervised([demo], spec)
+    by_name = H.fit_supervised([Demonstration(demo.features, np.array(model.phases)[demo.labels])], spec)
+    np.testing.assert_array_equal(by_index.means, by_name.means)
+    assert by_index.durations == by_name.durations

@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import heapq
 import hmac
 import logging
 import math
@@ -142,6 +143,8 @@ __all__ = [
     # fuzzing
     "HostilePacket",
     "hostile_packets",
+    "random_payload",
+    "random_message",
     "sign_body",
     "WIRE_VERSION",
     "MAGIC",
@@ -1610,7 +1613,7 @@ class FaultInjector:
             raise ParameterError(f"rng must be a numpy.random.Generator, got {_tname(rng)}")
         self.faults = faults
         self._rng = rng
-        self._pending: list[tuple[float, int, int, Any]] = []  # (due, order, index, item)
+        self._pending: list[tuple[float, int, int, Any]] = []  # heap of (due, order, index, item)
         self._order = 0
         self.submitted = 0
         self.dropped = 0
@@ -1637,18 +1640,15 @@ class FaultInjector:
         for _ in range(copies):
             d, held = self._delay()
             self.reordered += int(held)
-            self._pending.append((t + d, self._order, index, item))
+            heapq.heappush(self._pending, (t + d, self._order, index, item))
             self._order += 1
-        self._pending.sort(key=lambda e: (e[0], e[1]))
         return index
 
     def due(self, t: float) -> list[Any]:
         """Items due at or before ``t``, oldest due first."""
-        k = 0
-        while k < len(self._pending) and self._pending[k][0] <= t:
-            k += 1
-        out = [e[3] for e in self._pending[:k]]
-        del self._pending[:k]
+        out = []
+        while self._pending and self._pending[0][0] <= t:
+            out.append(heapq.heappop(self._pending)[3])
         self.delivered += len(out)
         return out
 
@@ -1995,6 +1995,54 @@ class HostilePacket:
     family: str
     expected: frozenset[Reason]
     source: tuple[str, int] | None = None
+
+
+def random_payload(schema: Schema, rng: np.random.Generator) -> dict[str, Any]:
+    """A random payload that satisfies ``schema`` (every field drawn inside its bounds;
+    quaternions normalised Gaussians). For round-trip and fuzz tests of any receiver."""
+    out: dict[str, Any] = {}
+    for f in schema.fields:
+        k = f.kind
+        if k is FieldKind.real:
+            out[f.name] = float(rng.uniform(f.lo, f.hi))
+        elif k is FieldKind.integer:
+            out[f.name] = int(rng.integers(int(f.lo), int(f.hi), endpoint=True))
+        elif k is FieldKind.boolean:
+            out[f.name] = bool(rng.integers(2))
+        elif k is FieldKind.text:
+            n = int(rng.integers(0, f.length + 1))
+            out[f.name] = "".join(chr(int(c)) for c in rng.integers(97, 123, size=n))
+        elif k is FieldKind.choice:
+            out[f.name] = f.choices[int(rng.integers(len(f.choices)))]
+        elif k is FieldKind.vector:
+            if f.unit_norm:
+                v = rng.standard_normal(f.length)
+                v = v / np.linalg.norm(v)
+            else:
+                v = rng.uniform(f.lo, f.hi, size=f.length)
+            out[f.name] = tuple(float(x) for x in v)
+        else:
+            n = int(rng.integers(0, min(f.length, len(f.choices)) + 1))
+            picks = rng.choice(len(f.choices), size=n, replace=False)
+            out[f.name] = tuple(f.choices[int(i)] for i in sorted(picks))
+    return out
+
+
+def random_message(
+    msg_type: str,
+    rng: np.random.Generator,
+    *,
+    timestamp: float,
+    device_type: DeviceType | None = None,
+    device_state: DeviceState | None = None,
+    schemas: SchemaRegistry | None = None,
+) -> Message:
+    """A valid random :class:`Message` of the latest version of ``msg_type``."""
+    schema = _schemas(schemas).latest(msg_type)
+    dtype = device_type if device_type is not None else sorted(schema.senders, key=lambda d: d.value)[0]
+    states = list(DeviceState)
+    dstate = device_state if device_state is not None else states[int(rng.integers(len(states)))]
+    return Message(msg_type, dtype, dstate, float(timestamp), random_payload(schema, rng), schema.version)
 
 
 def _raw_envelope(frame: Frame) -> list[Any]:

@@ -35,7 +35,7 @@ import casadi as ca
 import numpy as np
 
 from .config import ConfigError, build, load_toml, require_positive
-from .symbolic import CasadiOps, NumpyOps, Ops
+from .symbolic import CasadiOps, CompiledFunction, NumpyOps, Ops
 from .teleop import TeleopModel
 from .vocabulary import Cue
 
@@ -223,20 +223,27 @@ class ObservationModel:
         self.h = ca.Function("h", [x, th], [y], ["x", "theta"], ["y"])
         self.h_jacobian = ca.Function("h_jacobian", [x, th], [ca.jacobian(y, x)], ["x", "theta"], ["C"])
         self.r_diag = ca.Function("r_diag", [x, th, phi], [r], ["x", "theta", "phi"], ["r"])
+        self._h_fast = CompiledFunction(self.h)
+        self._c_fast = CompiledFunction(self.h_jacobian, as_matrix=True)
+        self._r_fast = CompiledFunction(self.r_diag)
 
     # ---- numeric API --------------------------------------------------------------------
 
     def observe(self, x: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """h(x, theta) (ny,)."""
-        return np.asarray(self.h(x, theta)).reshape(-1)
+        return self._h_fast(x, theta)[0]
 
     def jacobian(self, x: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """C = dh/dx (ny, nx)."""
-        return np.asarray(self.h_jacobian(x, theta))
+        return self._c_fast(x, theta)[0]
 
     def noise_cov(self, x: np.ndarray, theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
         """R(x, theta, phi) (ny, ny), diagonal."""
-        return np.diag(np.asarray(self.r_diag(x, theta, phi)).reshape(-1))
+        return np.diag(self._r_fast(x, theta, phi)[0])
+
+    def noise_var(self, x: np.ndarray, theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+        """diag R(x, theta, phi) (ny,)."""
+        return self._r_fast(x, theta, phi)[0]
 
     def observe_batch(self, x: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """h for a batch: x (B, nx), theta (B, ntheta) or (ntheta,) -> (B, ny)."""
@@ -252,7 +259,7 @@ class ObservationModel:
     def sample(self, rng: np.random.Generator, x: np.ndarray, theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
         """One observation y = h(x) + v with v ~ N(0, R) (R is diagonal: its Cholesky factor is
         the elementwise square root)."""
-        std = np.sqrt(np.asarray(self.r_diag(x, theta, phi)).reshape(-1))
+        std = np.sqrt(self.noise_var(x, theta, phi))
         return self.observe(x, theta) + std * rng.standard_normal(self.ny)
 
     def _batch(self, x: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

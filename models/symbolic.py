@@ -229,3 +229,44 @@ def expm_taylor(ops: Ops, a: Any, squarings: int, order: int = 12, like: Any = N
     for _ in range(squarings):
         acc = ops.matmul(acc, acc)
     return acc
+
+
+class CompiledFunction:
+    """A CasADi Function evaluated through its FunctionBuffer: inputs are copied into
+    preallocated arrays bound by memory views and the outputs are read back, which avoids
+    CasADi's per-call conversion of numpy arrays (tens of microseconds) and leaves ~1 us.
+
+    Outputs are densified at construction (sparse Jacobians become dense arrays). Not
+    thread-safe: one instance per thread (the buffers are shared state).
+    """
+
+    def __init__(self, function: ca.Function, as_matrix: bool = False) -> None:
+        self._as_matrix = as_matrix
+        ins = function.sx_in() if function.is_a("SXFunction") else function.mx_in()
+        outs = [ca.densify(o) for o in function.call(ins)]
+        self.function = ca.Function(function.name(), ins, outs, function.name_in(), function.name_out())
+        f = self.function
+        self._in = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self._out = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        self._shape_out = [(f.size1_out(i), f.size2_out(i)) for i in range(f.n_out())]
+        self._buffer, self._eval = f.buffer()
+        for i, a in enumerate(self._in):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._out):
+            self._buffer.set_res(i, memoryview(r))
+
+    def __call__(self, *args: Any) -> list[np.ndarray]:
+        """Evaluate; returns fresh arrays: (rows, cols) if ``as_matrix`` or the output has
+        several columns, else vectors (n,)."""
+        if len(args) != len(self._in):
+            raise TypeError(f"{self.function.name()} takes {len(self._in)} arguments, got {len(args)}")
+        for buf, a in zip(self._in, args):
+            buf[:] = np.ravel(a)  # raises on a size mismatch
+        self._eval()
+        out = []
+        for r, (rows, cols) in zip(self._out, self._shape_out):
+            if cols == 1 and not self._as_matrix:
+                out.append(r.copy())
+            else:
+                out.append(r.reshape((rows, cols), order="F").copy())
+        return out

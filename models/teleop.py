@@ -54,7 +54,7 @@ import numpy as np
 import scipy.linalg
 
 from .params import TeleopParams, damping_from_ratio
-from .symbolic import CasadiOps, NumpyOps, Ops, expm_squarings, expm_taylor
+from .symbolic import CasadiOps, CompiledFunction, NumpyOps, Ops, expm_squarings, expm_taylor
 from .vocabulary import ASSIST_FIELDS, AssistParams, AssistRanges
 
 __all__ = ["AXIS_NAMES", "THETA_FIELDS", "StateLayout", "TeleopModel"]
@@ -461,6 +461,19 @@ class TeleopModel:
         mat = ops.matrix(rows, s_g)
         return expm_taylor(ops, mat, self._squarings, like=s_g), None
 
+    def _zoh_blocks_cached(self, ops: Ops, theta: Any, group: tuple[int, int]) -> Any:
+        """:meth:`_zoh_blocks`, memoised for numpy batches: rollouts keep theta fixed, and the
+        exponential is most of a batched ZOH step's cost. The symbolic path is built once."""
+        if not isinstance(ops, NumpyOps):
+            return self._zoh_blocks(ops, theta, group)[0]
+        cache = self.__dict__.setdefault("_zoh_cache", {})
+        hit = cache.get(group)
+        if hit is not None and hit[0].shape == theta.shape and np.array_equal(hit[0], theta):
+            return hit[1]
+        blocks = self._zoh_blocks(ops, theta, group)[0]
+        cache[group] = (np.array(theta, copy=True), blocks)
+        return blocks
+
     @functools.cached_property
     def _robot_zoh(self) -> list[np.ndarray]:
         """Robot per-axis exp([[A_r, b], [0, 0]] dt) (3x3, numeric) for each axis group, d >= 1."""
@@ -486,7 +499,7 @@ class TeleopModel:
         out_xh, out_vh, out_xr, out_vr = [], [], [], []
         for gi, (lo, hi) in enumerate(self._groups):
             sel = lambda v: ops.split(v, [lo, hi - lo, self.n - hi])[1]  # noqa: E731
-            e, _ = self._zoh_blocks(ops, theta, (lo, hi))
+            e = self._zoh_blocks_cached(ops, theta, (lo, hi))
             kg = float(k.guidance_stiffness[lo])
             if self.d >= 1:
                 x_v = ops.rotate(rot_t, xr_src - c(off)) / scale
@@ -601,6 +614,10 @@ class TeleopModel:
             ["robot_command", "rendered_force", "contact_force", "contact_potential"],
         )
         self.f_energy = ca.Function("f_energy", [x, th], [self._energy_expr(ops, x, th)], ["x", "theta"], ["energy"])
+        # low-overhead evaluators of the same Functions (see CompiledFunction)
+        self._step_fast = CompiledFunction(self.f_discrete)
+        self._jac_fast = CompiledFunction(self.f_jacobians, as_matrix=True)
+        self._out_fast = CompiledFunction(self.f_outputs)
 
     def _energy_expr(self, ops: Ops, x: Any, theta: Any) -> Any:
         """Power-scaled storage function of the undelayed loop (d = 0, no contact feedback and no
@@ -646,12 +663,12 @@ class TeleopModel:
 
     def step(self, x: np.ndarray, u: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """x_{k+1} = f_d(x_k, u_k, theta) without noise. Shapes (nx,), (nu,), (ntheta,)."""
-        return np.asarray(self.f_discrete(x, u, theta)).reshape(-1)
+        return self._step_fast(x, u, theta)[0]
 
     def jacobians(self, x: np.ndarray, u: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(df_d/dx (nx, nx), df_d/du (nx, nu), df_d/dtheta (nx, ntheta)) from CasADi."""
-        a, b, g = self.f_jacobians(x, u, theta)
-        return np.asarray(a), np.asarray(b), np.asarray(g)
+        a, b, g = self._jac_fast(x, u, theta)
+        return a, b, g
 
     def step_batch(self, x: np.ndarray, u: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """The same f_d for a batch with numpy: x (B, nx), u (B, nu), theta (B, ntheta) (or
@@ -692,15 +709,15 @@ class TeleopModel:
 
     def robot_command(self, x: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """x_cmd over the step from state x: s_ws R x_h[k-d] + p (n,)."""
-        return np.asarray(self.f_outputs(x, theta)[0]).reshape(-1)
+        return self._out_fast(x, theta)[0]
 
     def rendered_force(self, x: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """Force the device renders at the handle (coupling + assistance + contact feedback)."""
-        return np.asarray(self.f_outputs(x, theta)[1]).reshape(-1)
+        return self._out_fast(x, theta)[1]
 
     def contact_force(self, x: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """Environment force on the robot's tool point at the current state (n,)."""
-        return np.asarray(self.f_outputs(x, theta)[2]).reshape(-1)
+        return self._out_fast(x, theta)[2]
 
     def energy(self, x: np.ndarray, theta: np.ndarray) -> float:
         """The passivity storage function (see :meth:`_energy_expr`)."""

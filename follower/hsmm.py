@@ -926,24 +926,21 @@ def _forward_pass(model: HSMM, log_b: np.ndarray, lengths: np.ndarray) -> _Forwa
     dm = model.d_max
     hz, a = model.hazards, model.transition
     alpha = np.empty((n, steps, k, dm))
-    w = np.empty((n, steps, k))
     s = np.empty((n, steps))
-    ll = np.zeros(n)
+    m = log_b.max(axis=2)  # (N, T) shift of the log emissions
+    w = np.exp(log_b - m[:, :, None])  # (N, T, K) scaled emissions, max 1 per step
     pred = np.broadcast_to(_initial_joint(model), (n, k, dm)).copy()
     for t in range(steps):
-        lb = log_b[:, t]
-        m = lb.max(axis=1)
-        wt = np.exp(lb - m[:, None])
-        post = pred * wt[:, :, None]
+        post = alpha[:, t]
+        np.multiply(pred, w[:, t, :, None], out=post)
         st = post.sum(axis=(1, 2))
-        bad = np.flatnonzero(~(st > 1e-280))
-        for i in bad:  # rare: see correct_joint
-            post[i], inc, wt[i], st[i] = correct_joint(pred[i], lb[i])
-            post[i] *= st[i]
-            m[i] = inc - math.log(st[i])
+        if not st.min() > 1e-280:  # rare: see correct_joint
+            for i in np.flatnonzero(~(st > 1e-280)):
+                post[i], inc, w[i, t], st[i] = correct_joint(pred[i], log_b[i, t])
+                post[i] *= st[i]
+                m[i, t] = inc - math.log(st[i])
         post /= st[:, None, None]
-        ll += m + np.log(st)  # padded steps add exactly 0 (m = 0, s = 1)
-        alpha[:, t], w[:, t], s[:, t] = post, wt, st
+        s[:, t] = st
         if t + 1 < steps:
             ending = post * hz
             stay = post - ending
@@ -951,6 +948,7 @@ def _forward_pass(model: HSMM, log_b: np.ndarray, lengths: np.ndarray) -> _Forwa
             pred[:, :, 0] = ending.sum(axis=2) @ a
             pred[:, :, 1:] = stay[:, :, :-1]
             pred[:, :, -1] += stay[:, :, -1]
+    ll = (m + np.log(s)).sum(axis=1)  # padded steps add exactly 0 (m = 0, s = 1)
     return _ForwardPass(alpha, w, s, ll, lengths)
 
 

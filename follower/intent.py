@@ -47,8 +47,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import special
-
 from teleonudge.models.config import (
     ParameterError,
     load_section,
@@ -136,12 +134,12 @@ def intent_log_likelihood(
     speed = float(np.sqrt(v @ v))
     out = -dist / config.distance_scale
     if speed > 0.0 and config.alignment_concentration > 0.0:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            cos = np.where(dist > 0, (rel @ v) / (np.where(dist > 0, dist, 1.0) * speed), 0.0)
-        cos = np.clip(cos, -1.0, 1.0)
+        # a part at distance 0 has rel = 0, hence cos = 0 (and g_near = 0 anyway)
+        cos = np.clip((rel @ (v / speed)) / np.maximum(dist, 1e-300), -1.0, 1.0)
         g_speed = speed**2 / (speed**2 + config.speed_threshold**2)
-        g_near = dist**2 / (dist**2 + config.near_radius**2)
-        out = out + config.alignment_concentration * g_speed * g_near * cos
+        d2 = dist * dist
+        g_near = d2 / (d2 + config.near_radius**2)
+        out = out + (config.alignment_concentration * g_speed) * g_near * cos
     return out
 
 
@@ -192,7 +190,8 @@ def bayes_filter_step(prior: np.ndarray, transition: np.ndarray, log_likelihood:
     predicted = np.asarray(prior, dtype=float) @ np.asarray(transition, dtype=float)
     with np.errstate(divide="ignore"):
         log_post = np.log(predicted) + np.asarray(log_likelihood, dtype=float)
-    return np.exp(log_post - special.logsumexp(log_post))
+    post = np.exp(log_post - log_post.max())  # the predicted prior sums to 1: the max is finite
+    return post / post.sum()
 
 
 def shannon_entropy(probabilities: np.ndarray) -> float:
@@ -250,6 +249,8 @@ class IntentFilter:
         self.prior = np.zeros(0)  # (K,) predicted belief of the last update
         self.likelihood = np.zeros(0)  # (K,) normalised likelihood of the last update
         self.n_updates = 0
+        self._trans_key: tuple[Any, ...] | None = None
+        self._trans = np.zeros((0, 0))
 
     def set_order(self, order: Sequence[Hashable] | None) -> None:
         """Order of parts for the sequential transition model (ids may be absent at times)."""
@@ -293,9 +294,14 @@ class IntentFilter:
                 f"part_positions must be a mapping part id -> position, got {type(part_positions).__name__}"
             )
         ids = tuple(part_positions)
-        pos = np.empty((len(ids), x.size))
-        for i, pid in enumerate(ids):
-            pos[i] = _vector(f"part_positions[{pid!r}]", part_positions[pid], x.size)
+        try:
+            pos = np.array([part_positions[pid] for pid in ids], dtype=float).reshape(len(ids), -1)
+            ok = pos.shape[1] == x.size and bool(np.isfinite(pos).all())
+        except (ValueError, TypeError):
+            ok = False
+        if not ok:  # find the offending part for the message
+            for pid in ids:
+                _vector(f"part_positions[{pid!r}]", part_positions[pid], x.size)
         if order is not None:
             self.set_order(order)
         self._reconcile(ids)
@@ -305,9 +311,13 @@ class IntentFilter:
             self.n_updates += 1
             return self.estimate()
         loglik = intent_log_likelihood(x, v, pos, self.config)
-        trans = transition_matrix(ids, self.config, self._order)
+        if self._trans_key != (ids, self._order):  # rebuilt only when parts or order change
+            self._trans = transition_matrix(ids, self.config, self._order)
+            self._trans_key = (ids, self._order)
+        trans = self._trans
         self.prior = self._belief @ trans
-        self.likelihood = np.exp(loglik - special.logsumexp(loglik))
+        lik = np.exp(loglik - loglik.max())
+        self.likelihood = lik / lik.sum()
         self._belief = bayes_filter_step(self._belief, trans, loglik)
         self.n_updates += 1
         return self.estimate()

@@ -2125,12 +2125,17 @@ def hostile_packets(
 ) -> Iterator[HostilePacket]:
     """Yield ``n`` datagrams a receiver with ``policy`` and ``key`` must refuse, after it has
     accepted ``accepted`` (frames and their datagrams, in order); ``wall`` is the receiver's wall
-    clock [s] when it will see them. The policy must require authentication. Families: bit flips, truncation,
-    trailing and oversize bytes, random garbage, unsigned and wrongly signed fresh frames, exact
-    replays, old-session and in-window re-signed frames, re-signed frames whose envelope or payload
-    violates the schema (type swaps, NaN/inf, ranges, lengths, enums, missing/extra fields),
-    re-signed garbage bodies, unknown or spoofed senders, and skewed clocks. Each carries the set
-    of reasons that are correct for it (a single one, except for random bit flips and garbage)."""
+    clock [s] when it will see them. The policy must require authentication.
+
+    Families (cycled in turn): bit flips, truncation, trailing and oversize bytes, random garbage,
+    unsigned and wrongly signed fresh frames, exact replays, old-session and already-seen
+    re-signed frames, late frames (unseen numbers inside the window, older than the newest),
+    re-signed frames whose envelope or payload violates the schema (type swaps, NaN/inf, ranges,
+    lengths, enums, missing/extra fields, forbidden sender type), re-signed garbage bodies,
+    unknown senders, wrong device types, spoofed source addresses and skewed clocks. Each packet
+    carries the set of reasons that are correct for it: one, except for random garbage and for
+    late frames (out of order the first time, replay after that).
+    """
     if not accepted:
         raise ParameterError("hostile_packets needs at least one accepted (frame, datagram) pair")
     if isinstance(n, bool) or n < 0:
@@ -2163,11 +2168,25 @@ def hostile_packets(
             return frozenset({Reason.clock_skew})
         return frozenset({reason})
 
+    # unseen sequence numbers inside each sender's replay window, older than its newest frame:
+    # re-signed frames with these are late (out of order), never applied
+    by_sender: dict[str, list[Frame]] = {}
+    for f in frames:
+        by_sender.setdefault(f.sender, []).append(f)
+    late_slots: list[tuple[Frame, int]] = []
+    for sender, fs in by_sender.items():
+        newest = max(fs, key=lambda f: (f.session, f.seq))
+        seen = {f.seq for f in fs if f.session == newest.session}
+        lo = max(1, newest.seq - policy.replay_window + 1)
+        late_slots += [(newest, q) for q in range(lo, newest.seq) if q not in seen]
+
     families = [
         "bit_flip", "truncate", "trailing", "oversize", "garbage", "unsigned", "wrong_key", "replay",
         "old_session", "old_seq", "envelope", "payload", "garbage_body", "unknown_sender",
         "wrong_device_type", "clock_skew",
     ]
+    if late_slots:
+        families.append("late")
     if policy.check_source_address:
         families.append("spoofed_source")
     for i in range(n):
@@ -2223,6 +2242,12 @@ def hostile_packets(
             env[3] = frame.session - 1 - int(rng.integers(min(1000, frame.session - 1) + 1)) if frame.session > 1 else 0
             exp = {Reason.replay} if env[3] >= 1 else {Reason.schema_violation}
             yield HostilePacket(_sign(env, key), family, frozenset(exp), s)
+        elif family == "late":
+            newest, q = late_slots[int(rng.integers(len(late_slots)))]
+            env = _raw_envelope(newest)
+            env[4], env[5] = q, float(wall)
+            # the first copy of a late number is out of order; once seen, the next is a replay
+            yield HostilePacket(_sign(env, key), family, frozenset({Reason.out_of_order, Reason.replay}), src(newest))
         elif family == "old_seq":
             # a re-signed frame with a sequence number already accepted (same content or not)
             old = frames[int(rng.integers(len(frames)))]

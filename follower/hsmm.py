@@ -175,16 +175,22 @@ class DurationModel:
 
     # -- shared --------------------------------------------------------------------------------
     def hazard(self, d_max: int) -> np.ndarray:
-        """(d_max,) hazards h(d) = P(D = d | D >= d), d = 1..d_max."""
-        lp = self.log_pmf(d_max)
-        if self.exact_tail:
-            raise NotImplementedError  # subclasses with an exact tail override hazard()
-        return _hazard_from_log_pmf(lp)
+        """(d_max,) hazards h(d) = P(D = d | D >= d), d = 1..d_max (truncated families: the
+        pmf renormalised on 1..d_max, so h(d_max) = 1; exact-tail families override this)."""
+        return _hazard_from_log_pmf(self.log_pmf(d_max))
 
     def pmf(self, d_max: int) -> np.ndarray:
         """(d_max,) P(D = d) under the model used with this d_max (truncated and renormalised,
         or for an exact tail the untruncated probabilities, which then sum to < 1)."""
         return _pmf_from_hazard(self.hazard(d_max))
+
+    def mass_beyond(self, d_max: int) -> float:
+        """P(D > d_max) of the untruncated family: what truncation at d_max removes (and
+        renormalises away) — choose d_max so this is small. Computed as 1 - sum, so accurate
+        to ~1e-15 absolute. For the geometric family the tail is kept exactly; the value is
+        still reported."""
+        lp = self.log_pmf(d_max)
+        return float(max(0.0, -math.expm1(np.logaddexp.reduce(lp))))
 
     def mean(self, d_max: int) -> float:
         """Mean duration [steps] under the model used with this d_max."""

@@ -401,6 +401,11 @@ def test_duration_pmfs_match_scipy():
     ref = stats.geom(0.1).pmf(d)
     np.testing.assert_allclose(GeometricDuration(0.1).pmf(d_max), ref, rtol=1e-12)
     assert GeometricDuration(0.1).mean(d_max) == pytest.approx(stats.geom(0.1).mean())
+    # what truncation removes: the untruncated tail beyond d_max (computed as 1 - sum, so
+    # accurate to ~1e-15 absolute)
+    assert PoissonDuration(12.5).mass_beyond(d_max) == pytest.approx(stats.poisson(12.5).sf(d_max - 1), abs=1e-14)
+    assert PoissonDuration(80.0).mass_beyond(d_max) == pytest.approx(stats.poisson(80.0).sf(d_max - 1), rel=1e-9)
+    assert GeometricDuration(0.1).mass_beyond(d_max) == pytest.approx(0.9**d_max, rel=1e-9)
     # far tail of the discretised Gaussian stays finite in log space
     assert np.isfinite(GaussianDuration(5, 0.5).log_pmf(200)[-1])
 

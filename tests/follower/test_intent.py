@@ -334,3 +334,13 @@ def test_bad_inputs_name_the_field():
 def test_packaged_config_loads():
     cfg = IntentConfig.from_config()
     assert cfg.transition in ("uniform", "sequential") and cfg.distance_scale > 0
+
+
+def test_estimate_feeds_the_task_snapshot():
+    from teleonudge.models.vocabulary import TaskSnapshot
+
+    f = IntentFilter(UNIFORM)
+    est = f.update([0.0, 0.0, 0.0], [0.1, 0.0, 0.0], {"gear": [0.3, 0.0, 0.0], "shaft": [0.0, 0.3, 0.0]})
+    snap = TaskSnapshot(t=0.0, task="gearbox", phase="approach", ee_position=np.zeros(3),
+                        intent=est.posterior, intent_entropy=est.entropy, target=est.target)
+    assert snap.target == "gear" and snap.intent["gear"] == pytest.approx(est.confidence)

@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import heapq
 import hmac
 import logging
@@ -530,32 +531,20 @@ def default_schemas(assist_ranges: AssistRanges | None = None) -> SchemaRegistry
     )
 
 
-class _LazyRegistry:
-    """DEFAULT_SCHEMAS without reading configs/assist.toml at import time."""
-
-    _value: SchemaRegistry | None = None
-    _lock = threading.Lock()
-
-    def get(self) -> SchemaRegistry:
-        if self._value is None:
-            with self._lock:
-                if self._value is None:
-                    type(self)._value = default_schemas()
-        assert self._value is not None  # internal invariant, not input validation
-        return self._value
+@functools.cache
+def _default_registry() -> SchemaRegistry:
+    """DEFAULT_SCHEMAS, built on first use (it reads configs/assist.toml)."""
+    return default_schemas()
 
 
-_DEFAULT = _LazyRegistry()
-
-
-def __getattr__(name: str) -> Any:  # module attribute DEFAULT_SCHEMAS, built on first use
+def __getattr__(name: str) -> Any:  # module attribute DEFAULT_SCHEMAS (PEP 562)
     if name == "DEFAULT_SCHEMAS":
-        return _DEFAULT.get()
-    raise AttributeError(name)
+        return _default_registry()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _schemas(schemas: SchemaRegistry | None) -> SchemaRegistry:
-    return schemas if schemas is not None else _DEFAULT.get()
+    return schemas if schemas is not None else _default_registry()
 
 
 # --------------------------------------------------------------------------------------------
@@ -718,7 +707,7 @@ def _check_payload(schema: Schema, payload: Any, strict: bool) -> dict[str, Any]
     elif not isinstance(payload, Mapping):
         raise _Reject(Reason.wrong_type, f"payload: expected a mapping, got {_tname(payload)}")
     names = schema.field_names
-    if len(payload) != len(names) or any(k not in names for k in payload):
+    if payload.keys() != names:
         extra = sorted(_short(k) for k in payload if k not in names)
         missing = sorted(n for n in names if n not in payload)
         raise _Reject(
@@ -1048,6 +1037,7 @@ def parse(
 
 
 _DEVICE_TYPES = {d.value: d for d in DeviceType}
+_ENVELOPE_TYPES = tuple(tp for _, tp in ENVELOPE_FIELDS)
 _DEVICE_STATES = {d.value: d for d in DeviceState}
 
 
@@ -1056,9 +1046,10 @@ def _frame_from(obj: Any, policy: ReceiverPolicy, wall: float | None, source: tu
         raise _Reject(Reason.wrong_type, f"envelope: expected an array, got {_tname(obj)}")
     if len(obj) != len(ENVELOPE_FIELDS):
         raise _Reject(Reason.schema_violation, f"envelope has {len(obj)} fields, expected {len(ENVELOPE_FIELDS)}")
-    for (name, tp), v in zip(ENVELOPE_FIELDS, obj):
-        if type(v) is not tp:
-            raise _Reject(Reason.wrong_type, f"envelope.{name}: expected {tp.__name__}, got {_tname(v)}")
+    if tuple(map(type, obj)) != _ENVELOPE_TYPES:
+        for (name, tp), v in zip(ENVELOPE_FIELDS, obj):
+            if type(v) is not tp:
+                raise _Reject(Reason.wrong_type, f"envelope.{name}: expected {tp.__name__}, got {_tname(v)}")
     msg_type, version, sender, session, seq, sent_at, device_type, device_state, timestamp, payload = obj
     schema = policy.schemas.get(msg_type, version)
     if schema is None:
@@ -1398,7 +1389,12 @@ class EndpointConfig:
 
     def __post_init__(self) -> None:
         _check_name("endpoint.name", self.name)
-        object.__setattr__(self, "device_type", DeviceType(self.device_type))
+        try:
+            object.__setattr__(self, "device_type", DeviceType(self.device_type))
+        except ValueError:
+            raise ParameterError(
+                f"endpoint {self.name}: device_type {self.device_type!r} is not one of {[d.value for d in DeviceType]}"
+            ) from None
         if isinstance(self.port, bool) or not 0 <= self.port <= 65535:
             raise ParameterError(f"endpoint.port = {self.port!r} must be in [0, 65535]")
         names = [p.name for p in self.peers]
@@ -2358,7 +2354,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
         p = write_key_file(args.path, args.bytes, overwrite=args.force)
         print(f"wrote {args.bytes}-byte key to {p} (mode 0600)")
     else:
-        print(_DEFAULT.get().describe())
+        print(_default_registry().describe())
     return 0
 
 

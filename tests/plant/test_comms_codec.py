@@ -423,3 +423,28 @@ def test_fault_config_validation():
         comms.FaultConfig(jitter_s=-1.0)
     with pytest.raises(ParameterError, match="Generator"):
         comms.FaultInjector(comms.FaultConfig(), rng=np.random.RandomState(0))  # type: ignore[arg-type]
+
+
+def test_command_line_keygen_and_schemas(tmp_path: Path, capsys):
+    path = tmp_path / "k.key"
+    assert comms._main(["keygen", str(path)]) == 0
+    assert len(comms.load_key(path)) == 32
+    with pytest.raises(KeyFileError, match="exists"):
+        comms._main(["keygen", str(path)])
+    assert comms._main(["keygen", str(path), "--bytes", "48", "--force"]) == 0
+    assert len(comms.load_key(path)) == 48
+    assert comms._main(["schemas"]) == 0
+    out = capsys.readouterr().out
+    for msg_type in comms.DEFAULT_SCHEMAS.msg_types:
+        assert f"{msg_type} v1" in out
+
+
+def test_endpoint_config_errors_name_the_field():
+    with pytest.raises(ParameterError, match="device_type 'toaster'"):
+        comms.EndpointConfig("x", "toaster", ())
+    with pytest.raises(ParameterError, match="must be distinct and exclude itself"):
+        comms.EndpointConfig("haptic", "haptic", (HAPTIC,))
+    with pytest.raises(ParameterError, match="port"):
+        comms.PeerSpec("a", "haptic", "127.0.0.1", 0)
+    with pytest.raises(ConfigError, match="does not resolve"):
+        comms.ReceiverPolicy(peers={"a": comms.PeerSpec("a", "haptic", "no.such.host.invalid", 5000)}, schemas=comms.DEFAULT_SCHEMAS)

@@ -432,19 +432,15 @@ class LinearTS:
 
     def cholesky_factor(self, action: int | str) -> np.ndarray:
         """L_a = R_a^-1, the lower Cholesky factor of A_a (diagnostics; O(d^3))."""
-        from scipy.linalg import solve_triangular
-
-        return solve_triangular(self.inverse_factor(action), np.eye(self._d), lower=True)
+        return _lower_inverse(self.inverse_factor(action))
 
     def statistics(self) -> tuple[np.ndarray, np.ndarray]:
         """(A (K, d, d), b (K, d)) of eq. 4.27, recovered from the factors (O(K d^3))."""
-        from scipy.linalg import solve_triangular
-
         d = self._d
         A = np.empty((self._K, d, d))
         b = np.empty((self._K, d))
         for k in range(self._K):
-            Lt = solve_triangular(self._Rt[k], np.eye(self._D), lower=True)
+            Lt = _lower_inverse(self._Rt[k])
             At = Lt @ Lt.T
             A[k] = 0.5 * (At[:d, :d] + At[:d, :d].T)
             b[k] = At[:d, d]
@@ -475,8 +471,6 @@ class LinearTS:
             L = np.linalg.cholesky(A)
         except np.linalg.LinAlgError as exc:
             raise ParameterError("statistics A must be positive definite") from exc
-        from scipy.linalg import solve_triangular
-
         # L~ = [[L, 0], [l^T, ell]] with l = L^-1 b and ell = sqrt(lambda): the corner c only
         # sets ell and never enters the posterior (module docstring)
         ell = math.sqrt(self.params.regularization)
@@ -484,9 +478,9 @@ class LinearTS:
         for k in range(K):
             Lt = np.zeros((D, D))
             Lt[:d, :d] = L[k]
-            Lt[d, :d] = solve_triangular(L[k], b[k], lower=True)
+            Lt[d, :d] = np.linalg.solve(L[k], b[k])
             Lt[d, d] = ell
-            Rt[k] = np.tril(solve_triangular(Lt, np.eye(D), lower=True))
+            Rt[k] = _lower_inverse(Lt)
         self._Rt[...] = Rt
         self._neg_ell[...] = -1.0 / Rt[:, d, d]
         if counts is None:
@@ -521,6 +515,12 @@ class LinearTS:
             meta = json.loads(str(z["meta"]))
             self.check_compatible(meta, where=f"statistics in {str(path)!r}")
             self.set_statistics(z["A"], z["b"], z["counts"])
+
+
+def _lower_inverse(L: np.ndarray) -> np.ndarray:
+    """Inverse of a lower-triangular matrix, kept exactly lower triangular (one-off use:
+    loading statistics and diagnostics, never per decision)."""
+    return np.tril(np.linalg.solve(L, np.eye(L.shape[0])))
 
 
 def compare_metadata(saved: Mapping[str, Any], configured: Mapping[str, Any]) -> list[str]:

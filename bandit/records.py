@@ -88,9 +88,10 @@ class BanditRecord:
         return self.actions.index(self.action)
 
     def to_json(self) -> str:
-        d = dataclasses.asdict(self)
-        d = {"schema": SCHEMA, **d}
-        d["reward_terms"] = dict(self.reward_terms)
+        d: dict[str, Any] = {"schema": SCHEMA}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            d[f.name] = list(v) if isinstance(v, tuple) else (dict(v) if isinstance(v, Mapping) else v)
         return json.dumps(d, separators=(",", ":"))
 
     @classmethod

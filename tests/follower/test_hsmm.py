@@ -235,7 +235,7 @@ def test_online_filter_equals_batch_forward_and_predict_propagates():
     [
         (GaussianDuration(20.0, 4.0), ("mean_steps", "std_steps")),
         (PoissonDuration(30.0), ("rate",)),
-        (NegativeBinomialDuration(5.0, 5.0 / 19.0), ("mean", "std")),
+        (NegativeBinomialDuration(5.0, 5.0 / 19.0), ("shape", "success_probability", "mean", "std")),
         (GeometricDuration(0.05), ("end_probability",)),
         (NonparametricDuration(tuple(GaussianDuration(25.0, 8.0).pmf(80))), ("mean", "std")),
     ],
@@ -244,7 +244,10 @@ def test_online_filter_equals_batch_forward_and_predict_propagates():
 def test_supervised_fit_recovers_durations_within_10_percent(true, checks):
     d_max = 80
     model = three_phase_model([true] * 3, d_max=d_max)
-    demos = [model.sample(4000, np.random.default_rng(200 + i)) for i in range(5)]  # ~600 segments / phase
+    # 60 000 steps: ~1000 segments per phase for mean durations ~20 steps. Sampling sd of the
+    # estimates is then ~3% (a std or a geometric rate: ~1/sqrt(n) to 1/sqrt(2n)), so 10% is a
+    # >3-sigma bound. Fitted: the family's own parameters by (censored, truncated) MLE.
+    demos = [model.sample(4000, np.random.default_rng(200 + i)) for i in range(15)]
     spec = HSMMSpec(model.phases, d_max, "full", true.family)
     fit = H.fit_supervised(demos, spec)
     for dm in fit.durations:
@@ -327,7 +330,8 @@ def test_em_from_kmeans_start_recovers_the_model():
     assert np.all(np.diff(lls) >= -1e-8 * abs(lls[-1]))
     assert res.converged
     fit = res.model
-    # duration means within 10% of the truth (measured: 20.4 / 31.4 / 14.2 vs 20 / 31 / 15);
+    # duration means within 10% of the truth (measured: 20.39 / 30.51 / 14.56 vs 20.0 / 31.0 /
+    # 15.13, the last being the mean of N(15, 6) truncated to 1..80);
     # the stds need more data for 10% (see the slow test below)
     for i, t in enumerate(true.durations):
         got, want = fit.durations[perm[i]].mean(80), t.mean(80)

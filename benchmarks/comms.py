@@ -109,8 +109,9 @@ def codec(n: int) -> dict[str, float]:
     return out
 
 
-def ping_pong(n: int, ours: bool) -> np.ndarray:
-    """Round-trip times [us] of n synchronous ping-pongs between two loopback sockets."""
+def ping_pong(n: int, chunk: int = 50) -> tuple[np.ndarray, np.ndarray]:
+    """Round-trip times [us] of n synchronous ping-pongs between two loopback sockets, ours and
+    the peer's, interleaved in chunks so both see the same load on this shared machine."""
     a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     a.bind(("127.0.0.1", 0))
@@ -134,33 +135,40 @@ def ping_pong(n: int, ours: bool) -> np.ndarray:
     )
     env = ["haptic_state", 1, "haptic", 5, 1, 1.8e9, "haptic", "engaged", 1.0, dict(msg.payload)]
     renv = ["avatar_state", 1, "avatar", 5, 1, 1.8e9, "avatar", "engaged", 1.0, dict(reply_msg.payload)]
-    rtt = np.empty(n)
+    ours_rtt: list[float] = []
+    peer_rtt: list[float] = []
+    k = 0
     try:
-        for k in range(n):
-            t0 = time.perf_counter()
-            if ours:
-                a.sendto(comms.encode(Frame("haptic", 5, k + 1, time.time(), msg), KEY, validate=False), pb)
+        while len(ours_rtt) < n:
+            for _ in range(chunk):
+                k += 1
+                t0 = time.perf_counter()
+                a.sendto(comms.encode(Frame("haptic", 5, k, time.time(), msg), KEY, validate=False), pb)
                 data, src = b.recvfrom(65536)
                 got = comms.decode(data, KEY, st_b, time.monotonic(), wall=time.time(), source=src)
-                assert isinstance(got, comms.Received), got
-                b.sendto(comms.encode(Frame("avatar", 5, k + 1, time.time(), reply_msg), KEY, validate=False), pa)
+                if not isinstance(got, comms.Received):
+                    raise RuntimeError(f"ping rejected: {got}")
+                b.sendto(comms.encode(Frame("avatar", 5, k, time.time(), reply_msg), KEY, validate=False), pa)
                 data, src = a.recvfrom(65536)
                 got = comms.decode(data, KEY, st_a, time.monotonic(), wall=time.time(), source=src)
-                assert isinstance(got, comms.Received), got
-            else:
-                env[4] = k + 1
+                if not isinstance(got, comms.Received):
+                    raise RuntimeError(f"pong rejected: {got}")
+                ours_rtt.append((time.perf_counter() - t0) * 1e6)
+            for _ in range(chunk):
+                t0 = time.perf_counter()
+                env[4] = k
                 a.sendto(msgpack.packb(env), pb)
                 data, _ = b.recvfrom(65536)
                 msgpack.unpackb(data)
-                renv[4] = k + 1
+                renv[4] = k
                 b.sendto(msgpack.packb(renv), pa)
                 data, _ = a.recvfrom(65536)
                 msgpack.unpackb(data)
-            rtt[k] = (time.perf_counter() - t0) * 1e6
+                peer_rtt.append((time.perf_counter() - t0) * 1e6)
     finally:
         a.close()
         b.close()
-    return rtt
+    return np.array(ours_rtt[:n]), np.array(peer_rtt[:n])
 
 
 def endpoint_latency(duration_s: float) -> dict[str, float]:
@@ -236,8 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"codec: encode {figures['encode_us']:.1f} us (peer {figures['peer_encode_us']:.1f}), "
           f"decode {figures['decode_us']:.1f} us (peer {figures['peer_decode_us']:.1f}), "
           f"{figures['frame_bytes']:.0f} B (peer {figures['peer_frame_bytes']:.0f} B)")
-    ours = ping_pong(n_pp, ours=True)
-    peer = ping_pong(n_pp, ours=False)
+    ours, peer = ping_pong(n_pp)
     figures.update(
         rtt_p50_us=float(np.percentile(ours, 50)),
         rtt_p99_us=float(np.percentile(ours, 99)),

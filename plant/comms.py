@@ -1970,6 +1970,12 @@ class Endpoint:
         with self._lock:
             return self._state.peer_status(peer, self._clock() if now is None else now)
 
+    def connected(self, now: float | None = None) -> dict[str, bool]:
+        """Connectivity flag of every peer (the c_t of eq. 3.8): ``peer_alive`` for each."""
+        with self._lock:
+            t = self._clock() if now is None else now
+            return {p: self._state.peer_alive(p, t) for p in self._dest}
+
     def counters(self) -> dict[str, int]:
         """Rejections by reason, accepted, and the send side's statistics."""
         with self._lock:

@@ -16,12 +16,10 @@ import pytest
 
 from teleonudge.plant import comms
 from teleonudge.plant.comms import (
-    DeviceState,
     DeviceType,
     FaultConfig,
     FaultInjector,
     Frame,
-    Message,
     PeerSpec,
     Reason,
     ReceiverPolicy,

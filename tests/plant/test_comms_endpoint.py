@@ -130,6 +130,7 @@ def test_round_trip_over_loopback_udp():
         assert ra.sender == "haptic" and ra.session == a.session and ra.source == a.address
         assert wait_until(lambda: b.peer_status("haptic").accepted >= 20)
         assert b.peer_alive("haptic") and a.peer_alive("avatar")
+        assert b.connected() == {"haptic": True} and a.connected() == {"avatar": True}
         status = b.peer_status("haptic")
         assert status.rate_hz > 0 and status.heard
         for c in (a.counters(), b.counters()):
@@ -203,6 +204,7 @@ def test_peer_loss_detected_after_the_sender_stops():
         assert b.peer_alive("haptic", now=s.last_seen + 0.05 - 1e-9)
         assert not b.peer_alive("haptic", now=s.last_seen + 0.05 + 1e-9)
         assert not s.alive and s.silence_s is not None and s.silence_s > 0.05
+        assert b.connected() == {"haptic": False}
 
 
 def test_restarted_sender_rejoins():

@@ -257,7 +257,9 @@ class GripperConfig:
     max_width: float = 0.08  # [m]
     finger_friction: tuple[float, float, float] = (1.5, 0.02, 0.0002)
     finger_condim: int = 6
-    finger_damping: float = 2.0  # [N s/m]
+    finger_damping: float = 600.0  # [N s/m]: closing speed <= force_limit / damping
+    finger_armature: float = 0.1  # [kg] reflected inertia of the hand's finger drive
+    finger_solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)  # stiff pads (MuJoCo solimp)
 
     def __post_init__(self) -> None:
         require_positive("gripper.force_limit", self.force_limit)
@@ -268,6 +270,10 @@ class GripperConfig:
         if self.finger_condim not in (1, 3, 4, 6):
             raise ParameterError(f"gripper.finger_condim = {self.finger_condim} must be one of (1, 3, 4, 6)")
         require_range("gripper.finger_damping", self.finger_damping, 0.0, math.inf)
+        require_range("gripper.finger_armature", self.finger_armature, 0.0, math.inf)
+        d0, d1, w = self.finger_solimp
+        if not (0.0 < d0 <= d1 < 1.0 and w > 0.0):
+            raise ParameterError(f"gripper.finger_solimp = {self.finger_solimp} needs 0 < dmin <= dmax < 1 and width > 0")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -561,6 +567,7 @@ def add_panda(
                 geom.friction = list(config.gripper.finger_friction)
                 geom.condim = config.gripper.finger_condim
                 geom.priority = 1  # finger friction wins over the part's
+                geom.solimp = [*config.gripper.finger_solimp, 0.5, 2.0]
 
     def set_inertia(body: Any, link: _Link, T_body_link: np.ndarray) -> None:
         # inertia in the body frame at the COM: R I R^T with R = R_body_link R_link_inertial
@@ -604,7 +611,7 @@ def add_panda(
             elif j.kind == "prismatic":
                 jt.type = mujoco.mjtJoint.mjJNT_SLIDE
                 jt.damping = [config.gripper.finger_damping, 0.0, 0.0]
-                jt.armature = 0.0
+                jt.armature = config.gripper.finger_armature
             else:  # pragma: no cover - the Panda has none
                 raise ConfigError(f"unsupported URDF joint type {j.kind!r} for {j.name}")
             build(child.name, b, np.eye(4))

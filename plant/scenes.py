@@ -25,7 +25,6 @@ accessors (arm state, part poses, contact forces) are separate from any task log
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -89,6 +88,7 @@ class SceneOptions:
     max_layout_tries: int = 2000
     part_condim: int = 4  # torsional friction on parts (resists spinning in the grasp)
     contact_solref: tuple[float, float] = (0.002, 1.0)  # [s, -] stiff PLA/aluminium contacts
+    contact_solimp: tuple[float, float, float] = (0.99, 0.999, 0.001)  # MuJoCo solimp of parts/fixtures
     driver_stiffness: float = 20000.0  # [N/m] translational springs of the peg driver
     driver_mass: float = 2.0  # [kg] driver carriage (~ the Panda hand's effective mass)
 
@@ -117,6 +117,7 @@ def _env_geom(geom: Any, friction: float, rgba: Sequence[float], options: SceneO
     geom.rgba = list(rgba)
     geom.condim = condim
     geom.solref = list(options.contact_solref)
+    geom.solimp = [*options.contact_solimp, 0.5, 2.0]
     return geom
 
 
@@ -318,6 +319,12 @@ class Scene:
         """MuJoCo's c(q, qd) + g(q) on the arm joints [N m] (valid after a step/forward)."""
         return self.data.qfrc_bias[self.arm_vadr].copy()
 
+    def arm_mass_diag(self) -> np.ndarray:
+        """Diagonal of the joint-space inertia (incl. armature) on the arm joints [kg m^2]:
+        the last entry of each row of MuJoCo's lower-triangular CSR ``data.M``."""
+        m = self.model
+        return self.data.M[m.M_rowadr[self.arm_vadr] + m.M_rownnz[self.arm_vadr] - 1].copy()
+
     def gripper_width(self) -> float:
         return float(self.data.qpos[self.finger_qadr].sum())
 
@@ -389,11 +396,16 @@ def joint_pd_torque(
     return np.clip(tau, -limits, limits)
 
 
-@functools.cache
+_HOME_CACHE: dict[str, np.ndarray] = {}
+
+
 def home_configuration(robot: RobotConfig) -> np.ndarray:
     """Arm joints with the TCP pointing down above the workspace centre at the workspace's top
     (clear of every part), found by IK from the nominal posture."""
     m = robot.active_mount
+    key = repr(m)  # the result depends on the mount only (cached: IK takes ~50 ms)
+    if key in _HOME_CACHE:
+        return _HOME_CACHE[key]
     lo, hi = np.array(m.workspace_min), np.array(m.workspace_max)
     p = np.array([0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), hi[2]])
     arm = make_arm("pinocchio", robot)
@@ -401,6 +413,7 @@ def home_configuration(robot: RobotConfig) -> np.ndarray:
     if not r.converged:  # pragma: no cover - the workspace box is checked by IK in tests
         raise ParameterError(f"home position {p.tolist()} is not reachable for mount {robot.mount!r}")
     r.q.setflags(write=False)
+    _HOME_CACHE[key] = r.q
     return r.q
 
 

@@ -49,7 +49,11 @@ exist, hold at least 32 bytes (hex text) and be private to its owner (mode 0600)
 endpoint refuses to start with a message saying what to do. It is OFF only when
 ``auth.enabled = false`` is set explicitly. With one shared key every key holder can claim any
 peer name; the allow-list (name, device type and source address) limits who is *listened to*, not
-who could forge — use per-link keys if that matters.
+who could forge (per-link keys are not implemented).
+
+A sender repeats the latest published message of each type every tick, but only for
+``publish_timeout_s`` after it was published: a hung publisher falls silent, so its peers'
+watchdogs fire instead of receiving fresh sequence numbers on stale data.
 
 Run ``python -m teleonudge.plant.comms keygen PATH`` to create a key file.
 """

@@ -1,0 +1,327 @@
+"""MuJoCo scenes of thesis 5.1: peg physics, grasping, determinism, layouts, bad input.
+
+Reference values are geometric closed forms: a peg of diameter d tilted by theta in a hole of
+diameter D wedges at insertion depth L = (D - d cos theta) / sin theta (two-point contact);
+a lateral offset larger than the radial clearance puts the peg's bottom face on the rim.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from teleonudge.models import geometry as G
+from teleonudge.models import robot as R
+from teleonudge.models.config import ParameterError
+from teleonudge.models.tasks import GearboxTask, InsertionTask, Layout
+from teleonudge.plant import scenes as S
+
+JOINT_STIFFNESS = np.array([800.0, 800.0, 800.0, 800.0, 200.0, 200.0, 100.0])  # [N m/rad]
+
+
+# ------------------------------------------------------------------------------ helpers
+
+
+def _drive_arm(scene: S.Scene, q_ref, gripper: float, steps: int, record=None) -> None:
+    """Scripted joint PD with bias compensation (plant/scenes.joint_pd_torque)."""
+    m, d = scene.model, scene.data
+    limits = np.array(scene.robot.torque_limits)
+    scene.set_gripper(gripper)
+    for _ in range(steps):
+        target = q_ref(d.time) if callable(q_ref) else q_ref
+        tau = S.joint_pd_torque(scene.arm_q(), scene.arm_qd(), target, scene.arm_bias(), JOINT_STIFFNESS, 1.0, scene.arm_mass_diag(), limits)
+        scene.set_arm_torque(tau)
+        mujoco.mj_step(m, d)
+        if record is not None:
+            record()
+
+
+def _smooth(q0: np.ndarray, q1: np.ndarray, t0: float, duration: float):
+    def f(t: float) -> np.ndarray:
+        s = float(np.clip((t - t0) / duration, 0.0, 1.0))
+        return q0 + (q1 - q0) * s * s * (3.0 - 2.0 * s)
+
+    return f
+
+
+def _lift_and_measure(scene: S.Scene, part: str, q_grasp: np.ndarray, lift: float = 0.10, duration: float = 2.0) -> tuple[float, float, float, int]:
+    """Lift the TCP by ``lift`` over ``duration`` with the gripper squeezing; return
+    (part rise [m], worst relative displacement part/TCP [m], worst relative rotation [rad],
+    fingers touching at the end)."""
+    arm = R.make_arm("pinocchio", scene.robot)
+    top = R.solve_top_down_ik(arm, scene.ee_pose()[:3, 3] + [0, 0, lift], q_grasp, q_posture=q_grasp)
+    assert top.converged
+    rel0 = G.compose(G.transform_inverse(scene.ee_pose()), scene.part_pose(part))
+    z0 = scene.part_pose(part)[2, 3]
+    worst = [0.0, 0.0]
+
+    def record() -> None:
+        rel = G.compose(G.transform_inverse(scene.ee_pose()), scene.part_pose(part))
+        worst[0] = max(worst[0], float(np.linalg.norm(rel[:3, 3] - rel0[:3, 3])))
+        worst[1] = max(worst[1], G.rotation_angle(rel[:3, :3] @ rel0[:3, :3].T))
+
+    steps = int(round(duration / scene.model.opt.timestep))
+    _drive_arm(scene, _smooth(q_grasp, top.q, scene.time, duration), 0.0, steps, record)
+    return scene.part_pose(part)[2, 3] - z0, worst[0], worst[1], scene.finger_contacts(part)
+
+
+def _insert_with_driver(task: InsertionTask, peg: str, offset: float, tilt_deg: float, speed: float = 0.02) -> list[tuple[float, float, float]]:
+    """Drive the peg straight down the hole axis; return (driver travel below the mouth [mm],
+    peg depth below the mouth [mm], contact normal force on the peg [N]) samples."""
+    scene = S.build_insertion_scene(task, peg=peg, with_robot=False, peg_driver=True, driver_tilt=math.radians(tilt_deg))
+    m, d = scene.model, scene.data
+    mouth = task.hole_axis_pose(peg)[:3, 3]
+    # place the (free, not yet touching) driver 3 mm above the hole mouth, offset in x
+    start = mouth + [offset, 0.0, 0.003]
+    d.mocap_pos[0] = start
+    mujoco.mj_forward(m, d)
+    ax = [m.actuator(f"{S.PEG_DRIVER}_{a}").id for a in "xyz"]
+    travel = 0.003 + task.receptacle.hole_depth + 0.001  # to full depth, 1 mm past the bottom
+    steps = int(round((travel / speed + 0.2) / m.opt.timestep))
+    samples = []
+    for i in range(steps):
+        d.ctrl[ax[2]] = -min(speed * d.time, travel)
+        mujoco.mj_step(m, d)
+        if i % 50 == 0 or i == steps - 1:
+            depth = mouth[2] - scene.part_pose(peg)[2, 3]
+            samples.append(((-d.ctrl[ax[2]] - 0.003) * 1e3, depth * 1e3, scene.contact_force(peg)))
+    return samples
+
+
+def _print_profile(label: str, samples: list[tuple[float, float, float]]) -> None:
+    print(f"\n{label}: driver depth [mm] / peg depth [mm] / contact force [N]")
+    for s in samples[:: max(1, len(samples) // 12)] + [samples[-1]]:
+        print(f"   {s[0]:7.2f}  {s[1]:7.2f}  {s[2]:9.2f}")
+
+
+# ------------------------------------------------------------------------- peg physics
+
+
+def _check_peg_physics(task: InsertionTask, peg: str) -> None:
+    p = task.peg(peg)
+    D = 2 * task.hole_radius(peg)
+    depth = task.receptacle.hole_depth * 1e3
+    c = task.peg_clearance(peg)
+
+    aligned = _insert_with_driver(task, peg, 0.0, 0.0)
+    _print_profile(f"{peg} aligned", aligned)
+    assert aligned[-1][1] >= depth - 0.2, "aligned peg must reach full depth (within 0.2 mm: contact softness)"
+    free = [s[2] for s in aligned if s[0] < depth - 1.0]
+    assert max(free) < 1.0, "an aligned peg slides in without touching the walls"
+
+    within = _insert_with_driver(task, peg, 0.8 * c, 0.0)
+    assert within[-1][1] >= depth - 0.2, "a lateral offset inside the clearance still enters"
+
+    offset = _insert_with_driver(task, peg, 2.0 * c, 0.0)
+    _print_profile(f"{peg} lateral offset {2 * c * 1e3:.1f} mm (> clearance {c * 1e3:.1f} mm)", offset)
+    assert offset[-1][1] < 0.5, "an offset peg stays on the rim"
+    forces = [s[2] for s in offset if s[0] > 5.0]
+    assert forces[-1] > 5 * forces[0] > 0.0, "the contact force rises as the driver pushes on"
+
+    tilted = _insert_with_driver(task, peg, 0.0, 2.0)
+    _print_profile(f"{peg} tilted 2 deg", tilted)
+    th = math.radians(2.0)
+    wedge = (D - p.diameter * math.cos(th)) / math.sin(th) * 1e3  # two-point wedging depth [mm]
+    print(f"   closed-form wedging depth {wedge:.2f} mm of {depth:.0f} mm")
+    final_depth = tilted[-1][1]
+    assert final_depth < depth - 5.0, "a tilted peg jams before full depth"
+    assert final_depth == pytest.approx(wedge, abs=1.5)  # 1.5 mm: contact softness + polygon
+    jam_forces = [s[2] for s in tilted if s[0] > wedge + 2.0]
+    assert jam_forces[-1] > 2 * jam_forces[0] and jam_forces[-1] > 50.0, "force rises once jammed"
+
+
+def test_peg_enters_when_aligned_and_jams_when_tilted_or_offset() -> None:
+    task = InsertionTask.from_config()
+    _check_peg_physics(task, "peg_medium")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("peg", ["peg_small", "peg_large"])
+def test_peg_physics_for_the_other_pegs(peg: str) -> None:
+    _check_peg_physics(InsertionTask.from_config(), peg)
+
+
+# ----------------------------------------------------------------------------- grasping
+
+# Tolerances of "holds without slipping": the part may shift against the pads by contact
+# compliance under the lift's acceleration (soft-contact penetration ~0.5 mm per pad), not by
+# sliding; 3 mm / 3 deg over the 2 s lift would be a visible slip.
+SLIP_TOL_M, SLIP_TOL_RAD = 0.003, math.radians(3.0)
+
+
+def _grasp_gearbox_part(scene: S.Scene, part: str) -> None:
+    task: GearboxTask = scene.task
+    arm = R.make_arm("pinocchio", scene.robot)
+    home = S.home_configuration(scene.robot)
+    ik = R.solve_top_down_ik(arm, task.pick_position(part, scene.layout), home, q_posture=home)
+    assert ik.converged
+    scene.reset()
+    d = scene.data
+    d.qpos[scene.arm_qadr] = ik.q  # start at the grasp pose with open fingers
+    d.qpos[scene.finger_qadr] = scene.robot.gripper.max_width / 2
+    mujoco.mj_forward(scene.model, d)
+    _drive_arm(scene, ik.q, scene.robot.gripper.max_width, 100)
+    _drive_arm(scene, ik.q, 0.0, 500)  # close: ~0.12 m/s per finger, then squeeze
+    assert scene.finger_contacts(part) == 2
+    rise, slip, rot, fingers = _lift_and_measure(scene, part, scene.arm_q())
+    print(f"\n{part}: lifted {rise * 1e3:.1f} mm, worst shift {slip * 1e3:.2f} mm, {math.degrees(rot):.2f} deg, width {scene.gripper_width() * 1e3:.1f} mm")
+    assert rise > 0.095
+    assert slip < SLIP_TOL_M and rot < SLIP_TOL_RAD
+    assert fingers == 2
+
+
+@pytest.fixture(scope="module")
+def gearbox_scene() -> S.Scene:
+    return S.build_gearbox_scene()
+
+
+@pytest.mark.parametrize("part", ["gear_large", "shaft_small"])
+def test_gripper_grasps_and_lifts_gearbox_parts(gearbox_scene: S.Scene, part: str) -> None:
+    _grasp_gearbox_part(gearbox_scene, part)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("part", ["shaft_large", "gear_medium", "gear_small"])
+def test_gripper_grasps_and_lifts_remaining_gearbox_parts(gearbox_scene: S.Scene, part: str) -> None:
+    _grasp_gearbox_part(gearbox_scene, part)
+
+
+def _lift_grasped_peg(peg: str) -> None:
+    scene = S.build_insertion_scene(peg=peg)
+    q0 = scene.arm_q()
+    _drive_arm(scene, q0, 0.0, 300)  # the peg starts in the gripper: settle the squeeze
+    assert scene.finger_contacts(peg) == 2
+    rise, slip, rot, fingers = _lift_and_measure(scene, peg, q0)
+    print(f"\n{peg}: lifted {rise * 1e3:.1f} mm, worst shift {slip * 1e3:.2f} mm, {math.degrees(rot):.2f} deg")
+    assert rise > 0.095 and slip < SLIP_TOL_M and rot < SLIP_TOL_RAD and fingers == 2
+
+
+def test_grasped_peg_is_held_while_lifting() -> None:
+    _lift_grasped_peg("peg_medium")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("peg", ["peg_small", "peg_large"])
+def test_other_grasped_pegs_are_held_while_lifting(peg: str) -> None:
+    _lift_grasped_peg(peg)
+
+
+def test_insertion_scene_starts_with_the_peg_between_the_fingers() -> None:
+    task = InsertionTask.from_config()
+    scene = S.build_insertion_scene(task)
+    peg = task.active_peg
+    T_tcp = task.start_tcp_pose(peg)
+    np.testing.assert_allclose(scene.ee_pose()[:3, 3], T_tcp[:3, 3], atol=1e-4)
+    np.testing.assert_allclose(scene.part_pose(peg)[:3, 3], T_tcp[:3, 3] - [0, 0, task.grasp_height(peg)], atol=1e-9)
+    assert scene.gripper_width() == pytest.approx(task.peg(peg).diameter, abs=1e-9)
+
+
+# -------------------------------------------------------------------------- determinism
+
+
+def _trajectory(seed: int) -> tuple[str, np.ndarray]:
+    scene = S.build_gearbox_scene(rng=np.random.default_rng(seed))
+    q0 = scene.arm_q()
+    q1 = q0 + np.array([0.2, -0.15, 0.1, 0.2, -0.2, 0.15, 0.3])
+    out = []
+    _drive_arm(scene, _smooth(q0, q1, 0.0, 1.5), 0.0, 2000, record=lambda: out.append(scene.data.qpos.copy()))
+    return scene.spec.to_xml(), np.array(out)
+
+
+def test_same_seed_same_scene_and_same_two_second_trajectory() -> None:
+    xml_a, traj_a = _trajectory(7)
+    xml_b, traj_b = _trajectory(7)
+    assert xml_a == xml_b
+    assert traj_a.shape == (2000, traj_a.shape[1])
+    assert np.array_equal(traj_a, traj_b), "bit-for-bit identical qpos over 2 s"
+    xml_c, _ = S.build_gearbox_scene(rng=np.random.default_rng(8)).spec.to_xml(), None
+    assert xml_c != xml_a
+
+
+# ------------------------------------------------------------------------------ layouts
+
+
+def _assert_layout_ok(task: GearboxTask, layout: Layout, robot: R.RobotConfig) -> None:
+    names = task.parts
+    plate = task.base_plate
+    for n in names:
+        assert robot.active_mount.in_workspace(task.pick_position(n, layout))
+        # outside the base plate's footprint
+        local = G.transform_point(G.transform_inverse(plate.T_W_plate), [*layout.xy(n), 0.0])
+        r = task.footprint_radius(n)
+        assert abs(local[0]) > plate.size[0] / 2 + r or abs(local[1]) > plate.size[1] / 2 + r
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            assert np.linalg.norm(layout.xy(a) - layout.xy(b)) >= task.footprint_radius(a) + task.footprint_radius(b)
+
+
+def test_random_layouts_are_reachable_and_non_overlapping() -> None:
+    task = GearboxTask.from_config()
+    robot = R.RobotConfig.default()
+    layouts = [S.sample_gearbox_layout(task, np.random.default_rng(s), robot) for s in range(25)]
+    for lay in layouts:
+        _assert_layout_ok(task, lay, robot)
+    assert len({tuple(lay.placements["gear_large"]) for lay in layouts}) == 25
+    assert S.sample_gearbox_layout(task, np.random.default_rng(3), robot) == S.sample_gearbox_layout(task, np.random.default_rng(3), robot)
+
+
+def test_training_scene_cubes_start_outside_the_target_area() -> None:
+    scene = S.build_training_scene(rng=np.random.default_rng(1))
+    task = scene.task
+    for c in task.cubes:
+        T = scene.part_pose(c.name)
+        assert not task.target_area.contains(T[:2, 3])
+        assert scene.model.body(c.name).mass[0] == pytest.approx(c.mass)
+
+
+# ---------------------------------------------------------------------------- structure
+
+
+def test_hole_rings_leave_exactly_the_configured_clearance() -> None:
+    """Every ring segment's inner face lies at the hole radius from the axis (the polygon's
+    apothem), so the smallest gap around a centred peg is the configured clearance."""
+    task = InsertionTask.from_config()
+    scene = S.build_insertion_scene(task, with_robot=False, peg_driver=True)
+    m, d = scene.model, scene.data
+    for i, p in enumerate(task.pegs):
+        axis = task.hole_axis_pose(p.name)[:3, 3]
+        for k in range(S.SceneOptions().ring_segments):
+            gid = m.geom(f"receptacle_hole{i}_seg{k}").id
+            centre = d.geom_xpos[gid]
+            normal = d.geom_xmat[gid].reshape(3, 3)[:, 0]  # the box's radial axis
+            inner = float(np.dot(centre[:2] - axis[:2], normal[:2])) - m.geom_size[gid][0]
+            assert inner == pytest.approx(task.hole_radius(p.name), abs=1e-12)
+
+
+def test_scene_has_cameras_masses_and_friction() -> None:
+    scene = S.build_gearbox_scene()
+    m = scene.model
+    task = scene.task
+    assert m.cam_bodyid[m.camera(R.HEAD_CAMERA).id] == m.body("head_tilt_link").id
+    assert m.cam_bodyid[m.camera(R.PERCEPTION_CAMERA).id] == 0
+    for s in task.shafts:
+        assert m.body(s.name).mass[0] == pytest.approx(s.mass)
+        assert m.geom(f"{s.name}_geom").friction[0] == pytest.approx(task.friction)
+    for g in task.gears:
+        assert m.body(g.name).mass[0] == pytest.approx(g.mass)
+    assert m.body("base_plate").jntnum[0] == 0  # fixture is static
+    assert m.opt.timestep == pytest.approx(scene.robot.mujoco.timestep)
+
+
+def test_bad_scene_inputs_are_refused() -> None:
+    with pytest.raises(ParameterError, match="unknown part name 'peg_huge'"):
+        S.build_insertion_scene(peg="peg_huge")
+    with pytest.raises(ParameterError, match="rng must be a numpy.random.Generator"):
+        S.sample_gearbox_layout(GearboxTask.from_config(), 42)  # type: ignore[arg-type]
+    with pytest.raises(ParameterError, match="no placement for part"):
+        S.build_gearbox_scene(layout=Layout({"gear_large": (0.4, 0.2, 0.0)}))
+    with pytest.raises(ParameterError, match="peg_driver"):
+        S.build_insertion_scene(peg_driver=True)
+    with pytest.raises(ParameterError, match="ring_segments"):
+        S.SceneOptions(ring_segments=4)
+    scene = S.build_arm_scene()
+    with pytest.raises(ParameterError, match="unknown part name"):
+        scene.part_pose("gear_large")

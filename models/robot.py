@@ -348,6 +348,7 @@ class RobotConfig:
     def load(cls, source: str | Path = "robot", mount: str | None = None) -> RobotConfig:
         """Read configs/robot.toml (or a path); ``mount`` overrides the selected mount."""
         data = dict(load_toml(source))
+        data.pop("perception", None)  # read by teleonudge.plant.perception.PerceptionConfig
         if mount is not None:
             data["mount"] = mount
         return build(cls, data, str(source))

@@ -1,0 +1,288 @@
+"""Perception stand-in of thesis 3.4.1: object poses in {W} with timestamps and freshness.
+
+The real pipeline detects AprilTags in the overhead camera's images and reports, per tag, the
+tag's pose in the camera frame. This module keeps that interface and replaces the images:
+
+- :class:`Detection` — what a detector delivers: object id, ``T_camera_tag`` (4x4), time;
+- :class:`SimulatedDetector` — produces detections from the simulator's true poses: only
+  objects inside the camera's field of view, Gaussian position noise in the camera frame
+  (Cholesky factor of the configured covariance), rotation-vector noise in the tag frame,
+  random drop-outs, at the camera's frame rate; all randomness from an explicit Generator;
+- :func:`filter_pose` — the functional core: low-pass filter of position (exponential
+  smoothing) and orientation (slerp by the same kind of factor), and change thresholds below
+  which the published pose is held (thesis: "changes below small thresholds are ignored");
+- :class:`PoseTracker` — the thin stateful shell: converts detections into {W} with the
+  calibrated ``T_WC`` and tag offsets, keeps per-object state, answers poses, ages and
+  freshness. A later AprilTag pipeline feeds :meth:`PoseTracker.update` the same way.
+
+Clock-free: every call takes the time ``t`` [s].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import numpy as np
+
+from teleonudge.models import geometry as G
+from teleonudge.models.config import ParameterError, build, load_toml, require_finite, require_positive, require_range
+from teleonudge.models.robot import CameraConfig, RobotConfig
+
+__all__ = [
+    "PerceptionConfig",
+    "Detection",
+    "FilterState",
+    "TrackedObject",
+    "filter_pose",
+    "PoseTracker",
+    "SimulatedDetector",
+    "default_perception",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class PerceptionConfig:
+    """Noise, filter and freshness parameters (``[perception]`` in configs/robot.toml)."""
+
+    position_noise_std: tuple[float, float, float] = (0.0008, 0.0008, 0.0015)  # [m], camera x, y, z
+    orientation_noise_std: float = 0.01  # [rad] rotation-vector std per axis
+    dropout_probability: float = 0.02  # chance a visible tag is missed in a frame [-]
+    position_smoothing: float = 0.5  # low-pass factor per detection in (0, 1]; 1 = no filter
+    orientation_smoothing: float = 0.5  # slerp factor per detection in (0, 1]
+    position_threshold: float = 0.002  # [m] smaller changes of the filtered pose are ignored
+    angle_threshold: float = 0.02  # [rad]
+    max_age: float = 0.5  # [s] a pose older than this is stale
+    image_margin: int = 0  # [px] a tag this close to the image border is not detected
+
+    def __post_init__(self) -> None:
+        for i, v in enumerate(self.position_noise_std):
+            require_range(f"perception.position_noise_std[{i}]", v, 0.0, 0.1)
+        require_range("perception.orientation_noise_std", self.orientation_noise_std, 0.0, 1.0)
+        require_range("perception.dropout_probability", self.dropout_probability, 0.0, 1.0, hi_open=True)
+        require_range("perception.position_smoothing", self.position_smoothing, 0.0, 1.0, lo_open=True)
+        require_range("perception.orientation_smoothing", self.orientation_smoothing, 0.0, 1.0, lo_open=True)
+        require_range("perception.position_threshold", self.position_threshold, 0.0, 1.0)
+        require_range("perception.angle_threshold", self.angle_threshold, 0.0, math.pi)
+        require_positive("perception.max_age", self.max_age)
+        if self.image_margin < 0:
+            raise ParameterError(f"perception.image_margin = {self.image_margin} must be >= 0")
+
+    @classmethod
+    def load(cls, source: str | Path = "robot") -> PerceptionConfig:
+        data = load_toml(source)
+        return build(cls, data.get("perception", {}), f"{source} [perception]")
+
+
+def _pose(T: np.ndarray, field: str) -> np.ndarray:
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4):
+        raise ParameterError(f"{field} must be a 4x4 homogeneous matrix, got shape {T.shape}")
+    if not np.isfinite(T).all():
+        raise ParameterError(f"{field} contains NaN or infinite values")
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+        raise ParameterError(f"{field} rotation is not orthonormal")
+    return T
+
+
+@dataclasses.dataclass(frozen=True)
+class Detection:
+    """One tag seen in one image: ``T_camera_tag`` (4x4, OpenCV optical frame) at time ``t``."""
+
+    object_id: str
+    T_camera_tag: np.ndarray
+    t: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "T_camera_tag", _pose(self.T_camera_tag, f"detection[{self.object_id}].T_camera_tag"))
+        require_finite(f"detection[{self.object_id}].t", self.t)
+
+
+@dataclasses.dataclass(frozen=True)
+class FilterState:
+    """Filter state of one object: filtered and published pose, times and detection count."""
+
+    position: np.ndarray  # filtered (3,) in {W}
+    quaternion: np.ndarray  # filtered (4,) (w, x, y, z)
+    published_position: np.ndarray
+    published_quaternion: np.ndarray
+    t_detected: float  # time of the last detection [s]
+    t_updated: float  # time the published pose last changed [s]
+    detections: int
+
+
+def filter_pose(state: FilterState | None, T_W_meas: np.ndarray, t: float, config: PerceptionConfig) -> FilterState:
+    """One filter update with a measured pose in {W} at time ``t`` (pure function).
+
+    Position: ``p <- p + a_p (p_meas - p)``; orientation: ``q <- slerp(q, q_meas, a_q)``. The
+    published pose follows the filtered one only when it has moved by more than the position
+    or angle threshold; the first measurement initialises everything.
+    """
+    p_m = T_W_meas[:3, 3].copy()
+    q_m = G.matrix_to_quat(T_W_meas[:3, :3])
+    if state is None:
+        return FilterState(p_m, q_m, p_m.copy(), q_m.copy(), t, t, 1)
+    if t < state.t_detected:
+        raise ParameterError(f"detection time t = {t} is earlier than the last one ({state.t_detected})")
+    p = state.position + config.position_smoothing * (p_m - state.position)
+    q = G.quat_slerp(state.quaternion, q_m, config.orientation_smoothing)
+    moved = np.linalg.norm(p - state.published_position) > config.position_threshold
+    turned = G.quat_angle(q, state.published_quaternion) > config.angle_threshold
+    if moved or turned:
+        return FilterState(p, q, p.copy(), q.copy(), t, t, state.detections + 1)
+    return FilterState(p, q, state.published_position, state.published_quaternion, t, state.t_updated, state.detections + 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackedObject:
+    """What the central controller and recommender read: the published pose in {W} with its
+    timestamps."""
+
+    object_id: str
+    T_W: np.ndarray  # (4, 4)
+    t_detected: float
+    t_updated: float
+    detections: int
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.T_W[:3, 3].copy()
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        return G.matrix_to_quat(self.T_W[:3, :3])
+
+    def pose7(self) -> np.ndarray:
+        """(x, y, z, qw, qx, qy, qz) as in TaskSnapshot.object_poses."""
+        return G.matrix_to_pose7(self.T_W)
+
+    def age(self, t: float) -> float:
+        """Seconds since the last detection."""
+        return t - self.t_detected
+
+
+class PoseTracker:
+    """Per-object filtered poses in {W} from camera-frame tag detections.
+
+    ``T_WC`` is the calibrated camera pose in {W} (OpenCV optical frame); ``tag_offsets``
+    gives ``T_object_tag`` per object (identity when missing: the tag sits at the object's
+    frame).
+    """
+
+    def __init__(self, T_WC: np.ndarray, config: PerceptionConfig | None = None, tag_offsets: Mapping[str, np.ndarray] | None = None) -> None:
+        self.T_WC = _pose(T_WC, "T_WC")
+        self.config = config or PerceptionConfig()
+        self.tag_offsets = types.MappingProxyType({k: _pose(v, f"tag_offsets[{k}]") for k, v in (tag_offsets or {}).items()})
+        self._T_tag_object = {k: G.transform_inverse(v) for k, v in self.tag_offsets.items()}
+        self._states: dict[str, FilterState] = {}
+
+    def update(self, detections: Iterable[Detection], t: float | None = None) -> None:
+        """Fold in the detections of one frame (each carries its own time)."""
+        for det in detections:
+            T = self.T_WC @ det.T_camera_tag
+            off = self._T_tag_object.get(det.object_id)
+            if off is not None:
+                T = T @ off
+            self._states[det.object_id] = filter_pose(self._states.get(det.object_id), T, det.t, self.config)
+
+    def reset(self) -> None:
+        self._states.clear()
+
+    @property
+    def known(self) -> tuple[str, ...]:
+        return tuple(sorted(self._states))
+
+    def get(self, object_id: str) -> TrackedObject:
+        if object_id not in self._states:
+            raise ParameterError(f"object {object_id!r} has never been detected; known: {list(self.known)}")
+        s = self._states[object_id]
+        return TrackedObject(object_id, G.transform(G.quat_to_matrix(s.published_quaternion), s.published_position), s.t_detected, s.t_updated, s.detections)
+
+    def objects(self) -> dict[str, TrackedObject]:
+        return {k: self.get(k) for k in self.known}
+
+    def is_fresh(self, object_id: str, t: float) -> bool:
+        """Whether the object was detected within ``max_age`` before ``t``."""
+        return object_id in self._states and t - self._states[object_id].t_detected <= self.config.max_age
+
+    def fresh_poses(self, t: float) -> dict[str, np.ndarray]:
+        """``name -> (7,) pose`` of the fresh objects (the TaskSnapshot.object_poses format)."""
+        return {k: self.get(k).pose7() for k in self.known if self.is_fresh(k, t)}
+
+
+class SimulatedDetector:
+    """Tag detections from true poses in {W} (the simulator's), as the camera would see them.
+
+    ``detect(true_poses, t)`` returns detections only when a frame is due (every
+    ``1 / frame_rate`` s from the first call); objects whose tag projects outside the image
+    (or behind the camera) are not seen; noise and drop-outs are drawn from ``rng``.
+    """
+
+    def __init__(
+        self,
+        camera: CameraConfig,
+        rng: np.random.Generator,
+        config: PerceptionConfig | None = None,
+        tag_offsets: Mapping[str, np.ndarray] | None = None,
+    ) -> None:
+        if not isinstance(rng, np.random.Generator):
+            raise ParameterError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        self.camera = camera
+        self.rng = rng
+        self.config = config or PerceptionConfig()
+        self.tag_offsets = {k: _pose(v, f"tag_offsets[{k}]") for k, v in (tag_offsets or {}).items()}
+        self.T_CW = G.transform_inverse(camera.T_WC)
+        self.K = camera.intrinsics
+        self.period = 1.0 / camera.frame_rate
+        self._L = np.diag(np.asarray(self.config.position_noise_std, dtype=float))  # Cholesky of the covariance
+        self._next: float | None = None
+
+    def frame_due(self, t: float) -> bool:
+        return self._next is None or t >= self._next - 1e-12
+
+    def visible(self, T_W_tag: np.ndarray) -> bool:
+        """Whether a tag at ``T_W_tag`` projects inside the image (minus the margin)."""
+        p = G.transform_point(self.T_CW, T_W_tag[:3, 3])
+        if p[2] <= 1e-6:
+            return False
+        u, v, _ = self.K @ (p / p[2])
+        m = self.config.image_margin
+        return m <= u <= self.camera.width - m and m <= v <= self.camera.height - m
+
+    def detect(self, true_poses: Mapping[str, np.ndarray], t: float) -> list[Detection]:
+        """Noisy camera-frame detections of the visible objects, or [] between frames."""
+        require_finite("t", t)
+        if not self.frame_due(t):
+            return []
+        self._next = (t if self._next is None else self._next) + self.period
+        while self._next <= t:  # caller skipped frames: resynchronise
+            self._next += self.period
+        out = []
+        for name in sorted(true_poses):
+            T_W_obj = _pose(true_poses[name], f"true_poses[{name}]")
+            T_W_tag = T_W_obj @ self.tag_offsets.get(name, np.eye(4))
+            if not self.visible(T_W_tag):
+                continue
+            # draw noise for every visible tag before the drop-out decision: the random stream
+            # does not depend on which tags are dropped
+            dp = self._L @ self.rng.standard_normal(3)
+            dw = self.config.orientation_noise_std * self.rng.standard_normal(3)
+            if self.rng.random() < self.config.dropout_probability:
+                continue
+            T_C = self.T_CW @ T_W_tag
+            noisy = G.transform(T_C[:3, :3] @ G.exp_so3(dw), T_C[:3, 3] + dp)
+            out.append(Detection(name, noisy, t))
+        return out
+
+
+def default_perception(robot: RobotConfig | None, rng: np.random.Generator, config: PerceptionConfig | None = None) -> tuple[SimulatedDetector, PoseTracker]:
+    """A detector and a tracker for the configured perception camera (same calibration)."""
+    robot = robot or RobotConfig.default()
+    config = config or PerceptionConfig.load()
+    cam = robot.perception_camera
+    return SimulatedDetector(cam, rng, config), PoseTracker(cam.T_WC, config)
+

@@ -1,0 +1,167 @@
+"""Perception stand-in (thesis 3.4.1): noise statistics, low-pass filters against their
+closed forms, change thresholds, timestamps/freshness, field of view, the simulator path."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from teleonudge.models import geometry as G
+from teleonudge.models.config import ParameterError
+from teleonudge.models.robot import RobotConfig
+from teleonudge.plant import perception as P
+from teleonudge.plant import scenes as S
+
+CAM = RobotConfig.default().perception_camera
+NO_NOISE = P.PerceptionConfig(position_noise_std=(0.0, 0.0, 0.0), orientation_noise_std=0.0, dropout_probability=0.0)
+
+
+def _pose(x: float, y: float, z: float, rotvec=(0.0, 0.0, 0.0)) -> np.ndarray:
+    return G.transform(G.exp_so3(rotvec), [x, y, z])
+
+
+def test_detection_noise_has_the_configured_statistics() -> None:
+    """Unfiltered camera-frame errors: per-axis std equals the config (2000 samples: the std of a
+    sample std is ~1.6 %, so 6 % is a 3.5-sigma bound)."""
+    cfg = P.PerceptionConfig(position_noise_std=(0.001, 0.002, 0.004), orientation_noise_std=0.02, dropout_probability=0.0)
+    det = P.SimulatedDetector(CAM, np.random.default_rng(0), cfg)
+    truth = _pose(0.4, 0.4, 0.02, (0.1, 0.0, 0.3))
+    T_C = G.transform_inverse(CAM.T_WC) @ truth
+    dp, dw = [], []
+    t = 0.0
+    for _ in range(2000):
+        (d,) = det.detect({"part": truth}, t)
+        dp.append(d.T_camera_tag[:3, 3] - T_C[:3, 3])
+        dw.append(G.log_so3(T_C[:3, :3].T @ d.T_camera_tag[:3, :3]))
+        t += det.period
+    np.testing.assert_allclose(np.std(dp, axis=0), [0.001, 0.002, 0.004], rtol=0.06)
+    np.testing.assert_allclose(np.std(dw, axis=0), [0.02] * 3, rtol=0.06)
+    assert np.abs(np.mean(dp, axis=0)).max() < 4 * 0.004 / math.sqrt(2000)
+
+
+def test_position_low_pass_matches_the_geometric_closed_form() -> None:
+    cfg = dataclasses.replace(NO_NOISE, position_smoothing=0.3, position_threshold=0.0, angle_threshold=0.0)
+    tracker = P.PoseTracker(np.eye(4), cfg)
+    tracker.update([P.Detection("a", _pose(0, 0, 0), 0.0)])
+    step = np.array([0.05, -0.02, 0.01])
+    for n in range(1, 15):
+        tracker.update([P.Detection("a", _pose(*step), n * 0.1)])
+        expected = step * (1 - (1 - 0.3) ** n)  # e_n = (1 - a)^n e_0
+        np.testing.assert_allclose(tracker.get("a").position, expected, atol=1e-15)
+
+
+def test_orientation_low_pass_moves_along_the_geodesic() -> None:
+    cfg = dataclasses.replace(NO_NOISE, orientation_smoothing=0.25, position_threshold=0.0, angle_threshold=0.0)
+    tracker = P.PoseTracker(np.eye(4), cfg)
+    tracker.update([P.Detection("a", _pose(0, 0, 0), 0.0)])
+    axis = np.array([1.0, 2.0, -1.0]) / math.sqrt(6)
+    target = _pose(0, 0, 0, 1.2 * axis)
+    for n in range(1, 10):
+        tracker.update([P.Detection("a", target, float(n))])
+        R = tracker.get("a").T_W[:3, :3]
+        w = G.log_so3(R)
+        np.testing.assert_allclose(w, 1.2 * (1 - 0.75**n) * axis, atol=1e-12)
+
+
+def test_changes_below_the_thresholds_are_ignored() -> None:
+    cfg = dataclasses.replace(NO_NOISE, position_smoothing=1.0, orientation_smoothing=1.0, position_threshold=0.002, angle_threshold=0.02)
+    tracker = P.PoseTracker(np.eye(4), cfg)
+    tracker.update([P.Detection("a", _pose(0.1, 0.1, 0.0), 0.0)])
+    tracker.update([P.Detection("a", _pose(0.1015, 0.1, 0.0), 0.1)])  # 1.5 mm: ignored
+    tracker.update([P.Detection("a", _pose(0.1, 0.1, 0.0, (0.0, 0.0, 0.015)), 0.2)])  # 0.86 deg: ignored
+    obj = tracker.get("a")
+    np.testing.assert_allclose(obj.position, [0.1, 0.1, 0.0])
+    assert obj.t_updated == 0.0 and obj.t_detected == pytest.approx(0.2) and obj.detections == 3
+    tracker.update([P.Detection("a", _pose(0.1025, 0.1, 0.0), 0.3)])  # 2.5 mm: published
+    assert tracker.get("a").position[0] == pytest.approx(0.1025) and tracker.get("a").t_updated == pytest.approx(0.3)
+    tracker.update([P.Detection("a", _pose(0.1025, 0.1, 0.0, (0.03, 0.0, 0.0)), 0.4)])  # 1.7 deg
+    assert tracker.get("a").t_updated == pytest.approx(0.4)
+
+
+def test_timestamps_and_freshness() -> None:
+    cfg = dataclasses.replace(NO_NOISE, max_age=0.5)
+    det = P.SimulatedDetector(CAM, np.random.default_rng(1), cfg)
+    tracker = P.PoseTracker(CAM.T_WC, cfg)
+    poses = {"a": _pose(0.3, 0.3, 0.0), "b": _pose(0.5, 0.5, 0.0)}
+    frames = 0
+    t = 0.0
+    while t < 1.0:
+        dets = det.detect(poses if t < 0.4 else {"a": poses["a"]}, t)  # b leaves the view at 0.4 s
+        frames += bool(dets)
+        tracker.update(dets)
+        t = round(t + 0.001, 6)
+    assert frames == pytest.approx(CAM.frame_rate * 1.0, abs=1)  # 15 frames in 1 s
+    assert tracker.is_fresh("a", 1.0) and not tracker.is_fresh("b", 1.0)
+    assert tracker.get("b").age(1.0) > 0.5 and tracker.get("a").age(1.0) < 1.0 / CAM.frame_rate + 1e-9
+    assert set(tracker.fresh_poses(1.0)) == {"a"}
+    np.testing.assert_allclose(tracker.fresh_poses(1.0)["a"][:3], [0.3, 0.3, 0.0], atol=1e-12)
+
+
+def test_objects_outside_the_field_of_view_are_not_detected() -> None:
+    det = P.SimulatedDetector(CAM, np.random.default_rng(2), NO_NOISE)
+    centre = CAM.T_WC[:3, 3] - [0, 0, CAM.T_WC[2, 3]]  # below the camera on the table
+    far = centre + [3.0, 0.0, 0.0]
+    dets = det.detect({"near": _pose(*centre), "far": _pose(*far), "above": _pose(*(CAM.T_WC[:3, 3] + [0, 0, 0.2]))}, 0.0)
+    assert [d.object_id for d in dets] == ["near"]
+    # the projection of the point below the optical centre is the principal point
+    p = G.transform_point(G.transform_inverse(CAM.T_WC), centre)
+    assert abs(p[0]) < 1e-12 and abs(p[1]) < 1e-12
+
+
+def test_tag_offsets_are_undone_by_the_tracker() -> None:
+    T_obj_tag = G.transform(G.exp_so3([0.0, 0.0, 0.5]), [0.0, 0.0, 0.03])  # tag on top of the part
+    det = P.SimulatedDetector(CAM, np.random.default_rng(3), NO_NOISE, tag_offsets={"a": T_obj_tag})
+    tracker = P.PoseTracker(CAM.T_WC, NO_NOISE, tag_offsets={"a": T_obj_tag})
+    truth = _pose(0.35, 0.45, 0.0, (0.0, 0.0, 1.0))
+    tracker.update(det.detect({"a": truth}, 0.0))
+    np.testing.assert_allclose(tracker.get("a").T_W, truth, atol=1e-12)
+
+
+def test_same_seed_same_detections() -> None:
+    poses = {"a": _pose(0.3, 0.3, 0.0), "b": _pose(0.5, 0.5, 0.0)}
+
+    def run(seed: int) -> np.ndarray:
+        det = P.SimulatedDetector(CAM, np.random.default_rng(seed), P.PerceptionConfig.load())
+        return np.array([d.T_camera_tag for k in range(40) for d in det.detect(poses, k * det.period)])
+
+    assert np.array_equal(run(5), run(5))
+    assert not np.array_equal(run(5), run(6))
+
+
+def test_tracks_the_simulated_gearbox_within_the_noise() -> None:
+    scene = S.build_gearbox_scene(rng=np.random.default_rng(4))
+    det, tracker = P.default_perception(scene.robot, np.random.default_rng(5))
+    truth = scene.part_poses()
+    t = 0.0
+    for _ in range(30):  # 2 s at 15 Hz with static parts
+        tracker.update(det.detect(truth, t))
+        t += det.period
+    fresh = tracker.fresh_poses(t)
+    assert set(fresh) == set(scene.parts)  # all parts in view
+    for name, pose7 in fresh.items():
+        # filtered static error: noise std / sqrt(~3 effective samples) plus the 2 mm
+        # threshold; 5 mm bounds it with margin
+        assert np.linalg.norm(pose7[:3] - truth[name][:3, 3]) < 0.005
+        assert G.quat_angle(pose7[3:], G.matrix_to_quat(truth[name][:3, :3])) < 0.05
+
+
+def test_bad_inputs_are_refused() -> None:
+    with pytest.raises(ParameterError, match="position_smoothing"):
+        P.PerceptionConfig(position_smoothing=0.0)
+    with pytest.raises(ParameterError, match="max_age"):
+        P.PerceptionConfig(max_age=-1.0)
+    with pytest.raises(ParameterError, match="NaN"):
+        P.Detection("a", np.full((4, 4), np.nan), 0.0)
+    with pytest.raises(ParameterError, match="4x4"):
+        P.Detection("a", np.eye(3), 0.0)
+    with pytest.raises(ParameterError, match="never been detected"):
+        P.PoseTracker(np.eye(4)).get("gear_large")
+    with pytest.raises(ParameterError, match="rng must be"):
+        P.SimulatedDetector(CAM, 1)  # type: ignore[arg-type]
+    tracker = P.PoseTracker(np.eye(4))
+    tracker.update([P.Detection("a", np.eye(4), 1.0)])
+    with pytest.raises(ParameterError, match="earlier than the last"):
+        tracker.update([P.Detection("a", np.eye(4), 0.5)])

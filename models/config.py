@@ -126,13 +126,17 @@ def packaged_config_path(name: str) -> Path:
 
 
 def load_toml(source: str | Path) -> dict[str, Any]:
-    """Read a TOML file: a path that exists, or the name of a packaged default config."""
+    """Read a TOML file: a path that exists, or the name of a packaged default config
+    (``"teleop"``, ``"follower/phases"``; the ``.toml`` suffix is optional)."""
     path = Path(source)
     if not path.is_file():
-        if isinstance(source, str) and not source.endswith(".toml") and "/" not in source:
-            path = packaged_config_path(source)
-        elif isinstance(source, str) and (Path(str(resources.files("teleonudge.configs"))) / source).is_file():
-            path = packaged_config_path(source)
+        packaged = Path(str(resources.files("teleonudge.configs"))) / (
+            str(source) if str(source).endswith(".toml") else f"{source}.toml"
+        )
+        if isinstance(source, str) and not path.is_absolute() and packaged.is_file():
+            path = packaged
+        elif isinstance(source, str) and "/" not in source and not source.endswith(".toml"):
+            path = packaged_config_path(source)  # raises listing the packaged names
         else:
             raise ConfigError(f"config file not found: {str(source)!r}")
     try:

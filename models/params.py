@@ -247,8 +247,8 @@ class ProcessNoiseParams:
     """Process noise w_t of eq. 4.5: white force noise on the handle and on the robot, with
     power spectral densities (N^2 s), discretised exactly over a step (Van Loan)."""
 
-    handle_force_psd: float = 0.05  # [N^2 s]
-    robot_force_psd: float = 0.05  # [N^2 s]
+    handle_force_psd: float = 0.005  # [N^2 s]
+    robot_force_psd: float = 0.005  # [N^2 s]
     handle_torque_psd: float = 1e-4  # [N^2 m^2 s]
     robot_torque_psd: float = 1e-4  # [N^2 m^2 s]
 

@@ -76,7 +76,7 @@ class StateLayout:
     dof: int
     delay_steps: int
 
-    @property
+    @functools.cached_property
     def blocks(self) -> dict[str, slice]:
         n, d = self.dof, self.delay_steps
         sizes = [
@@ -606,12 +606,13 @@ class TeleopModel:
             + forces["contact_feedback"] + forces["insertion_helper"]
         )
         env_force, env_potential = self._contact(ops, z[2 * self.n : 3 * self.n], z[3 * self.n : 4 * self.n])
+        holding = -(rendered + forces["device"])  # the human force that keeps the handle still
         self.f_outputs = ca.Function(
             "f_outputs",
             [x, th],
-            [forces["robot_command"], rendered, env_force, env_potential],
+            [forces["robot_command"], rendered, env_force, env_potential, holding],
             ["x", "theta"],
-            ["robot_command", "rendered_force", "contact_force", "contact_potential"],
+            ["robot_command", "rendered_force", "contact_force", "contact_potential", "holding_force"],
         )
         self.f_energy = ca.Function("f_energy", [x, th], [self._energy_expr(ops, x, th)], ["x", "theta"], ["energy"])
         # low-overhead evaluators of the same Functions (see CompiledFunction)
@@ -718,6 +719,11 @@ class TeleopModel:
     def contact_force(self, x: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """Environment force on the robot's tool point at the current state (n,)."""
         return self._out_fast(x, theta)[2]
+
+    def holding_force(self, x: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """The human force u_h that balances every other force on the handle at state x
+        (rendered + device), i.e. holds it still if it is at rest (n,)."""
+        return self._out_fast(x, theta)[4]
 
     def energy(self, x: np.ndarray, theta: np.ndarray) -> float:
         """The passivity storage function (see :meth:`_energy_expr`)."""

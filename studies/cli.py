@@ -19,6 +19,7 @@ from teleonudge.models.config import ConfigError, ParameterError
 #: Modules providing ``register(subparsers)``; the order is the order of ``teleonudge --help``.
 COMMAND_MODULES: tuple[str, ...] = (
     "teleonudge.models.cli",
+    "teleonudge.follower.cli",
     "teleonudge.bandit.cli",
 )
 

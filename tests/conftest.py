@@ -12,6 +12,8 @@ import os
 import random
 
 import pytest
+import sys
+from pathlib import Path
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -48,3 +50,11 @@ def pytest_report_header(config: pytest.Config) -> str | None:
     if config.getoption("--slow-sample") is not None:
         return f"slow sample: {config.getoption('--slow-sample')} tests, seed {_slow_seed()}"
     return None
+
+
+@pytest.fixture(scope="session")
+def teleonudge_cmd() -> list[str]:
+    """The installed ``teleonudge`` console script of this interpreter's environment (or the
+    module entry point if the script is missing)."""
+    script = Path(sys.executable).with_name("teleonudge")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "teleonudge.studies.cli"]

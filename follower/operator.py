@@ -1,0 +1,192 @@
+"""The follower operator (thesis 4.1.2): an LQG controller acting on the operator's EKF belief,
+u_h = u_ref - alpha(Sigma) K_p (mu - x_ref) (eq. 4.12 about the phase equilibrium), with phase
+switching from ground truth or an HSMM, a reaction delay and motor noise.
+
+The same object steps the model-level world (:class:`~teleonudge.models.world.ModelWorld`) and
+will push the plant's virtual haptic handle: each control step it receives what the operator
+perceives (an observation vector y) and returns the force it applies to the handle.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from teleonudge.models.config import ParameterError, build, load_toml, require_nonnegative, require_positive
+from teleonudge.models.observation import ObservationModel
+from teleonudge.models.teleop import TeleopModel
+
+from .ekf import BeliefEKF
+from .lqg import GainSet, TaskPhases, design_model, phase_reference
+
+__all__ = ["OperatorParams", "GroundTruthPhases", "FollowerOperator"]
+
+
+@dataclasses.dataclass(frozen=True)
+class OperatorParams:
+    """Individual characteristics of a simulated operator."""
+
+    reaction_delay: float = 0.0  # [s] between belief and applied force; whole model steps
+    motor_noise_std: float = 0.2  # constant motor noise std per axis [N]
+    motor_noise_fraction: float = 0.05  # signal-dependent motor noise std per |u| [-] (Harris & Wolpert 1998)
+    max_force: float = 15.0  # largest force applied per axis [N]
+    prior_position_std: float = 0.01  # initial belief std of positions [m]
+    prior_velocity_std: float = 0.02  # initial belief std of velocities [m/s]
+    uncertainty_scaling: bool = True  # scale the gain by alpha(Sigma) (lqg.UncertaintyScaling)
+
+    def __post_init__(self) -> None:
+        require_nonnegative("operator.reaction_delay", self.reaction_delay)
+        require_nonnegative("operator.motor_noise_std", self.motor_noise_std)
+        require_nonnegative("operator.motor_noise_fraction", self.motor_noise_fraction)
+        require_positive("operator.max_force", self.max_force)
+        require_positive("operator.prior_position_std", self.prior_position_std)
+        require_positive("operator.prior_velocity_std", self.prior_velocity_std)
+
+    @classmethod
+    def from_config(cls, source: str | Path = "follower/operator", section: str = "operator") -> OperatorParams:
+        data = load_toml(source)
+        return build(cls, data.get(section, {}), f"{source} [{section}]")
+
+
+class GroundTruthPhases:
+    """The task's phases advanced from the true state: the next phase starts once the robot is
+    within the current phase's tolerance of its reference (clock-free)."""
+
+    def __init__(self, phases: TaskPhases, model: TeleopModel) -> None:
+        self.phases = phases
+        self.model = model
+        self.index = 0
+        self.entered_at: list[float | None] = [0.0] + [None] * (len(phases.phases) - 1)
+        self.completed_at: float | None = None
+
+    @property
+    def current(self) -> str:
+        return self.phases.phases[self.index].name
+
+    @property
+    def done(self) -> bool:
+        """True once the last phase's reference has been reached."""
+        return self.completed_at is not None
+
+    def target_for(self, phase: str, targets: dict[str, np.ndarray] | np.ndarray) -> np.ndarray:
+        """The task target a phase refers to: ``targets["pick"]`` or ``targets["place"]`` (an
+        array stands for both)."""
+        if isinstance(targets, dict):
+            return np.asarray(targets[self.phases[phase].target], dtype=float)
+        return np.asarray(targets, dtype=float)
+
+    def reference(self, phase: str, targets: dict[str, np.ndarray] | np.ndarray) -> np.ndarray:
+        """The robot position the phase aims at: its target plus the phase offset."""
+        spec = self.phases[phase]
+        offset = np.zeros(self.model.n)
+        k = min(len(spec.reference_offset), self.model.n)
+        offset[:k] = spec.reference_offset[:k]
+        return self.target_for(phase, targets) + offset
+
+    def update(self, robot_position: np.ndarray, targets: dict[str, np.ndarray] | np.ndarray, t: float) -> str:
+        """Advance if the current phase's reference is reached (within its tolerance); returns
+        the phase in force."""
+        spec = self.phases.phases[self.index]
+        err = np.linalg.norm((robot_position - self.reference(spec.name, targets))[: min(self.model.n, 3)])
+        if err <= spec.tolerance:
+            if self.index + 1 < len(self.phases.phases):
+                self.index += 1
+                self.entered_at[self.index] = t
+            elif self.completed_at is None:
+                self.completed_at = t
+        return self.current
+
+
+class FollowerOperator:
+    """LQG on the EKF belief, with reaction delay and motor noise.
+
+    ``model`` is the operator's *internal* model (it may differ from the world's: that is the
+    model mismatch the studies sweep); ``gains`` were derived for it (checked)."""
+
+    def __init__(
+        self,
+        model: TeleopModel,
+        observation: ObservationModel,
+        gains: GainSet,
+        params: OperatorParams,
+        rng: np.random.Generator,
+        x0: np.ndarray,
+        theta: np.ndarray,
+        phi: np.ndarray | None = None,
+    ) -> None:
+        if gains.params.fingerprint() != model.params.fingerprint():
+            diffs = gains.params.differences(model.params)
+            raise ParameterError("gains were derived for a different operator model: " + "; ".join(diffs))
+        self.model = model
+        self.observation = observation
+        self.gains = gains
+        self.params = params
+        self.rng = rng
+        self._design = design_model(model.params)
+        dt = model.params.dt
+        steps = params.reaction_delay / dt
+        if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+            raise ParameterError(
+                f"operator.reaction_delay = {params.reaction_delay} s is not a whole number of steps of dt = {dt} s"
+            )
+        self.reaction_steps = int(round(steps))
+        cov = self._prior_cov()
+        self.belief = BeliefEKF(model, observation, np.asarray(x0, dtype=float), cov, theta, phi)
+        hold = model.holding_force(np.asarray(x0, dtype=float), theta)
+        self._pending: collections.deque[np.ndarray] = collections.deque([hold] * self.reaction_steps)
+        self.last_command = hold
+        self.last_alpha = 1.0
+
+    def _prior_cov(self) -> np.ndarray:
+        lay, p = self.model.layout, self.params
+        var = np.zeros(self.model.nx)
+        for name in ("handle_position", "robot_position", "handle_history", "robot_history"):
+            var[lay[name]] = p.prior_position_std**2
+        for name in ("handle_velocity", "robot_velocity"):
+            var[lay[name]] = p.prior_velocity_std**2
+        return np.diag(var)
+
+    def command(self, theta: np.ndarray, phase: str, target: np.ndarray) -> np.ndarray:
+        """The intended force for the current belief: u_ref - alpha K (mu - x_ref), clamped."""
+        th = np.array(theta, dtype=float)
+        th[4:] = target
+        x_ref, u_ref, k = self._reference(phase, th)
+        alpha = 1.0
+        if self.params.uncertainty_scaling:
+            var = float(np.mean(self.belief.variance_of("robot_position")))
+            alpha = self.gains.phases.uncertainty.factor(var)
+        self.last_alpha = alpha
+        u = u_ref - alpha * (k @ (self.belief.mean - x_ref))
+        return np.clip(u, -self.params.max_force, self.params.max_force)
+
+    def _reference(self, phase: str, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x_ref, u_ref, K) of a phase at theta (whose target entries are set), recomputed only
+        when the phase or theta changes."""
+        key = (phase, theta.tobytes())
+        if getattr(self, "_ref_key", None) != key:
+            spec = self.gains.phases[phase]
+            x_ref, u_ref = phase_reference(self._design, theta, spec, theta[4:])
+            self._ref = (x_ref, u_ref, self.gains.gain(phase, theta))
+            self._ref_key = key
+        return self._ref
+
+    def act(self, y: np.ndarray, theta: np.ndarray, phi: np.ndarray, phase: str, target: np.ndarray) -> np.ndarray:
+        """One control step: fuse y, choose the force, apply it after the reaction delay with
+        motor noise, and predict the belief with the executed (intended) force."""
+        self.belief.theta = np.asarray(theta, dtype=float).copy()
+        self.belief.phi = np.asarray(phi, dtype=float).copy()
+        self.belief.update(y)
+        u_cmd = self.command(theta, phase, target)
+        if self.reaction_steps:
+            self._pending.append(u_cmd)
+            u_exec = self._pending.popleft()
+        else:
+            u_exec = u_cmd
+        std = self.params.motor_noise_std + self.params.motor_noise_fraction * np.abs(u_exec)
+        u_applied = u_exec + std * self.rng.standard_normal(u_exec.shape)
+        self.belief.predict(u_exec)  # efference copy: the operator knows what it meant to do
+        self.last_command = u_exec
+        return u_applied

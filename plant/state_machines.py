@@ -458,6 +458,8 @@ def supervisor_transition(
         off = [i for i in _ALL if lo[i] is not _L_engaged]
         if not off:
             return _STAY[prev]
+        # a device that refused engagement is still in awaiting_engagement: settle back there;
+        # devices that did engage return to it (or re-align if they left the origin pose)
         if all(lo[i] is _L_awaiting_engagement for i in off):
             return _go(_G_awaiting_engagement, f"settled back: engaged rejected by {_states(off, lo)}", None)
         return _go(_G_standby, f"settled back: engaged rejected by {_states(off, lo)}", None)
@@ -656,14 +658,29 @@ def device_transition(current: LocalState, inputs: DeviceInputs) -> LocalDecisio
         if inputs.at_home:
             return LocalDecision(_L_awaiting_engagement, "home pose reached")
         return _NO_CHANGE[current]
-    if current is _L_awaiting_engagement and req in (None, _G_awaiting_engagement) and not inputs.at_origin:
-        return LocalDecision(_L_handshake, "origin pose left: re-aligning")
+    if current is _L_awaiting_engagement and not inputs.at_origin:
+        # local awaiting_engagement always means "at the origin pose as of this tick"
+        if req is None or req is _G_awaiting_engagement:
+            return LocalDecision(_L_handshake, "origin pose left: re-aligning")
+        if req is _G_engaged:
+            return LocalDecision(_L_handshake, "engaged rejected (not at the origin pose): re-aligning", req)
+        if req is _G_handshake:
+            return LocalDecision(_L_handshake, "handshake requested away from the origin pose")
+    elif current is _L_awaiting_engagement and (
+        (req is _G_handshake and inputs.at_origin) or (req is _G_home and inputs.at_home)
+    ):
+        # already at the pose the request would move to: the report stands until the
+        # supervisor's progress rule moves on (no handshake/home <-> awaiting chatter)
+        return _NO_CHANGE[current]
     if req is None:
         return _NO_CHANGE[current]
     # -- follow the request ------------------------------------------------------------------
     target = LocalState(req.value)
     if target is current:
         return _NO_CHANGE[current]
+    if current is _L_engaged and target is _L_awaiting_engagement and not inputs.at_origin:
+        # settle-back after another device refused engagement, but this one has moved
+        return LocalDecision(_L_handshake, "awaiting_engagement requested away from the origin pose: re-aligning")
     if target in _REQUEST_EDGES[current]:
         veto = _guard(current, target, inputs)
         if veto is None:

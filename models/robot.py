@@ -53,7 +53,7 @@ import math
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -523,12 +523,14 @@ def add_panda(
     armature: Sequence[float] | None = None,
     damping: Sequence[float] | None = None,
     actuators: bool = True,
+    geoms: bool = True,
 ) -> Any:
     """Add the Panda (arm, hand, fingers) from the URDF to an ``mujoco.MjSpec``.
 
     The base ``panda_link0`` is a joint-less body (welded) under ``parent`` (default the world
     body) at ``T_parent_base`` (default the mount's T_WB). ``armature`` / ``damping`` override
-    the ``[mujoco]`` values (the cross-engine tests pass zeros). Returns the base body.
+    the ``[mujoco]`` values (the cross-engine tests pass zeros). ``geoms=False`` leaves out the
+    collision/visual geometry (dynamics-only model; inertias are explicit). Returns the base.
     """
     import mujoco
 
@@ -549,6 +551,8 @@ def add_panda(
     spec.compiler.boundinertia = 0.0
 
     def add_geoms(body: Any, link: _Link) -> None:
+        if not geoms:
+            return
         finger = "finger" in link.name
         for k, g in enumerate(link.collisions):
             pos, quat = _pos_quat(g.T)
@@ -749,7 +753,7 @@ def build_platform_spec(
 ) -> Any:
     """An ``MjSpec`` of the whole avatar platform: table ({W}), wall, arm at T_WB, pan-tilt head
     (if the mount has one) and the perception camera. ``environment=False`` gives the bare arm
-    (used by :class:`MujocoArm`). Options: ``[mujoco]`` timestep, implicitfast integrator,
+    without geometry (the dynamics model of :class:`MujocoArm`). Options: ``[mujoco]`` timestep, implicitfast integrator,
     elliptic friction cones."""
     import mujoco
 
@@ -762,7 +766,7 @@ def build_platform_spec(
     spec.option.impratio = config.mujoco.impratio
     spec.visual.global_.offwidth = max(config.perception_camera.width, 640)
     spec.visual.global_.offheight = max(config.perception_camera.height, 480)
-    add_panda(spec, config, armature=armature, damping=damping)
+    add_panda(spec, config, armature=armature, damping=damping, geoms=environment)
     if environment:
         add_table_and_mount(spec, config)
         if config.active_mount.head is not None:
@@ -777,13 +781,12 @@ def build_platform_spec(
 # --------------------------------------------------------------------------------------------
 
 
-@dataclasses.dataclass(frozen=True)
-class ArmTerms:
+class ArmTerms(NamedTuple):
     """Kinematic and dynamic terms at one state (world frame {W}, SI units).
 
     ``ee_pose`` (4, 4) T_W_ee; ``jacobian`` (6, 7) world-aligned, linear rows first;
     ``mass_matrix`` (7, 7) [kg m^2]; ``gravity`` (7,) g(q) [N m]; ``coriolis`` (7,)
-    C(q, qd) qd [N m]. ``M qdd + coriolis + gravity = tau``.
+    C(q, qd) qd [N m]. ``M qdd + coriolis + gravity = tau``. Fresh arrays on every call.
     """
 
     ee_pose: np.ndarray
@@ -875,7 +878,8 @@ class PinocchioArm(_ArmBase):
         arm_v = [model.joints[model.getJointId(n)].idx_v for n in ARM_JOINTS]
         if arm_v != list(range(7)):  # pragma: no cover - URDF order
             raise ConfigError(f"unexpected pinocchio joint order {arm_v}")
-        self._finger_q = [model.joints[model.getJointId(n)].idx_q for n in FINGER_JOINTS]
+        if [model.joints[model.getJointId(n)].idx_q for n in FINGER_JOINTS] != [7, 8]:  # pragma: no cover
+            raise ConfigError("unexpected pinocchio finger order")
         arm = model.armature.copy()
         arm[:7] = self.armature
         model.armature = arm
@@ -888,23 +892,22 @@ class PinocchioArm(_ArmBase):
 
     def terms(self, q: np.ndarray, qd: np.ndarray | None = None, finger: float | None = None) -> ArmTerms:
         pin, model, data = self._pin, self.model, self.data
-        qf = self._q
-        qf[:7] = _arm_vector(q, "q")
-        qf[self._finger_q] = self.default_finger if finger is None else self._check_finger(finger)
-        v = self._v
-        v[:7] = 0.0 if qd is None else _arm_vector(qd, "qd")
+        if np.shape(q) != (7,) or (qd is not None and np.shape(qd) != (7,)):
+            _arm_vector(q, "q"), _arm_vector(q if qd is None else qd, "qd")  # raises, naming it
+        qf, v = self._q, self._v
+        qf[:7] = q
+        qf[7:9] = self.default_finger if finger is None else self._check_finger(finger)
+        if qd is None:
+            v[:7] = 0.0
+        else:
+            v[:7] = qd
         # computeAllTerms: FK, joint Jacobians, M (CRBA, with armature), nle = C v + g
         pin.computeAllTerms(model, data, qf, v)
-        g = pin.computeGeneralizedGravity(model, data, qf)
-        pin.updateFramePlacement(model, data, self._fid)
+        g = pin.computeGeneralizedGravity(model, data, qf)[:7]
+        X = pin.updateFramePlacement(model, data, self._fid)
         J = pin.getFrameJacobian(model, data, self._fid, self._LWA)
-        return ArmTerms(
-            ee_pose=data.oMf[self._fid].homogeneous,
-            jacobian=J[:, :7],
-            mass_matrix=data.M[:7, :7].copy(),
-            gravity=g[:7].copy(),
-            coriolis=data.nle[:7] - g[:7],
-        )
+        # data.M is a view into pinocchio's Data: copy, so results survive the next call
+        return ArmTerms(X.homogeneous, J[:, :7], data.M[:7, :7].copy(), g, data.nle[:7] - g)
 
 
 class MujocoArm(_ArmBase):
@@ -936,42 +939,46 @@ class MujocoArm(_ArmBase):
         self._vadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in ARM_JOINTS])
         if list(self._qadr) != list(range(7)) or list(self._vadr) != list(range(7)):  # pragma: no cover
             raise ConfigError("unexpected MuJoCo joint order")
-        self._fq = np.array([m.jnt_qposadr[m.joint(n).id] for n in FINGER_JOINTS])
+        fq = [m.jnt_qposadr[m.joint(n).id] for n in FINGER_JOINTS]
+        if fq != [7, 8]:  # pragma: no cover
+            raise ConfigError("unexpected MuJoCo finger order")
         self._site = m.site(EE_FRAME).id
         self._M = np.zeros((m.nv, m.nv))
         self._jac = np.zeros((6, m.nv))
         self._jcom = np.zeros((3, m.nv))
         self._bias = np.zeros(m.nv)
-        self._mass = float(m.body_subtreemass[0])
-        self._grav = np.array(m.opt.gravity)
+        # -(total mass) * gravity vector: g(q) = J_com^T (-m g_vec), see terms()
+        self._mg = -float(m.body_subtreemass[0]) * np.array(m.opt.gravity)
+        # views into MjData, taken once (each attribute access costs a view construction)
+        self._qpos, self._qvel = self.data.qpos, self.data.qvel
+        self._xpos, self._xmat = self.data.site_xpos[self._site], self.data.site_xmat[self._site]
+        mj = mujoco
+        self._stages = (mj.mj_kinematics, mj.mj_comPos, mj.mj_crb, mj.mj_comVel)
 
     def terms(self, q: np.ndarray, qd: np.ndarray | None = None, finger: float | None = None) -> ArmTerms:
         mj, m, d = self._mj, self.model, self.data
-        d.qpos[:7] = _arm_vector(q, "q")
-        d.qpos[self._fq] = self.default_finger if finger is None else self._check_finger(finger)
-        d.qvel[:] = 0.0
-        if qd is not None:
-            d.qvel[:7] = _arm_vector(qd, "qd")
-        mj.mj_kinematics(m, d)
-        mj.mj_comPos(m, d)
-        mj.mj_crb(m, d)
-        mj.mj_comVel(m, d)
+        if np.shape(q) != (7,) or (qd is not None and np.shape(qd) != (7,)):
+            _arm_vector(q, "q"), _arm_vector(q if qd is None else qd, "qd")  # raises, naming it
+        self._qpos[:7] = q
+        self._qpos[7:9] = self.default_finger if finger is None else self._check_finger(finger)
+        if qd is None:
+            self._qvel[:] = 0.0
+        else:
+            self._qvel[:7] = qd
+        for stage in self._stages:
+            stage(m, d)
         mj.mj_rne(m, d, 0, self._bias)  # c(q, qd) + g(q)
         mj.mj_fullM(m, d, self._M)
-        mj.mj_jacSite(m, d, self._jac[:3], self._jac[3:], self._site)
+        jac = self._jac
+        mj.mj_jacSite(m, d, jac[:3], jac[3:], self._site)
         # g(q) = -sum_b m_b J_com_b^T g_vec = -(total mass) J_subtree_com(world)^T g_vec
         mj.mj_jacSubtreeCom(m, d, self._jcom, 0)
-        grav = -self._mass * (self._grav @ self._jcom[:, :7])
-        T = np.eye(4)
-        T[:3, :3] = d.site_xmat[self._site].reshape(3, 3)
-        T[:3, 3] = d.site_xpos[self._site]
-        return ArmTerms(
-            ee_pose=T,
-            jacobian=self._jac[:, :7].copy(),
-            mass_matrix=self._M[:7, :7].copy(),
-            gravity=grav,
-            coriolis=self._bias[:7] - grav,
-        )
+        grav = self._mg @ self._jcom[:, :7]
+        T = np.empty((4, 4))
+        T[:3, :3] = self._xmat.reshape(3, 3)
+        T[:3, 3] = self._xpos
+        T[3] = (0.0, 0.0, 0.0, 1.0)
+        return ArmTerms(T, jac[:, :7].copy(), self._M[:7, :7].copy(), grav, self._bias[:7] - grav)
 
 
 class DrakeArm(_ArmBase):

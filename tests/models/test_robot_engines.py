@@ -125,6 +125,15 @@ def test_gravity_is_the_gradient_of_potential_energy(engines_zero_armature) -> N
     np.testing.assert_allclose(num, arm.gravity(q), atol=1e-6)
 
 
+def test_results_are_fresh_arrays_that_survive_the_next_call(engines_zero_armature) -> None:
+    for arm in engines_zero_armature.values():
+        first = arm.terms(np.zeros(7))
+        kept = [np.array(x, copy=True) for x in first]
+        arm.terms(np.full(7, 0.3), np.ones(7))
+        for a, b in zip(kept, first):
+            assert np.array_equal(a, b), arm.engine
+
+
 def test_end_effector_frame_has_the_same_name_in_all_three(engines_zero_armature) -> None:
     e = engines_zero_armature
     assert e["pinocchio"].model.existFrame(R.EE_FRAME)

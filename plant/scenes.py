@@ -83,6 +83,7 @@ class SceneOptions:
     """Scene-building options (not task data)."""
 
     ring_segments: int = 16  # boxes per hole ring
+    gear_disc_segments: int = 8  # boxes of a gear's disc (its bore is also the hub's 16-gon)
     fixture_wall: float = 0.012  # [m] largest ring wall of a fixture hole
     layout_margin: float = 0.012  # [m] least gap between part footprints when randomising
     max_layout_tries: int = 2000
@@ -93,8 +94,9 @@ class SceneOptions:
     driver_mass: float = 2.0  # [kg] driver carriage (~ the Panda hand's effective mass)
 
     def __post_init__(self) -> None:
-        if not 8 <= self.ring_segments <= 64:
-            raise ParameterError(f"ring_segments = {self.ring_segments} must be in [8, 64]")
+        for name in ("ring_segments", "gear_disc_segments"):
+            if not 8 <= getattr(self, name) <= 64:
+                raise ParameterError(f"{name} = {getattr(self, name)} must be in [8, 64]")
         require_positive("fixture_wall", self.fixture_wall)
         require_range("layout_margin", self.layout_margin, 0.0, 0.1)
         if self.max_layout_tries < 1:
@@ -585,7 +587,8 @@ def build_gearbox_scene(
         h = g.total_height
         # inertia of disc + hub as one annulus of the mean radius (a 3D-printed part)
         body = _add_free_part(spec, g.name, layout.pose(g.name, 0.0), g.mass, _cylinder_inertia(g.mass, r_out, r_bore, h), h / 2)
-        add_ring(body, f"{g.name}_disc", r_bore, r_out, 0.0, g.thickness, segments=options.ring_segments,
+        # the disc lies on the table: fewer, wider boxes (a box-box pair makes up to 4 contacts)
+        add_ring(body, f"{g.name}_disc", r_bore, r_out, 0.0, g.thickness, segments=options.gear_disc_segments,
                  friction=task.friction, rgba=_PART_RGBA["gear"], options=options, condim=options.part_condim)
         add_ring(body, f"{g.name}_hub", r_bore, r_hub, g.thickness, g.hub_height, segments=options.ring_segments,
                  friction=task.friction, rgba=_PART_RGBA["gear"], options=options, condim=options.part_condim)

@@ -16,6 +16,7 @@ Usage: ``python benchmarks/scene_step.py [--quick]``. The last line is one JSON 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import statistics
 import time
@@ -127,12 +128,11 @@ def main() -> None:
     print(f"faster engine for the 1 kHz controller: {fastest}")
 
     import pinocchio
-    import pydrake
 
     versions = {
         "mujoco": mujoco.__version__,
         "pinocchio": pinocchio.__version__,
-        "drake": getattr(pydrake, "__version__", "unknown"),
+        "drake": importlib.metadata.version("drake"),
         "numpy": np.__version__,
     }
     record = {

@@ -40,8 +40,10 @@ Deliberate differences between the engines (everything else agrees to 1e-8, see
   visuals. Robot geoms collide with the environment but not with each other (contype 2,
   conaffinity 1; environment geoms use contype 1, conaffinity 3).
 
-Which engine is faster: see ``benchmarks/scene_step.py`` (figures ``dyn_mujoco_us``,
-``dyn_pinocchio_us``, ``dyn_drake_us``).
+Which engine is faster: ``benchmarks/scene_step.py`` (figures ``dyn_mujoco_us``,
+``dyn_pinocchio_us``, ``dyn_drake_us``). On the 2-core development machine one full
+``terms(q, qd)`` call takes ~22 us with Pinocchio, ~29 us with MuJoCo and ~75-140 us with Drake,
+so Pinocchio is the default engine for the 1 kHz controller; both fit the 1 ms budget.
 """
 
 from __future__ import annotations

@@ -325,3 +325,28 @@ def test_bad_scene_inputs_are_refused() -> None:
     scene = S.build_arm_scene()
     with pytest.raises(ParameterError, match="unknown part name"):
         scene.part_pose("gear_large")
+
+
+@pytest.mark.slow
+def test_cameras_render_the_workspace() -> None:
+    """Offscreen render (MUJOCO_GL=egl/osmesa) of the perception and head cameras: the overhead
+    view is mostly table, the head view changes when the head tilts."""
+    scene = S.build_gearbox_scene()
+    try:
+        renderer = mujoco.Renderer(scene.model, 240, 320)
+    except Exception as exc:  # no GL context on this machine
+        pytest.skip(f"no offscreen OpenGL: {exc}")
+    renderer.update_scene(scene.data, camera=R.PERCEPTION_CAMERA)
+    top = renderer.render().astype(float)
+    table_rgb = np.array([0.75, 0.65, 0.5]) * 255
+    centre = top[100:140, 60:120].reshape(-1, 3).mean(axis=0)
+    # lighting scales brightness; the hue is the table's (cosine similarity of RGB directions)
+    assert centre @ table_rgb / (np.linalg.norm(centre) * np.linalg.norm(table_rgb)) > 0.99
+    renderer.update_scene(scene.data, camera=R.HEAD_CAMERA)
+    level = renderer.render().astype(float)
+    scene.data.qpos[scene.head_qadr[1]] = 0.8  # look down at the table
+    mujoco.mj_forward(scene.model, scene.data)
+    renderer.update_scene(scene.data, camera=R.HEAD_CAMERA)
+    down = renderer.render().astype(float)
+    assert np.abs(down - level).mean() > 10.0
+    renderer.close()

@@ -181,8 +181,9 @@ class DynamicChannel:
                 rejected[act.name] = reasons
         return np.array(allowed, dtype=bool), rejected, outcomes
 
-    def step(self, snapshot: TaskSnapshot, trial_done: bool = False) -> DynamicStep:
-        """Process one snapshot: update features, score/close the episode, maybe decide.
+    def step(self, snapshot: TaskSnapshot, trial_done: bool = False, decide: bool = True) -> DynamicStep:
+        """Process one snapshot: update features, score/close the episode and, if ``decide``
+        and no episode is running, start a new one.
         Raises :class:`~teleonudge.bandit.features.FeatureError` on unusable input (the
         caller falls back)."""
         t = float(snapshot.t)
@@ -214,7 +215,7 @@ class DynamicChannel:
                 diag["episode_end"] = reason
                 if record is not None:
                     diag["episode_reward"] = record.reward
-        if trial_done or self.episode is not None or phase not in self.config.dynamic.phases:
+        if not decide or trial_done or self.episode is not None or phase not in self.config.dynamic.phases:
             if phase not in self.config.dynamic.phases:
                 diag["inactive"] = f"phase {phase!r} has no dynamic action set"
             self.current = current

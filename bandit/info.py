@@ -313,9 +313,10 @@ class InfoChannel:
         self.pending = [p for p in self.pending if p not in due]
         return [r for r in (self._score(p, t) for p in due) if r is not None]
 
-    def step(self, snapshot: TaskSnapshot, effort_n: float = 0.0, trial_done: bool = False) -> InfoStep:
-        """Process one snapshot (see module docstring). Raises ``FeatureError`` on unusable
-        input (the caller falls back)."""
+    def step(self, snapshot: TaskSnapshot, effort_n: float = 0.0, trial_done: bool = False,
+             decide: bool = True) -> InfoStep:
+        """Process one snapshot (see module docstring); issue a cue only if ``decide``.
+        Raises ``FeatureError`` on unusable input (the caller falls back)."""
         t = float(snapshot.t)
         phase = snapshot.phase
         self.ledger.advance(t)
@@ -329,7 +330,7 @@ class InfoChannel:
             diag["clipped"] = list(fv.clipped)
         if records:
             diag["rewards"] = {r.action: r.reward for r in records}
-        if spec is None or trial_done:
+        if spec is None or trial_done or not decide:
             if spec is None:
                 diag["inactive"] = f"phase {phase!r} has no informational cue set"
             return InfoStep(frozenset(a.cue for a in self.ledger.active), None, diag, tuple(records))

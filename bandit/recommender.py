@@ -96,10 +96,10 @@ class _ChannelRecommender:
             return f"snapshot time {snapshot.t} went backwards (previous {self._last_t})"
         return None
 
-    def _process(self, snapshot: TaskSnapshot, trial_done: bool = False):
-        dyn = self.dynamic.step(snapshot, trial_done=trial_done)
+    def _process(self, snapshot: TaskSnapshot, trial_done: bool = False, decide: bool = True):
+        dyn = self.dynamic.step(snapshot, trial_done=trial_done, decide=decide)
         effort = dyn.diagnostics.get("features", {}).get("effort_n", 0.0)
-        info = self.info.step(snapshot, effort_n=effort, trial_done=trial_done)
+        info = self.info.step(snapshot, effort_n=effort, trial_done=trial_done, decide=decide)
         self._last_t = float(snapshot.t)
         self._fallen_back = False
         return dyn, info
@@ -122,7 +122,8 @@ class _ChannelRecommender:
 
     def observe(self, outcome: Outcome) -> None:
         """Credit ``outcome.events`` to open cue windows and fold in ``outcome.snapshot``
-        (once per snapshot time; an unusable one triggers the fallback)."""
+        (once per snapshot time; an unusable one triggers the fallback). Observing never
+        issues anything: new actions are chosen only in :meth:`decide`."""
         snap = outcome.snapshot
         t = float(snap.t) if np.isfinite(snap.t) else None
         if t is not None:
@@ -133,7 +134,7 @@ class _ChannelRecommender:
             return
         if outcome.trial_done or self._last_t is None or snap.t > self._last_t:
             try:
-                self._process(snap, trial_done=outcome.trial_done)
+                self._process(snap, trial_done=outcome.trial_done, decide=False)
             except FeatureError as exc:
                 self._fallback(snap, f"unusable snapshot: {exc}")
                 return

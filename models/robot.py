@@ -164,7 +164,8 @@ def _vec(field: str, value: Sequence[float], n: int) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class HeadConfig:
-    """Pan-tilt head (3.3.3): pan about {W} z, tilt about the pan link's y."""
+    """Pan-tilt head (3.3.3): pan about {W} z (positive = left), tilt about the pan link's -y
+    (positive = look up, the sign plant/head.py uses for the HMD pitch)."""
 
     pan_xyz: tuple[float, float, float] = (-0.30, 0.56, 0.82)  # [m] in {W}
     tilt_offset: tuple[float, float, float] = (0.0, 0.0, 0.06)  # [m] in the pan link
@@ -688,7 +689,7 @@ def add_head(spec: Any, head: HeadConfig) -> Any:
     tilt.mass = head.link_masses[1]
     tilt.fullinertia = [2e-3, 2e-3, 2e-3, 0, 0, 0]
     tilt.explicitinertial = True
-    jt = tilt.add_joint(name=HEAD_JOINTS[1], type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 1, 0], range=list(head.tilt_range))
+    jt = tilt.add_joint(name=HEAD_JOINTS[1], type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, -1, 0], range=list(head.tilt_range))
     jt.limited = mujoco.mjtLimited.mjLIMITED_TRUE
     jt.armature, jt.damping = head.armature, [head.damping, 0.0, 0.0]
     g = tilt.add_geom(name="head_shell", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.05, 0.07, 0.05], pos=[0.02, 0, 0.03])

@@ -344,7 +344,7 @@ def test_cameras_render_the_workspace() -> None:
     assert centre @ table_rgb / (np.linalg.norm(centre) * np.linalg.norm(table_rgb)) > 0.99
     renderer.update_scene(scene.data, camera=R.HEAD_CAMERA)
     level = renderer.render().astype(float)
-    scene.data.qpos[scene.head_qadr[1]] = 0.8  # look down at the table
+    scene.data.qpos[scene.head_qadr[1]] = -0.8  # look down at the table (positive tilt = up)
     mujoco.mj_forward(scene.model, scene.data)
     renderer.update_scene(scene.data, camera=R.HEAD_CAMERA)
     down = renderer.render().astype(float)

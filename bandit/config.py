@@ -96,10 +96,12 @@ def _check_features(field: str, names: tuple[str, ...], allowed: tuple[str, ...]
         raise ParameterError(f"{field}: features must be unique, got {list(names)}")
 
 
-def _check_taus(field: str, taus: Mapping[str, float], features: tuple[str, ...]) -> None:
-    bad = sorted(set(taus) - set(features))
+def _check_taus(field: str, taus: Mapping[str, float], known: tuple[str, ...]) -> None:
+    # filters may be set for any known feature, used in x or not: the dynamic reward
+    # (eq. 4.33) uses the filtered prog_n, prog_dot_n and effort_n either way
+    bad = sorted(set(taus) - set(known) | ({"bias"} & set(taus)))
     if bad:
-        raise ParameterError(f"{field}: filter(s) for unused feature(s) {bad}; features: {list(features)}")
+        raise ParameterError(f"{field}: no such filtered feature(s) {bad}; allowed: {[k for k in known if k != 'bias']}")
     for k, v in taus.items():
         require_nonnegative(f"{field}.{k}", v)
 
@@ -195,7 +197,7 @@ class DynamicConfig:
 
     def __post_init__(self) -> None:
         _check_features("dynamic.features", self.features, DYNAMIC_FEATURES)
-        _check_taus("dynamic.filters", self.filters, self.features)
+        _check_taus("dynamic.filters", self.filters, DYNAMIC_FEATURES)
         require_positive("dynamic.episode_duration", self.episode_duration)
         bad = sorted(set(self.cooldowns) - set(DYNAMIC_PARAMETERS))
         if bad:
@@ -308,7 +310,7 @@ class InfoConfig:
 
     def __post_init__(self) -> None:
         _check_features("info.features", self.features, INFO_FEATURES)
-        _check_taus("info.filters", self.filters, self.features)
+        _check_taus("info.filters", self.filters, INFO_FEATURES)
         require_nonnegative("info.threshold", self.threshold)
         require_nonnegative("info.cost_weight", self.cost_weight)
         require_nonnegative("info.repeat_cooldown", self.repeat_cooldown)

@@ -18,6 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 
 from teleonudge.models.config import ParameterError
 from teleonudge.models.observation import ObservationModel
@@ -79,19 +80,17 @@ def ekf_update(
     innovation = y - h(mean)
     cp = c @ cov
     s = cp @ c.T + r
-    s = 0.5 * (s + s.T)
     try:
-        chol = np.linalg.cholesky(s)
+        factor = scipy.linalg.cho_factor(s, lower=True, check_finite=False)
     except np.linalg.LinAlgError as exc:
         raise ParameterError("innovation covariance S = C P C^T + R is not positive definite (check R)") from exc
-    # one triangular pass for both S^-1 C P and the whitened innovation
-    w = np.linalg.solve(chol, np.column_stack([cp, innovation]))
-    gain = np.linalg.solve(chol.T, w[:, :-1]).T  # K = P C^T S^-1
-    white = w[:, -1]
+    # one solve for both S^-1 C P (-> K = P C^T S^-1, S symmetric) and S^-1 innovation
+    w = scipy.linalg.cho_solve(factor, np.column_stack([cp, innovation]), check_finite=False)
+    gain = w[:, :-1].T
     i_kc = np.eye(cov.shape[0]) - gain @ c
     post = i_kc @ cov @ i_kc.T + gain @ r @ gain.T
-    nis = float(white @ white)
-    logdet = 2.0 * float(np.sum(np.log(np.diag(chol))))
+    nis = float(innovation @ w[:, -1])
+    logdet = 2.0 * float(np.sum(np.log(np.diag(factor[0]))))
     loglik = -0.5 * (nis + logdet + innovation.size * _LOG_2PI)
     return UpdateResult(mean + gain @ innovation, 0.5 * (post + post.T), innovation, s, gain, nis, loglik)
 
@@ -181,10 +180,10 @@ class BeliefEKF:
             self.cov,
             np.asarray(u, dtype=float),
             lambda x, v: self.model.step(x, v, th),
-            lambda x, v: self.model.jacobians(x, v, th)[0],
+            lambda x, v: self.model.state_jacobian(x, v, th),
             self.process_noise(),
         )
-        self.mean_prior, self.cov_prior = self.mean.copy(), self.cov.copy()
+        self.mean_prior, self.cov_prior = self.mean, self.cov  # arrays are replaced, never mutated
 
     def update(self, y: np.ndarray) -> UpdateResult:
         """Fuse an observation y (ny,), with R evaluated at the prior mean."""
@@ -205,7 +204,7 @@ class BeliefEKF:
             r,
         )
         self.mean, self.cov = res.mean, res.cov
-        self.mean_post, self.cov_post = res.mean.copy(), res.cov.copy()
+        self.mean_post, self.cov_post = res.mean, res.cov
         self.last_update = res
         return res
 

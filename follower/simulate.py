@@ -33,6 +33,7 @@ class FollowerTrial:
     phase_names: tuple[str, ...]
     phase_entered_at: tuple[float | None, ...]
     completed_at: float | None
+    observer_phase: tuple[str, ...] = ()
 
 
 def simulate_follower(
@@ -50,18 +51,31 @@ def simulate_follower(
     observation: ObservationParams | None = None,
     process_noise: bool = True,
     stop_when_done: bool = True,
+    follower_phases: str = "truth",
+    observer=None,
 ) -> FollowerTrial:
     """Run the follower from rest (handle at ``start_handle``, default its origin) through the
     task's phases (ground truth) for at most ``duration`` seconds. ``target`` is the task
     target in {B}, or ``{"pick": ..., "place": ...}`` for pick-and-place phases; guidance
     (theta's target) points at the current phase's target. ``operator_params`` is the
-    operator's internal model (default: the world's, model-matched)."""
+    operator's internal model (default: the world's, model-matched).
+
+    ``follower_phases``: "truth" — the operator switches phase when the true robot reaches the
+    phase reference; "belief" — when its *belief* says so (the operator's own judgement, which
+    can be early or late). ``observer``: an object with ``update(belief_mean, targets) ->
+    phase`` (e.g. :class:`~teleonudge.follower.phase_inference.HsmmPhaseSource`) run alongside,
+    as a recommender would, whose estimates are recorded in ``observer_phase``. The ground
+    truth is tracked in every case for labels and completion."""
     world_model = TeleopModel(world_params)
     op_model = world_model if operator_params is None else TeleopModel(operator_params)
+    observed: list[str] = []
     obs_world = ObservationModel(world_model, observation)
     obs_op = obs_world if op_model is world_model else ObservationModel(op_model, observation)
     assist = assist or AssistParams.base()
+    if follower_phases not in ("truth", "belief"):
+        raise ValueError(f"follower_phases = {follower_phases!r} must be 'truth' or 'belief'")
     truth = GroundTruthPhases(phases, world_model)
+    believed = GroundTruthPhases(phases, op_model if operator_params is not None else world_model)
     first = truth.target_for(truth.current, target)
     theta = world_model.theta(assist, first)
     x0 = world_model.rest_state(theta, start_handle)
@@ -81,6 +95,10 @@ def simulate_follower(
     for k in range(steps):
         phase = truth.update(world.robot_position, target, world.t)
         phase_idx[k] = truth.index
+        if follower_phases == "belief":
+            phase = believed.update(follower.belief.mean[op_model.layout["robot_position"]], target, world.t)
+        if observer is not None:
+            observed.append(observer.update(follower.belief.mean, target))
         goal = truth.target_for(phase, target)
         theta[4:] = goal
         op_theta[4:] = goal
@@ -106,4 +124,5 @@ def simulate_follower(
         phase_names=phases.names,
         phase_entered_at=tuple(truth.entered_at),
         completed_at=truth.completed_at,
+        observer_phase=tuple(observed),
     )

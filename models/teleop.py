@@ -618,6 +618,8 @@ class TeleopModel:
         # low-overhead evaluators of the same Functions (see CompiledFunction)
         self._step_fast = CompiledFunction(self.f_discrete)
         self._jac_fast = CompiledFunction(self.f_jacobians, as_matrix=True)
+        self.f_state_jacobian = ca.Function("f_state_jacobian", [x, u, th], [ca.jacobian(x_next, x)], ["x", "u", "theta"], ["A"])
+        self._jac_x_fast = CompiledFunction(self.f_state_jacobian, as_matrix=True)
         self._out_fast = CompiledFunction(self.f_outputs)
 
     def _energy_expr(self, ops: Ops, x: Any, theta: Any) -> Any:
@@ -670,6 +672,10 @@ class TeleopModel:
         """(df_d/dx (nx, nx), df_d/du (nx, nu), df_d/dtheta (nx, ntheta)) from CasADi."""
         a, b, g = self._jac_fast(x, u, theta)
         return a, b, g
+
+    def state_jacobian(self, x: np.ndarray, u: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """df_d/dx (nx, nx) alone (cheaper than :meth:`jacobians`)."""
+        return self._jac_x_fast(x, u, theta)[0]
 
     def step_batch(self, x: np.ndarray, u: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """The same f_d for a batch with numpy: x (B, nx), u (B, nu), theta (B, ntheta) (or

@@ -425,7 +425,7 @@ class TeleopModel:
 
     # ---- exact zero-order hold for the linear model -------------------------------------
 
-    def _zoh_blocks(self, ops: Ops, theta: Any, group: tuple[int, int]) -> tuple[Any, Any | None]:
+    def _zoh_blocks(self, ops: Ops, theta: Any, group: tuple[int, int]) -> Any:
         """Per-axis exact discretisation matrices of one axis group.
 
         d >= 1: the handle and robot are decoupled within a step; the handle's 2x2 system
@@ -459,18 +459,18 @@ class TeleopModel:
                 [zero, zero, zero, zero, zero],
             ]
         mat = ops.matrix(rows, s_g)
-        return expm_taylor(ops, mat, self._squarings, like=s_g), None
+        return expm_taylor(ops, mat, self._squarings, like=s_g)
 
     def _zoh_blocks_cached(self, ops: Ops, theta: Any, group: tuple[int, int]) -> Any:
         """:meth:`_zoh_blocks`, memoised for numpy batches: rollouts keep theta fixed, and the
         exponential is most of a batched ZOH step's cost. The symbolic path is built once."""
         if not isinstance(ops, NumpyOps):
-            return self._zoh_blocks(ops, theta, group)[0]
+            return self._zoh_blocks(ops, theta, group)
         cache = self.__dict__.setdefault("_zoh_cache", {})
         hit = cache.get(group)
         if hit is not None and hit[0].shape == theta.shape and np.array_equal(hit[0], theta):
             return hit[1]
-        blocks = self._zoh_blocks(ops, theta, group)[0]
+        blocks = self._zoh_blocks(ops, theta, group)
         cache[group] = (np.array(theta, copy=True), blocks)
         return blocks
 

@@ -1,0 +1,231 @@
+"""The MuJoCo plant: a :class:`~teleonudge.plant.scenes.Scene` behind the
+:class:`~teleonudge.plant.interface.Plant` accessors (thesis 3.3.1: "the simulated robot is
+indistinguishable from the real one" for everything above the device loops).
+
+Besides the Plant accessors it offers what the lockstep runtime needs from a simulator:
+``step1``/``step2`` (MuJoCo's split step, so controllers see the kinematics of the state they
+act on), :meth:`MujocoPlant.loop_views` (the arrays and addresses the fused control loop of
+:mod:`teleonudge.plant.teleop` reads), perception through the AprilTag stand-in of
+:mod:`teleonudge.plant.perception` at the camera's frame rate, and offscreen rendering.
+
+**Sleeping.** With ``sleep = true`` (``configs/plant/runtime.toml``) MuJoCo's island sleeping
+is enabled: bodies at rest (the pegs waiting in their rack) stop being integrated and collided
+until something touches them. It halves the cost of the insertion scene (measured in
+benchmarks/plant.py) without changing what the arm and the active peg do.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import mujoco
+import numpy as np
+
+from teleonudge.models import geometry as G
+from teleonudge.models.config import ParameterError
+from teleonudge.models.robot import EE_FRAME, HEAD_CAMERA, HEAD_JOINTS, RobotConfig
+
+from .perception import PerceptionConfig, PoseTracker, SimulatedDetector, default_perception
+from .scenes import Scene
+
+__all__ = ["LoopViews", "MujocoPlant"]
+
+
+class LoopViews(NamedTuple):
+    """Arrays (views into MjModel/MjData) and indices read by the fused control loop."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    qfrc_constraint: np.ndarray
+    ctrl: np.ndarray
+    site_xpos: np.ndarray
+    site_xmat: np.ndarray
+    xanchor: np.ndarray
+    xaxis: np.ndarray
+    subtree_com: np.ndarray
+    subtree_mass: np.ndarray
+    gravity: np.ndarray
+    qadr: np.ndarray
+    vadr: np.ndarray
+    act: np.ndarray
+    jnt_ids: np.ndarray
+    body_ids: np.ndarray
+    site: int
+    model_address: int
+    data_address: int
+
+
+class MujocoPlant:
+    """A MuJoCo scene as a Plant. ``rng`` drives perception noise only."""
+
+    def __init__(self, scene: Scene, rng: np.random.Generator, *, sleep: bool = True,
+                 perception: PerceptionConfig | None = None) -> None:
+        if not scene.with_robot:
+            raise ParameterError("MujocoPlant needs a scene with the robot (with_robot=True)")
+        if not isinstance(rng, np.random.Generator):
+            raise ParameterError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        self.scene = scene
+        self.model = scene.model
+        self.data = scene.data
+        self.robot: RobotConfig = scene.robot
+        m = self.model
+        if sleep:
+            m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+        self.control_dt = float(m.opt.timestep)
+        names = [f"panda_joint{i}" for i in range(1, 8)]
+        self._jnt_ids = np.array([m.joint(n).id for n in names], dtype=np.int64)
+        self._body_ids = np.array([m.jnt_bodyid[j] for j in self._jnt_ids], dtype=np.int64)
+        self._site = int(m.site(EE_FRAME).id)
+        self._head_vadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in HEAD_JOINTS]) if scene.head_qadr.size else np.zeros(0, int)
+        self._head_act = np.array([m.actuator(f"{n}_motor").id for n in HEAD_JOINTS]) if scene.head_qadr.size else np.zeros(0, int)
+        self._jac = np.zeros((6, m.nv))
+        self._camera_id = m.camera(HEAD_CAMERA).id if scene.head_qadr.size else -1
+        self.detector, self.tracker = default_perception(self.robot, rng, perception)
+        self._renderer: Any = None
+
+    # -- stepping -----------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def reset(self) -> None:
+        self.scene.reset()
+        self.tracker.reset()
+
+    def forward(self) -> None:
+        mujoco.mj_forward(self.model, self.data)
+
+    def step1(self) -> None:
+        mujoco.mj_step1(self.model, self.data)
+
+    def step2(self) -> None:
+        mujoco.mj_step2(self.model, self.data)
+
+    def step(self, n: int = 1) -> None:
+        mujoco.mj_step(self.model, self.data, n)
+
+    def loop_views(self) -> LoopViews:
+        m, d = self.model, self.data
+        return LoopViews(
+            d.qpos, d.qvel, d.qfrc_constraint, d.ctrl, d.site_xpos, d.site_xmat, d.xanchor, d.xaxis, d.subtree_com,
+            m.body_subtreemass, m.opt.gravity, self.scene.arm_qadr.astype(np.int64), self.scene.arm_vadr.astype(np.int64),
+            self.scene.arm_act.astype(np.int64), self._jnt_ids, self._body_ids, self._site, m._address, d._address,
+        )
+
+    # -- arm --------------------------------------------------------------------------------
+    def arm_joint_positions(self) -> np.ndarray:
+        return self.data.qpos[self.scene.arm_qadr].copy()
+
+    def arm_joint_velocities(self) -> np.ndarray:
+        return self.data.qvel[self.scene.arm_vadr].copy()
+
+    def arm_joint_torques(self) -> np.ndarray:
+        return self.data.ctrl[self.scene.arm_act].copy()
+
+    def external_joint_torques(self) -> np.ndarray:
+        return self.data.qfrc_constraint[self.scene.arm_vadr].copy()
+
+    def ee_pose(self) -> np.ndarray:
+        return self.scene.ee_pose()
+
+    def ee_jacobian(self) -> np.ndarray:
+        """World-aligned TCP Jacobian (6, 7), linear rows first (valid after forward/step1)."""
+        mujoco.mj_jacSite(self.model, self.data, self._jac[:3], self._jac[3:], self._site)
+        return self._jac[:, self.scene.arm_vadr].copy()
+
+    def ee_twist(self) -> np.ndarray:
+        return self.ee_jacobian() @ self.arm_joint_velocities()
+
+    def ee_external_wrench(self) -> np.ndarray:
+        """Unfiltered, untared estimate (J J^T)^-1 J tau_ext (the loop keeps the filtered one)."""
+        J = self.ee_jacobian()
+        return np.linalg.solve(J @ J.T, J @ self.external_joint_torques())
+
+    def arm_gravity(self) -> np.ndarray:
+        """Model gravity torques g(q) (7,) of the arm (incl. hand and fingers) [N m]."""
+        m, d = self.model, self.data
+        tau = np.zeros(7)
+        g = np.asarray(m.opt.gravity)
+        for i, (j, b) in enumerate(zip(self._jnt_ids, self._body_ids)):
+            r = d.subtree_com[b] - d.xanchor[j]
+            tau[i] = float(d.xaxis[j] @ np.cross(r, -m.body_subtreemass[b] * g))
+        return tau
+
+    def gripper_width(self) -> float:
+        return self.scene.gripper_width()
+
+    def set_arm_torque(self, tau: np.ndarray) -> None:
+        tau = np.asarray(tau, dtype=float)
+        if tau.shape != (7,) or not np.isfinite(tau).all():
+            raise ParameterError("arm torque must be 7 finite values [N m]")
+        self.scene.set_arm_torque(tau)
+
+    def set_gripper(self, width: float) -> None:
+        if not math.isfinite(width):
+            raise ParameterError(f"gripper width = {width} must be finite [m]")
+        self.scene.set_gripper(float(width))
+
+    # -- head -------------------------------------------------------------------------------
+    def head_joint_positions(self) -> np.ndarray:
+        return self.data.qpos[self.scene.head_qadr].copy()
+
+    def head_joint_velocities(self) -> np.ndarray:
+        return self.data.qvel[self._head_vadr].copy()
+
+    def set_head_torque(self, tau: np.ndarray) -> None:
+        tau = np.asarray(tau, dtype=float)
+        if tau.shape != (2,) or not np.isfinite(tau).all():
+            raise ParameterError("head torque must be 2 finite values (pan, tilt) [N m]")
+        self.data.ctrl[self._head_act] = tau
+
+    def head_camera_position(self) -> np.ndarray:
+        return self.data.cam_xpos[self._camera_id].copy()
+
+    # -- scene ------------------------------------------------------------------------------
+    def true_part_poses(self) -> dict[str, np.ndarray]:
+        """Ground-truth 4x4 poses of the scene's parts (simulation only)."""
+        return self.scene.part_poses()
+
+    def update_perception(self) -> int:
+        """Run the simulated detector if a camera frame is due; returns the detections."""
+        t = self.time
+        if not self.detector.frame_due(t):
+            return 0
+        dets = self.detector.detect(self.scene.part_poses(), t)
+        self.tracker.update(dets, t)
+        return len(dets)
+
+    def object_poses(self) -> dict[str, np.ndarray]:
+        return self.tracker.fresh_poses(self.time)
+
+    def part_contact_force(self, name: str) -> float:
+        """Contact normal force [N] on a part from everything but the fingers."""
+        return self.scene.contact_force(name, exclude_fingers=True)
+
+    def fingers_on(self, name: str) -> int:
+        return self.scene.finger_contacts(name)
+
+    # -- rendering ----------------------------------------------------------------------------
+    def render_head_camera(self, width: int = 320, height: int = 240) -> np.ndarray:
+        """RGB image (height, width, 3) uint8 of the head camera (offscreen; MUJOCO_GL=egl)."""
+        if self._camera_id < 0:
+            raise ParameterError("this mount has no head camera")
+        if self._renderer is None or self._renderer.width != width or self._renderer.height != height:
+            self._renderer = mujoco.Renderer(self.model, height, width)
+        self._renderer.update_scene(self.data, camera=self._camera_id)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def tool_point(self, offset: float) -> np.ndarray:
+        """A point ``offset`` [m] along the TCP z axis (e.g. a held peg's tip) in {W}."""
+        T = self.ee_pose()
+        return T[:3, 3] + offset * T[:3, 2]
+
+
+def pose7(T: np.ndarray) -> np.ndarray:
+    return G.matrix_to_pose7(T)

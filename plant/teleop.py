@@ -1,0 +1,475 @@
+"""The bilateral teleoperation loop at the control rate (thesis 3.1.1 control threads, 3.2.3,
+3.3.2): virtual device -> mapping -> channel delay -> reference interpolation -> impedance law
+-> arm, and arm -> external wrench estimate -> channel delay -> haptic rendering -> device.
+
+:class:`TeleopCore` keeps every piece of loop state in preallocated arrays and advances it
+with :func:`teleop_tick`, one compiled function per control tick that calls the laws of
+:mod:`~teleonudge.plant.arm_control`, :mod:`~teleonudge.plant.haptic` and
+:mod:`~teleonudge.plant.device`. Two execution paths run the *same* tick:
+
+- **fused** (MuJoCo, the lockstep runtime): :func:`teleop_run` calls MuJoCo's ``mj_step1`` /
+  ``mj_step2`` from compiled code (ctypes entry points of the libmujoco that the ``mujoco``
+  package ships) around each tick, so ``n`` control ticks cost one call from Python — the
+  per-millisecond interpreter overhead that dominates such loops is gone;
+- **stepwise**: Python calls ``mj_step1``, :func:`teleop_tick`, ``mj_step2`` per tick (any
+  plant exposing the arrays; used when the fused path is unavailable, and in the tests to show
+  both paths give identical trajectories).
+
+Modes (``ctl[C_MODE]``): 0 = hold (the arm holds its reference, nothing rendered), 1 = handshake
+(the device centres its handle; the arm's reference moves to the command set by the caller),
+2 = engaged (teleoperation), 3 = pause (hold, handle free).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import glob
+import os
+from typing import Any
+
+import numpy as np
+
+from teleonudge.models.config import ParameterError
+
+from ._jit import COMPILED, njit
+from .arm_control import (
+    ImpedanceGains,
+    cholesky_solve6,
+    hinge_chain_terms,
+    impedance_law,
+    interpolate_reference,
+    jjt_factor,
+    matrix_from_quat,
+    quat_from_matrix,
+)
+from .device import D_P, D_Q, D_STATE, D_V, D_W, DeviceConfig, device_step
+from .haptic import (
+    HapticGains,
+    contact_feedback_wrench,
+    coupling_wrench,
+    guidance_wrench,
+    insertion_nudge_wrench,
+    limit_wrench,
+    map_to_handle,
+    map_to_robot,
+)
+
+__all__ = ["TeleopCore", "teleop_tick", "teleop_run", "fused_available", "MODE_HOLD", "MODE_HANDSHAKE", "MODE_ENGAGED", "MODE_PAUSE"]
+
+MODE_HOLD, MODE_HANDSHAKE, MODE_ENGAGED, MODE_PAUSE = 0, 1, 2, 3
+
+# ctl layout (inputs written by the runtime between calls)
+(C_MODE, C_CLUTCH, C_CLUTCH_PREV, C_SG, C_SWS, C_SHAP, C_GINS, C_TARGET_VALID, C_TP, _C1, _C2, C_TQ, _C3, _C4, _C5,
+ C_DT, C_FILTER, C_LIN_STEP, C_ANG_STEP, C_PAYLOAD, _C6, _C7) = range(22)
+N_CTL = 22
+# map layout: p_h0 (3) | q_h0 (4) | p_r0 (3) | q_r0 (4)
+M_PH0, M_QH0, M_PR0, M_QR0 = 0, 3, 7, 10
+N_MAP = 14
+# ee layout: p (3) | q (4) | twist (6)
+E_P, E_Q, E_TW = 0, 3, 7
+N_EE = 13
+# hap rows: coupling, contact, guidance, insertion, raw sum, rendered total, wall
+R_COUPLING, R_CONTACT, R_GUIDANCE, R_INSERTION, R_RAW, R_TOTAL, R_WALL = range(7)
+# counters: ticks, singular, rate-limited, saturated, haptic rate-limited, haptic clamped
+K_TICKS, K_SINGULAR, K_RATE, K_SATURATED, K_HRATE, K_HCLAMP, K_CLUTCH_EVENTS = range(7)
+# feedback line entries: TCP p (3) | q (4) | external wrench (6)
+N_FB = 13
+
+
+@njit
+def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
+                subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site,
+                arm_gains, q0, k_null, d_null, tau_limit, hap_gains, dev_params, R_WH,
+                ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw, wext, tare, ref, cmd, handle, hap,
+                cmd_line, fb_line, fb_delayed, counters, J, grav, L):  # pragma: no cover - compiled
+    """One control tick (module docstring). Reads MuJoCo's position-stage arrays (call after
+    ``mj_step1``), writes the arm torques into ``ctrl``; everything else is loop state."""
+    dt = ctl[C_DT]
+    mode = int(ctl[C_MODE])
+    q = np.empty(7)
+    qd = np.empty(7)
+    tc = np.empty(7)
+    for i in range(7):
+        q[i] = qpos[qadr[i]]
+        qd[i] = qvel[vadr[i]]
+        tc[i] = qfrc_constraint[vadr[i]]
+        tau_ext[i] = tc[i]
+    p = np.empty(3)
+    R = np.empty((3, 3))
+    for i in range(3):
+        p[i] = site_xpos[site, i]
+        for j in range(3):
+            R[i, j] = site_xmat[site, 3 * i + j]
+    hinge_chain_terms(xanchor, xaxis, jnt_ids, body_ids, p, subtree_com, subtree_mass, gravity, J, grav)
+    # the known payload (a held part) is compensated like the arm's own weight: g += J_lin^T (m g_vec)
+    for c in range(7):
+        grav[c] -= J[0, c] * ctl[C_PAYLOAD] + J[1, c] * ctl[C_PAYLOAD + 1] + J[2, c] * ctl[C_PAYLOAD + 2]
+    # TCP state
+    qq = np.empty(4)
+    quat_from_matrix(R, qq)
+    for i in range(3):
+        ee[E_P + i] = p[i]
+    for i in range(4):
+        ee[E_Q + i] = qq[i]
+    for r in range(6):
+        s = 0.0
+        for c in range(7):
+            s += J[r, c] * qd[c]
+        ee[E_TW + r] = s
+    # external wrench estimate: F = (J J^T)^-1 J tau_ext, low-pass, tared
+    if jjt_factor(J, arm_gains, L):
+        counters[K_SINGULAR] += 1
+    Jt = np.empty(6)
+    for r in range(6):
+        s = 0.0
+        for c in range(7):
+            s += J[r, c] * tc[c]
+        Jt[r] = s
+    Fr = np.empty(6)
+    cholesky_solve6(L, Jt, Fr)
+    a = ctl[C_FILTER]
+    for r in range(6):
+        wext_raw[r] += a * (Fr[r] - wext_raw[r])
+        wext[r] = wext_raw[r] - tare[r]
+    # channel delay, robot -> handle: newest in, oldest out
+    n_line = fb_line.shape[0]
+    idx = counters[K_TICKS] % n_line
+    for i in range(7):
+        fb_line[idx, i] = ee[i]
+    for i in range(6):
+        fb_line[idx, 7 + i] = wext[i]
+    old = (idx + 1) % n_line
+    for i in range(N_FB):
+        fb_delayed[i] = fb_line[old, i]
+    # haptic rendering (engaged only)
+    p_h = handle[D_P:D_P + 3]
+    v_h = handle[D_V:D_V + 3]
+    q_h = handle[D_Q:D_Q + 4]
+    w_h = handle[D_W:D_W + 3]
+    R_h = np.empty((3, 3))
+    matrix_from_quat(q_h, R_h)
+    R_h0 = np.empty((3, 3))
+    matrix_from_quat(mapping[M_QH0:M_QH0 + 4], R_h0)
+    R_r0 = np.empty((3, 3))
+    matrix_from_quat(mapping[M_QR0:M_QR0 + 4], R_r0)
+    s_ws = ctl[C_SWS]
+    if mode == 2:
+        R_d = np.empty((3, 3))
+        matrix_from_quat(fb_delayed[3:7], R_d)
+        p_v = np.empty(3)
+        R_v = np.empty((3, 3))
+        map_to_handle(fb_delayed[0:3], R_d, mapping[M_PH0:M_PH0 + 3], R_h0, mapping[M_PR0:M_PR0 + 3], R_r0, R_WH, s_ws, p_v, R_v)
+        coupling_wrench(p_h, R_h, v_h, w_h, p_v, R_v, ctl[C_SHAP], hap_gains, hap[R_COUPLING])
+        prev_fb = hap[R_CONTACT].copy()
+        contact_feedback_wrench(fb_delayed[7:13], R_WH, prev_fb, dt, hap_gains, hap[R_CONTACT])
+        if ctl[C_TARGET_VALID] > 0.5:
+            R_t = np.empty((3, 3))
+            matrix_from_quat(ctl[C_TQ:C_TQ + 4], R_t)
+            p_t = np.empty(3)
+            R_th = np.empty((3, 3))
+            map_to_handle(ctl[C_TP:C_TP + 3], R_t, mapping[M_PH0:M_PH0 + 3], R_h0, mapping[M_PR0:M_PR0 + 3], R_r0, R_WH, s_ws, p_t, R_th)
+            guidance_wrench(p_h, R_h, p_t, R_th, ctl[C_SG], hap_gains, hap[R_GUIDANCE])
+        else:
+            for i in range(6):
+                hap[R_GUIDANCE, i] = 0.0
+        axis = np.empty(3)
+        for i in range(3):
+            axis[i] = R_d[i, 2]
+        insertion_nudge_wrench(fb_delayed[7:13], R_WH, axis, ctl[C_GINS], hap_gains, hap[R_INSERTION])
+        for i in range(6):
+            hap[R_RAW, i] = hap[R_COUPLING, i] + hap[R_CONTACT, i] + hap[R_GUIDANCE, i] + hap[R_INSERTION, i]
+    else:
+        for rrow in range(5):
+            for i in range(6):
+                hap[rrow, i] = 0.0
+    prev_total = hap[R_TOTAL].copy()
+    hflags = limit_wrench(hap[R_RAW], prev_total, dt, hap_gains, hap[R_TOTAL])
+    if hflags & 1:
+        counters[K_HRATE] += 1
+    if hflags & 2:
+        counters[K_HCLAMP] += 1
+    # the device (eq. 4.3)
+    wall = np.empty(6)
+    device_step(handle, hap[R_TOTAL], op, dev_params, 1 if mode == 1 else 0, grip, dt, wall)
+    for i in range(6):
+        hap[R_WALL, i] = wall[i]
+    # handle -> command (engaged, not clutched); clutch release re-anchors the mapping
+    clutch = ctl[C_CLUTCH] > 0.5
+    if mode == 2:
+        if not clutch and ctl[C_CLUTCH_PREV] > 0.5:
+            for i in range(3):
+                mapping[M_PH0 + i] = handle[D_P + i]
+                mapping[M_PR0 + i] = cmd[i]
+            for i in range(4):
+                mapping[M_QH0 + i] = handle[D_Q + i]
+                mapping[M_QR0 + i] = cmd[3 + i]
+            matrix_from_quat(mapping[M_QH0:M_QH0 + 4], R_h0)
+            matrix_from_quat(mapping[M_QR0:M_QR0 + 4], R_r0)
+            counters[K_CLUTCH_EVENTS] += 1
+        if not clutch:
+            R_h = np.empty((3, 3))
+            matrix_from_quat(handle[D_Q:D_Q + 4], R_h)
+            pc = np.empty(3)
+            Rc = np.empty((3, 3))
+            map_to_robot(handle[D_P:D_P + 3], R_h, mapping[M_PH0:M_PH0 + 3], R_h0, mapping[M_PR0:M_PR0 + 3], R_r0, R_WH, s_ws, pc, Rc)
+            qc = np.empty(4)
+            quat_from_matrix(Rc, qc)
+            for i in range(3):
+                cmd[i] = pc[i]
+            # keep the quaternion on the reference's hemisphere (continuous commands)
+            dot = qc[0] * cmd[3] + qc[1] * cmd[4] + qc[2] * cmd[5] + qc[3] * cmd[6]
+            sg = -1.0 if dot < 0.0 else 1.0
+            for i in range(4):
+                cmd[3 + i] = sg * qc[i]
+    ctl[C_CLUTCH_PREV] = 1.0 if clutch else 0.0
+    # channel delay, handle -> robot
+    cmd_n = cmd_line.shape[0]
+    cidx = counters[K_TICKS] % cmd_n
+    for i in range(7):
+        cmd_line[cidx, i] = cmd[i]
+    cold = (cidx + 1) % cmd_n
+    if mode == 2 or mode == 1:
+        dc = cmd_line[cold]
+        interpolate_reference(ref[0:3], ref[3:7], dc[0:3], dc[3:7], ctl[C_LIN_STEP], ctl[C_ANG_STEP])
+    # impedance law (eqs. 3.1-3.6)
+    R_ref = np.empty((3, 3))
+    matrix_from_quat(ref[3:7], R_ref)
+    tau_prev = tau.copy()
+    F = np.empty(6)
+    tn = np.empty(7)
+    flags = impedance_law(p, R, J, grav, q, qd, ref[0:3], R_ref, arm_gains, q0, k_null, d_null, tau_limit, tau_prev, dt, L, tau, F, tn)
+    if flags & 1:
+        counters[K_SINGULAR] += 1
+    if flags & 2:
+        counters[K_RATE] += 1
+    if flags & 4:
+        counters[K_SATURATED] += 1
+    for i in range(7):
+        ctrl[act[i]] = tau[i]
+    counters[K_TICKS] += 1
+
+
+# --------------------------------------------------------------------------------------------
+# fused stepping through libmujoco
+# --------------------------------------------------------------------------------------------
+
+
+def _libmujoco() -> Any | None:
+    try:
+        import mujoco
+    except ImportError:  # pragma: no cover
+        return None
+    here = os.path.dirname(mujoco.__file__)
+    paths = sorted(glob.glob(os.path.join(here, "libmujoco.so*")) + glob.glob(os.path.join(here, "libmujoco*.dylib"))
+                   + glob.glob(os.path.join(here, "mujoco.dll")))
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+            for name in ("mj_step1", "mj_step2"):
+                fn = getattr(lib, name)
+                fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+                fn.restype = None
+            return lib
+        except OSError:  # pragma: no cover
+            continue
+    return None  # pragma: no cover
+
+
+_LIB = _libmujoco()
+_mj_step1 = _LIB.mj_step1 if _LIB is not None else None
+_mj_step2 = _LIB.mj_step2 if _LIB is not None else None
+
+
+def fused_available() -> bool:
+    """Whether :func:`teleop_run` steps MuJoCo from compiled code (numba and libmujoco found)."""
+    return COMPILED and _LIB is not None
+
+
+if _LIB is not None and COMPILED:
+    import numba as _numba
+
+    @_numba.njit(nogil=True)  # not cached: it embeds the addresses of the libmujoco entry points
+    def _teleop_run(mp, dp, n, qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
+                    subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site, arm_gains, q0, k_null, d_null,
+                    tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw, wext,
+                    tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L):  # pragma: no cover
+        for _ in range(n):
+            _mj_step1(mp, dp)
+            teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
+                        subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site, arm_gains, q0, k_null, d_null,
+                        tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw,
+                        wext, tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L)
+            _mj_step2(mp, dp)
+else:  # pragma: no cover
+    _teleop_run = None
+
+
+def teleop_run(*args: Any) -> None:
+    """The fused loop (see the module docstring); raises if it is unavailable."""
+    if _teleop_run is None:  # pragma: no cover
+        raise RuntimeError("the fused loop needs numba and the libmujoco shared library")
+    _teleop_run(*args)
+
+
+# --------------------------------------------------------------------------------------------
+# the loop state
+# --------------------------------------------------------------------------------------------
+
+
+class TeleopCore:
+    """All state of the control-rate loop for one MuJoCo scene (see :mod:`teleonudge.plant.mujoco_plant`).
+
+    ``delay_steps`` is the one-way channel delay in control ticks. ``fused`` selects the
+    execution path (default: fused when available)."""
+
+    def __init__(self, plant: Any, arm_gains: ImpedanceGains, haptic: HapticGains, device: DeviceConfig,
+                 R_WH: np.ndarray, delay_steps: int, filter_cutoff_hz: float, fused: bool | None = None) -> None:
+        if delay_steps < 0:
+            raise ParameterError(f"delay_steps = {delay_steps} must be >= 0")
+        self.plant = plant
+        self.arm_gains = arm_gains
+        self.haptic = haptic
+        self.device = device
+        self.dev_params = device.packed()
+        self.R_WH = np.ascontiguousarray(R_WH, dtype=float)
+        self.delay_steps = int(delay_steps)
+        self.fused = fused_available() if fused is None else bool(fused)
+        if self.fused and not fused_available():
+            raise ParameterError("fused = true needs numba and the libmujoco shared library")
+        dt = plant.control_dt
+        self.ctl = np.zeros(N_CTL)
+        self.ctl[C_DT] = dt
+        self.ctl[C_SWS] = 1.0
+        self.ctl[C_TQ] = 1.0
+        # first-order low-pass of the wrench estimate: a = dt / (dt + 1/(2 pi f_c))
+        self.ctl[C_FILTER] = dt / (dt + 1.0 / (2.0 * np.pi * filter_cutoff_hz))
+        self.ctl[C_LIN_STEP] = arm_gains.config.max_linear_speed * dt
+        self.ctl[C_ANG_STEP] = arm_gains.config.max_angular_speed * dt
+        self.mapping = np.zeros(N_MAP)
+        self.mapping[M_QH0] = 1.0
+        self.mapping[M_QR0] = 1.0
+        self.op = np.zeros(6)
+        self.grip = np.array([1.0, 0.0, 0.0, 0.0])
+        self.tau = np.zeros(7)
+        self.tau_ext = np.zeros(7)
+        self.ee = np.zeros(N_EE)
+        self.wext_raw = np.zeros(6)
+        self.wext = np.zeros(6)
+        self.tare = np.zeros(6)
+        self.ref = np.zeros(7)
+        self.cmd = np.zeros(7)
+        self.handle = np.zeros(D_STATE)
+        self.handle[D_Q] = 1.0
+        self.hap = np.zeros((7, 6))
+        self.cmd_line = np.zeros((self.delay_steps + 1, 7))
+        self.fb_line = np.zeros((self.delay_steps + 1, N_FB))
+        self.fb_delayed = np.zeros(N_FB)
+        self.counters = np.zeros(8, dtype=np.int64)
+        self.J = np.zeros((6, 7))
+        self.grav = np.zeros(7)
+        self.L = np.zeros((6, 6))
+        self._views = plant.loop_views()
+
+    # -- setup ------------------------------------------------------------------------------
+    def hold_current_pose(self) -> None:
+        """Reference, command and delay lines at the measured TCP pose (call at start)."""
+        T = self.plant.ee_pose()
+        q = np.empty(4)
+        quat_from_matrix(np.ascontiguousarray(T[:3, :3]), q)
+        self.ref[:3] = T[:3, 3]
+        self.ref[3:] = q
+        self.cmd[:] = self.ref
+        self.cmd_line[:] = self.cmd
+        self.fb_line[:, :3] = T[:3, 3]
+        self.fb_line[:, 3:7] = q
+        self.fb_line[:, 7:] = 0.0
+        self.tau[:] = self.plant.arm_gravity()
+
+    def anchor(self) -> None:
+        """Anchor the mapping at the current handle pose and robot reference (engagement)."""
+        self.mapping[M_PH0:M_PH0 + 3] = self.handle[D_P:D_P + 3]
+        self.mapping[M_QH0:M_QH0 + 4] = self.handle[D_Q:D_Q + 4]
+        self.mapping[M_PR0:M_PR0 + 3] = self.ref[:3]
+        self.mapping[M_QR0:M_QR0 + 4] = self.ref[3:]
+        self.cmd[:] = self.ref
+        self.cmd_line[:] = self.cmd
+        self.grip[:] = self.handle[D_Q:D_Q + 4]
+
+    def tare_wrench(self) -> None:
+        """Zero the external-wrench estimate at its current value (held object's weight)."""
+        self.tare[:] = self.wext_raw
+
+    def set_command(self, position: np.ndarray, quaternion: np.ndarray) -> None:
+        """The pose the reference moves to in handshake / hold-with-motion (not engaged)."""
+        self.cmd[:3] = position
+        self.cmd[3:] = quaternion
+
+    def set_mode(self, mode: int) -> None:
+        if mode not in (MODE_HOLD, MODE_HANDSHAKE, MODE_ENGAGED, MODE_PAUSE):
+            raise ParameterError(f"mode = {mode} must be 0 (hold), 1 (handshake), 2 (engaged) or 3 (pause)")
+        self.ctl[C_MODE] = mode
+
+    @property
+    def mode(self) -> int:
+        return int(self.ctl[C_MODE])
+
+    def set_assist(self, s_g: float, s_ws: float, s_hap: float, g_ins: float) -> None:
+        """Dynamic-nudge parameters in force (already clamped by the caller; checked here)."""
+        vals = (s_g, s_ws, s_hap, g_ins)
+        if not all(np.isfinite(vals)) or s_ws <= 0.0 or min(s_g, s_hap, g_ins) < 0.0:
+            raise ParameterError(f"assist parameters {vals} must be finite, >= 0 and s_ws > 0")
+        self.ctl[C_SG], self.ctl[C_SWS], self.ctl[C_SHAP], self.ctl[C_GINS] = vals
+
+    def set_target(self, pose7: np.ndarray | None) -> None:
+        """Guidance target: TCP pose (x, y, z, qw, qx, qy, qz) in {W}, or None."""
+        if pose7 is None:
+            self.ctl[C_TARGET_VALID] = 0.0
+            return
+        p = np.asarray(pose7, dtype=float)
+        if p.shape != (7,) or not np.isfinite(p).all():
+            raise ParameterError("target pose must be 7 finite values (x, y, z, qw, qx, qy, qz)")
+        self.ctl[C_TP:C_TP + 3] = p[:3]
+        self.ctl[C_TQ:C_TQ + 4] = p[3:] / np.linalg.norm(p[3:])
+        self.ctl[C_TARGET_VALID] = 1.0
+
+    def set_payload(self, mass: float) -> None:
+        """Mass [kg] of a held object whose weight the arm compensates (like libfranka's load)."""
+        if not (np.isfinite(mass) and mass >= 0.0):
+            raise ParameterError(f"payload mass = {mass} must be finite and >= 0 [kg]")
+        g = np.asarray(self._views.gravity, dtype=float)
+        self.ctl[C_PAYLOAD:C_PAYLOAD + 3] = mass * g  # the weight (force on the robot) [N]
+
+    def set_clutch(self, pressed: bool) -> None:
+        self.ctl[C_CLUTCH] = 1.0 if pressed else 0.0
+
+    def set_operator_wrench(self, wrench: np.ndarray) -> None:
+        w = np.asarray(wrench, dtype=float)
+        if w.shape != (6,) or not np.isfinite(w).all():
+            raise ParameterError("operator wrench must be 6 finite values (force N, torque N m)")
+        self.op[:] = w
+
+    # -- stepping -----------------------------------------------------------------------------
+    def _args(self) -> tuple:
+        v = self._views
+        g = self.arm_gains
+        return (v.qpos, v.qvel, v.qfrc_constraint, v.ctrl, v.site_xpos, v.site_xmat, v.xanchor, v.xaxis, v.subtree_com,
+                v.subtree_mass, v.gravity, v.qadr, v.vadr, v.act, v.jnt_ids, v.body_ids, v.site,
+                g.packed, g.q0, g.null_stiffness, g.null_damping, g.torque_limits, self.haptic.packed, self.dev_params,
+                self.R_WH, self.ctl, self.mapping, self.op, self.grip, self.tau, self.tau_ext, self.ee, self.wext_raw,
+                self.wext, self.tare, self.ref, self.cmd, self.handle, self.hap, self.cmd_line, self.fb_line,
+                self.fb_delayed, self.counters, self.J, self.grav, self.L)
+
+    def advance(self, n: int) -> None:
+        """``n`` control ticks of loop + physics."""
+        if n <= 0:
+            return
+        if self.fused:
+            v = self._views
+            _teleop_run(v.model_address, v.data_address, int(n), *self._args())
+        else:
+            args = self._args()
+            step1, step2 = self.plant.step1, self.plant.step2
+            for _ in range(n):
+                step1()
+                teleop_tick(*args)
+                step2()

@@ -7,7 +7,8 @@ names, then one line per sample of semicolon-separated numbers, readable with
 device are the schemas :data:`ARM_SCHEMA`, :data:`HEAD_SCHEMA`, :data:`HAPTIC_SCHEMA`
 (:func:`describe_schema` lists names and units). The time is written exactly (Python's
 shortest round-trip ``repr``), other floats with ``float_digits`` significant digits
-(``%.12g`` by default: relative rounding <= 5e-12; 17 digits read back bit-identically),
+(``%.12g`` by default: relative rounding <= 5e-12; 17 digits read back bit-identically with
+pandas' default parser),
 integer columns (state codes of :data:`~teleonudge.plant.state_machines.STATE_CODES`, 0/1
 flags) as integers. A NaN sensor value is written as ``nan`` and +-infinity as ``inf`` /
 ``-inf``: pandas' default parser reads these as NaN and +-inf (nothing else in the file is
@@ -573,7 +574,7 @@ class RecommenderLogWriter:
     def rows(self) -> int:
         return self._out.rows
 
-    def record(self, kind: str, t: float, **fields: Any) -> None:
+    def record(self, kind: str, t: float, /, **fields: Any) -> None:
         """Append one record of ``kind`` (one of :data:`RECORD_KINDS`) at time ``t`` [s]."""
         if kind not in RECORD_KINDS:
             raise LogError(f"recommender log: kind {kind!r} is not one of {list(RECORD_KINDS)}")
@@ -718,8 +719,8 @@ def _complete_lines(path: Path) -> tuple[bytes, bool]:
 
 
 def read_sensor_log(path: str | Path, schema: SensorSchema | None = None) -> Any:
-    """A sensor log as a pandas DataFrame (``float_precision="round_trip"``; with ``schema``,
-    float columns as float64 and integer columns as int64).
+    """A sensor log as a pandas DataFrame (with ``schema``: float columns as float64, integer
+    columns as int64). pandas >= 3 parses floats round-trip exactly by default.
 
     An unterminated last line (a write cut by a crash) is dropped and reported in
     ``df.attrs["torn_tail"]``. With ``schema`` the header must match its columns."""
@@ -741,7 +742,7 @@ def read_sensor_log(path: str | Path, schema: SensorSchema | None = None) -> Any
     if schema is not None:
         ints = schema.integer_columns
         dtype = {c: ("int64" if c in ints else "float64") for c in schema.columns}
-    df = pd.read_csv(io.BytesIO(data), sep=";", float_precision="round_trip", dtype=dtype)
+    df = pd.read_csv(io.BytesIO(data), sep=";", dtype=dtype)
     df.attrs["torn_tail"] = torn
     df.attrs["path"] = str(path)
     return df

@@ -1,0 +1,265 @@
+"""Task coordination (thesis 4.3.2): intent + planner -> target, warnings, placed set, and the
+:class:`~teleonudge.models.vocabulary.TaskSnapshot` a recommender sees.
+
+At every :meth:`TaskCoordinator.update` (10 Hz, the distribution rate) the coordinator
+
+1. updates the intent filter (:class:`~teleonudge.follower.intent.IntentFilter`, eq. 4.21)
+   with the end-effector (tool point) position and velocity and the candidate positions;
+2. **selects the target** from the inferred intent o_hat and the planner's recommendation k*:
+   the intent when it is confident (entropy <= ``max_entropy`` and pi(o_hat) >=
+   ``min_confidence``) and admissible, else k*; the *active* target only changes once a new
+   candidate has stayed the candidate for ``dwell_time`` seconds;
+3. flags a **hard warning** when the intent is confident and inadmissible, and a **soft
+   suggestion** when it is admissible but differs from k* by more than ``suggestion_threshold``
+   metres of plan cost (planner suboptimality);
+4. **updates the placed set** from task events (a completed insertion, a part released at its
+   place pose seen by perception) and re-plans.
+
+Tasks: ``insertion`` — candidates are the holes of the receptacle (the operator "intends" the
+hole it moves towards); the admissible one is the hole of the peg in the gripper; the target
+pose is the TCP pose with the peg at full depth in that hole; one part at a time, so the
+planner is trivial. ``gearbox``/``training`` — candidates are the unplaced parts at their
+perceived poses, the planner of :mod:`teleonudge.models.planner` gives k*, admissibility and
+suboptimality; the target is the pick pose of the active part, or its place pose once grasped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from teleonudge.models import geometry as G
+from teleonudge.models.config import ParameterError, load_section, packaged_config_path, require_nonnegative, require_positive, require_range
+from teleonudge.models.robot import top_down_rotation
+from teleonudge.models.vocabulary import AssistParams, Nudge, TaskSnapshot
+
+__all__ = ["CoordinatorConfig", "CoordinatorState", "TaskCoordinator"]
+
+
+@dataclasses.dataclass(frozen=True)
+class CoordinatorConfig:
+    """``[coordinator]`` of ``configs/plant/runtime.toml``."""
+
+    dwell_time: float = 0.5  # [s] a new target must stay dominant this long
+    max_entropy: float = 0.6  # [nats] intent counts as confident below this ...
+    min_confidence: float = 0.7  # ... and with pi(o_hat) at least this
+    suggestion_threshold: float = 0.05  # [m] plan-cost difference for a soft suggestion
+    place_tolerance: float = 0.01  # [m] a part this close to its place pose counts as placed
+    insertion_depth: float = 0.015  # [m] peg tip this far below the hole mouth = inserted
+    insertion_lateral: float = 0.003  # [m] ... and this close to the hole axis
+
+    def __post_init__(self) -> None:
+        require_nonnegative("dwell_time", self.dwell_time)
+        require_positive("max_entropy", self.max_entropy)
+        require_range("min_confidence", self.min_confidence, 0.0, 1.0)
+        require_nonnegative("suggestion_threshold", self.suggestion_threshold)
+        for name in ("place_tolerance", "insertion_depth", "insertion_lateral"):
+            require_positive(name, getattr(self, name))
+
+    @classmethod
+    def from_config(cls, source: str | Path | None = None) -> CoordinatorConfig:
+        return load_section(cls, packaged_config_path("plant/runtime") if source is None else source, "coordinator")
+
+
+@dataclasses.dataclass
+class CoordinatorState:
+    """The coordinator's outputs after an update (4.3.2: target, admissibility, warnings,
+    sub-optimality)."""
+
+    t: float = 0.0
+    target: str | None = None
+    target_pose: np.ndarray | None = None  # (7,) TCP pose in {W}
+    target_tool: np.ndarray | None = None  # (3,) where the tool point should go
+    intent: dict[str, float] = dataclasses.field(default_factory=dict)
+    intent_target: str | None = None
+    intent_confidence: float = 0.0
+    intent_entropy: float = 0.0
+    intent_admissible: bool = True
+    planner_next: str | None = None
+    sequence: tuple[str, ...] = ()
+    suboptimality: float = 0.0
+    hard_warning: str | None = None
+    soft_suggestion: str | None = None
+    placed: frozenset[str] = frozenset()
+    grasped: str | None = None
+    target_changed: bool = False
+    placed_changed: bool = False
+
+
+class TaskCoordinator:
+    """See the module docstring. ``task`` is a task model of :mod:`teleonudge.models.tasks`."""
+
+    def __init__(self, task: Any, config: CoordinatorConfig | None = None, intent_config: Any = None) -> None:
+        from teleonudge.follower.intent import IntentConfig, IntentFilter
+
+        self.task = task
+        self.kind = getattr(task, "name", "")
+        if self.kind not in ("insertion", "gearbox", "training"):
+            raise ParameterError(f"task {self.kind!r} is not one of ['insertion', 'gearbox', 'training']")
+        self.config = config or CoordinatorConfig.from_config()
+        self.intent = IntentFilter(intent_config or IntentConfig.from_config())
+        self.state = CoordinatorState()
+        self._candidate: str | None = None
+        self._candidate_since = 0.0
+        self._planner: Any = None
+        self._grasp_offset = 0.0
+        if self.kind == "insertion":
+            self._grasp_offset = task.grasp_height(task.active_peg)
+
+    # -- task geometry -------------------------------------------------------------------------
+    def _insertion_targets(self) -> dict[str, np.ndarray]:
+        t = self.task
+        return {p: t.hole_axis_pose(p)[:3, 3] for p in t.parts}
+
+    def target_pose_of(self, part: str, grasped: str | None) -> tuple[np.ndarray, np.ndarray]:
+        """(TCP pose (7,), tool point (3,)) of a part as the current target."""
+        t = self.task
+        if self.kind == "insertion":
+            peg = grasped or t.active_peg
+            mouth = t.hole_axis_pose(part)[:3, 3]
+            tip = mouth - [0.0, 0.0, t.receptacle.hole_depth]
+            tcp = tip + [0.0, 0.0, t.grasp_height(peg)]
+            R = top_down_rotation(t.receptacle.yaw)
+            return G.matrix_to_pose7(G.transform(R, tcp)), mouth
+        layout = getattr(t, "nominal_layout", lambda: None)()
+        if grasped == part:
+            p = t.place_position(part)
+        else:
+            p = t.pick_position(part, layout)
+        return G.matrix_to_pose7(G.transform(top_down_rotation(0.0), p)), p
+
+    def insertion_depth(self, tool_point: np.ndarray, part: str) -> tuple[float, float]:
+        """(depth below the hole mouth [m], distance from the hole axis [m]) of the tool point."""
+        mouth = self.task.hole_axis_pose(part)[:3, 3]
+        return float(mouth[2] - tool_point[2]), float(np.hypot(*(tool_point[:2] - mouth[:2])))
+
+    # -- the update ----------------------------------------------------------------------------
+    def update(self, t: float, tool_position: np.ndarray, tool_velocity: np.ndarray,
+               object_poses: Mapping[str, np.ndarray], grasped: str | None, placed_events: tuple[str, ...] = ()) -> CoordinatorState:
+        """One coordination step at time ``t`` [s]; positions in {W} [m]."""
+        st = self.state
+        prev_target, prev_placed = st.target, st.placed
+        placed = set(st.placed) | set(placed_events)
+        if self.kind != "insertion":
+            placed |= self._placed_from_perception(object_poses, grasped)
+        st.placed = frozenset(placed)
+        st.grasped = grasped
+        remaining = [p for p in self.task.parts if p not in placed]
+        if self.kind == "insertion":
+            candidates = {k: v for k, v in self._insertion_targets().items()}
+            admissible = {grasped or self.task.active_peg} - placed
+            planner_next = next(iter(admissible), None)
+            sequence = (planner_next,) if planner_next else ()
+        else:
+            candidates = {k: np.asarray(object_poses[k][:3], dtype=float) for k in remaining if k in object_poses}
+            planner = self._get_planner()
+            admissible = set(planner.admissible(placed))
+            plan = planner.plan(tool_position, placed) if remaining else None
+            planner_next = plan.next_part if plan else None
+            sequence = plan.sequence if plan else ()
+        est = self.intent.update(tool_position, tool_velocity, candidates) if candidates else None
+        st.intent = {str(k): float(v) for k, v in (est.posterior.items() if est else ())}
+        st.intent_target = str(est.target) if est and est.target is not None else None
+        st.intent_confidence = float(est.confidence) if est else 0.0
+        st.intent_entropy = float(est.entropy) if est else 0.0
+        confident = est is not None and st.intent_entropy <= self.config.max_entropy and st.intent_confidence >= self.config.min_confidence
+        st.intent_admissible = st.intent_target is None or st.intent_target in admissible
+        st.planner_next = planner_next
+        st.sequence = tuple(sequence)
+        st.hard_warning = st.intent_target if confident and not st.intent_admissible else None
+        st.soft_suggestion = None
+        st.suboptimality = 0.0
+        if self.kind != "insertion" and confident and st.intent_admissible and st.intent_target != planner_next and planner_next:
+            st.suboptimality = float(self._get_planner().suboptimality(tool_position, placed, st.intent_target))
+            if st.suboptimality > self.config.suggestion_threshold:
+                st.soft_suggestion = planner_next
+        # target selection with dwell
+        candidate = st.intent_target if confident and st.intent_admissible else planner_next
+        if grasped and self.kind != "insertion":
+            candidate = grasped  # carrying a part: its place pose is the target
+        if candidate != self._candidate:
+            self._candidate, self._candidate_since = candidate, t
+        if st.target is None or (candidate != st.target and t - self._candidate_since >= self.config.dwell_time):
+            st.target = candidate
+        if st.target is not None and st.target in placed:
+            st.target = candidate if candidate not in placed else None
+        if st.target is not None:
+            st.target_pose, st.target_tool = self.target_pose_of(st.target, grasped)
+        else:
+            st.target_pose, st.target_tool = None, None
+        st.target_changed = st.target != prev_target
+        st.placed_changed = st.placed != prev_placed
+        st.t = t
+        return st
+
+    def _get_planner(self) -> Any:
+        if self._planner is None:
+            from teleonudge.models.planner import SequencePlanner
+
+            inputs = self.task.planner_inputs() if self.kind == "gearbox" else None
+            if inputs is None:
+                parts = self.task.parts
+                layout = self.task.nominal_layout()
+                pick = {p: self.task.pick_position(p, layout) for p in parts}
+                place = {p: self.task.place_position(p) for p in parts}
+                self._planner = SequencePlanner(parts, pick, place, {})
+            else:
+                self._planner = SequencePlanner(*inputs)
+        return self._planner
+
+    def _placed_from_perception(self, object_poses: Mapping[str, np.ndarray], grasped: str | None) -> set[str]:
+        out = set()
+        for name, pose in object_poses.items():
+            if name == grasped or name not in self.task.parts:
+                continue
+            try:
+                goal = self.task.place_pose(name)[:3, 3]
+            except (AttributeError, TypeError):
+                continue
+            if np.linalg.norm(np.asarray(pose[:3]) - goal) <= self.config.place_tolerance:
+                out.add(name)
+        return out
+
+    # -- the snapshot --------------------------------------------------------------------------
+    def snapshot(self, t: float, *, phase: str, ee_pose: np.ndarray, ee_twist: np.ndarray, handle_position: np.ndarray,
+                 handle_twist: np.ndarray, handle_wrench: np.ndarray, handle_margin: float, contact_wrench: np.ndarray,
+                 object_poses: Mapping[str, np.ndarray], active: tuple[Nudge, ...], assist: AssistParams | None,
+                 global_state: str, budgets: Mapping[str, float] | None = None) -> TaskSnapshot:
+        """The :class:`TaskSnapshot` of thesis 3.5.2 from the latest coordinator state."""
+        st = self.state
+        intent = st.intent
+        if intent:
+            total = sum(intent.values())
+            intent = {k: v / total for k, v in intent.items()}
+        return TaskSnapshot(
+            t=t,
+            task=self.kind,
+            phase=phase,
+            ee_position=ee_pose[:3, 3],
+            ee_orientation=G.matrix_to_quat(ee_pose[:3, :3]),
+            ee_twist=ee_twist,
+            handle_position=handle_position,
+            handle_twist=handle_twist,
+            handle_wrench=handle_wrench,
+            handle_workspace_margin=float(min(max(handle_margin, 0.0), 1.0)) if math.isfinite(handle_margin) else handle_margin,
+            contact_wrench=contact_wrench,
+            object_poses=dict(object_poses),
+            grasped=st.grasped,
+            placed=st.placed,
+            target=st.target,
+            target_pose=st.target_pose,
+            intent=intent,
+            intent_entropy=st.intent_entropy,
+            planner_next=st.planner_next,
+            intent_admissible=st.intent_admissible,
+            suboptimality=st.suboptimality,
+            active_nudges=active,
+            assist=assist,
+            budgets=budgets or {},
+            global_state=global_state,
+        )

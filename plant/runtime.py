@@ -342,6 +342,9 @@ class LockstepRuntime:
                     self.logs.recommender.transition(rec)
         mode = {GS.handshake: MODE_HANDSHAKE, GS.awaiting_engagement: MODE_HANDSHAKE, GS.engaged: MODE_ENGAGED,
                 GS.pause: MODE_PAUSE}.get(new, MODE_HOLD)
+        if mode == MODE_ENGAGED and not all(self.devices[d].state.value == "engaged" for d in (D.avatar, D.haptic)):
+            # operator authority only once the avatar and the haptic device have engaged locally
+            mode = MODE_HANDSHAKE
         if mode == MODE_ENGAGED and self.core.mode != MODE_ENGAGED:
             self._engage()
         if mode == MODE_HANDSHAKE:
@@ -466,7 +469,7 @@ class LockstepRuntime:
         D = self._Device
         q = self.plant.arm_joint_positions()
         dq = self.plant.arm_joint_velocities()
-        grasped = 1 if self.plant.fingers_on(self.peg) == 2 else 0
+        grasped = 1 if self.coordinator.state.grasped else 0  # from the 10 Hz coordination step
         arm = [gs, self.devices[D.avatar].state.code, *q, *dq, *c.tau, *c.tau_ext, *c.ee[0:3], *c.ee[3:7], *c.ee[7:13],
                *c.wext, *c.ref[0:3], *c.ref[3:7], self.plant.gripper_width(), grasped]
         self.logs.arm.write_values(t, arm)

@@ -21,6 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "teleonudge.models.cli",
     "teleonudge.follower.cli",
     "teleonudge.bandit.cli",
+    "teleonudge.plant.cli",
 )
 
 

@@ -173,13 +173,15 @@ def test_adversarial_inputs_keep_reference_velocity_bounds_and_torque_limits(hmd
             accepted = c.set_reference(yaw, pitch)
             assert accepted == (math.isfinite(yaw) and math.isfinite(pitch))
         dt = dts[i % len(dts)]
-        t += dt
+        t_prev, t = t, t + dt
+        dt_seen = t - t_prev  # what the controller sees: float sums round (1e-12 of 1e-4 s)
         cmd = c.update(q, t)
         tau, ref, goal = np.array(cmd.torque), np.array(cmd.q_ref), np.array(cmd.q_goal)
         assert np.all(np.abs(tau) <= tau_max)
         assert np.all((lo <= ref) & (ref <= hi)) and np.all((lo <= goal) & (goal <= hi))
-        # the interpolated reference never moves faster than max_velocity (gaps included)
-        assert np.all(np.abs(ref - prev_ref) <= vmax * dt * (1 + 1e-12) + 1e-15)
+        # the interpolated reference never moves faster than max_velocity, and after a gap
+        # by no more than max_velocity * max_dt (slack: a few ulp of the angles)
+        assert np.all(np.abs(ref - prev_ref) <= vmax * min(dt_seen, P.max_dt) * (1 + 1e-12) + 1e-15)
         if cmd.reference_held:
             np.testing.assert_array_equal(goal, prev_goal)  # NaN/inf HMD: previous goal held
         prev_ref, prev_goal = ref, goal
@@ -292,7 +294,7 @@ def test_ramp_tracking_lag_matches_the_closed_form(joint, q0, hmd, seconds):
     e_star = brentq(residual, 1e-6, 1.0)  # ~0.12 rad: beyond e_s, on the soft branch
     lag = cmds[-1].q_ref[joint] - qs[-1, joint]
     # by the end of the sweep the lag has converged: pan to 6e-7, the shorter tilt sweep to
-    # 2.5e-4 relative (measured); 1e-3 leaves room for neither more nor less than that
+    # 2.5e-4 relative (measured); 1e-3 bounds both with margin
     assert lag == pytest.approx(e_star, rel=1e-3)
     assert abs(cmds[-1].torque[joint]) < 1e-2  # and the torque is ~0 on the ramp
 

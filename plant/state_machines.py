@@ -31,9 +31,19 @@ Guards (3.5.1), in priority order:
    and all of them in awaiting_engagement; pause -> engaged on ``resume`` with all devices
    connected and holding in pause (thesis: pause "can resume to engaged"; can be disabled).
 7. devices that do not follow the requested state within the settle time are treated as
-   having rejected it: the supervisor settles back (engaged -> awaiting_engagement when all
-   devices are still at the origin, otherwise standby; a handshake device that left its
-   origin pose in awaiting_engagement -> handshake; anything else -> standby).
+   having rejected it: the supervisor settles back (engaged -> awaiting_engagement when every
+   device that is not engaged is still in awaiting_engagement, i.e. refused engagement at
+   its origin pose — the engaged ones return to it or re-align; otherwise standby; a
+   handshake device that left its origin pose in awaiting_engagement -> handshake; anything
+   else -> standby). Within the settle time after entering standby (typically a reset) a
+   device still reporting stop is taken to be following the stop it was asked for; after it,
+   the stop is a held e-stop and the system stops again. A fresh e-stop in that window
+   reaches the global state at most settle_time late; the device itself is already stopped.
+
+A disconnected device's reported local state is ignored (it is stale). Device machines:
+local awaiting_engagement always means "at the origin pose as of this tick"; the home pose
+is an engagement origin (home -> awaiting_engagement once reached), so a device at home
+reports ``at_origin`` from then on.
 
 Components are clock-free: ``update(..., t)`` with the runtime's time in seconds, intended at
 ``f_exec = 100`` Hz. Every transition (and every refused command or rejected request) is kept
@@ -564,7 +574,8 @@ class DeviceInputs:
     error / local watchdog / reflex. ``estop``: the device's emergency stop is active.
     ``at_origin`` / ``at_home``: the device reports its handshake (origin) / home pose reached
     — default False, so a device that never reports never completes a handshake; the
-    operator interface, which has no pose, passes True. ``permit_engage``: a local veto on
+    operator interface, which has no pose, passes True; a device that reached home reports
+    at_origin (the home pose is an engagement origin). ``permit_engage``: a local veto on
     engagement (e.g. handle not released, excessive force)."""
 
     requested: GlobalState | None

@@ -132,6 +132,8 @@ class DynamicChannel:
         self.features.reset()
         self.current = self.base
         self._last_t = None
+        if reason == "trial":
+            self.last_change.clear()  # a new trial starts without cool-downs
         return rec
 
     def _close(self, t: float, reason: str) -> BanditRecord | None:
@@ -188,6 +190,8 @@ class DynamicChannel:
         caller falls back)."""
         t = float(snapshot.t)
         phase = snapshot.phase
+        if any(tc > t for tc in self.last_change.values()):
+            self.last_change.clear()  # the clock restarted (a new trial after a fallback)
         current = self._in_force(snapshot)
         fv = self.features.update(snapshot, current.workspace_scale)
         new_tick = self._last_t is None or t > self._last_t

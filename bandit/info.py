@@ -74,8 +74,19 @@ class BudgetLedger:
         self.last_cue: dict[Cue, float] = {}
         self.active: list[ActiveCue] = []
 
+    def reset(self) -> None:
+        """Full budgets, no cool-downs, nothing shown (a new trial or a restarted clock)."""
+        self._remaining = {m: b.capacity for m, b in self.budgets.items()}
+        self._t = None
+        self.last_modality.clear()
+        self.last_cue.clear()
+        self.active = []
+
     def advance(self, t: float) -> None:
-        """Refill the budgets up to time ``t`` and drop expired cues."""
+        """Refill the budgets up to time ``t`` and drop expired cues. A time before the last
+        one means the clock restarted (a new trial): the ledger starts afresh."""
+        if self._t is not None and t < self._t - _EPS:
+            self.reset()
         if self._t is not None and t > self._t:
             dt = t - self._t
             for m, b in self.budgets.items():
@@ -249,8 +260,11 @@ class InfoChannel:
         """Fall back: score every pending cue now, clear the display, forget the filters."""
         recs = [self._score(p, t) for p in self.pending]
         self.pending = []
-        self.ledger.advance(t)
-        self.ledger.active = []
+        if reason == "trial":
+            self.ledger.reset()
+        else:
+            self.ledger.advance(t)
+            self.ledger.active = []  # the display is cleared; budgets and cool-downs run on
         self.features.reset()
         return [r for r in recs if r is not None]
 

@@ -76,6 +76,7 @@ class _ChannelRecommender:
             self.dynamic.reset(t, "fallback")
             self.info.reset(t, "fallback")
         self._fallen_back = True
+        self._last_t = None  # filters are reset: a restarted clock is accepted from here on
         return Nudge(assist=self.base, cues=frozenset(), start_time=t, duration=self.config.runtime.decision_period,
                      source=self.source, diagnostics={"fallback": reason})
 
@@ -138,9 +139,10 @@ class _ChannelRecommender:
             except FeatureError as exc:
                 self._fallback(snap, f"unusable snapshot: {exc}")
                 return
-        if outcome.trial_done:
+        if outcome.trial_done:  # the next trial may restart the clock
             self.dynamic.reset(float(snap.t), "trial")
             self.info.reset(float(snap.t), "trial")
+            self._last_t = None
 
 
 _FIELDS = ("guidance_scale", "workspace_scale", "haptic_resistance_scale", "insertion_helper_gain")

@@ -4,6 +4,7 @@ event streams (hypothesis), checked against an independent replay of the rules."
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -120,6 +121,7 @@ def _check_nudges(nudges, config: BanditConfig) -> None:
     prev = None
     last_change: dict[str, float] = {}
     for t, s, nudge in nudges:
+        json.dumps(dict(nudge.diagnostics))  # diagnostics go to the JSONL recommender log as they are
         a = nudge.assist
         assert a is not None
         for name in ("guidance_scale", "workspace_scale", "haptic_resistance_scale", "insertion_helper_gain"):

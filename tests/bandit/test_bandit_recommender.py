@@ -300,3 +300,25 @@ def test_config_errors_name_the_field():
     with pytest.raises(ConfigError, match=r"unknown key\(s\) \['noise'\]"):
         from_mapping(bad)
     assert BanditConfig.load().digest() == CONFIG.digest()
+
+
+def test_a_new_trial_may_restart_the_clock():
+    """After trial_done the next trial's snapshots start at t = 0 again: budgets, cool-downs
+    and filters start afresh instead of blocking or failing."""
+    pol = HeuristicPolicy(CONFIG, np.random.default_rng(0))
+    for trial in range(2):
+        world = ReachingWorld(np.random.default_rng(trial))
+        s = world.snapshot()
+        assert s.t == 0.0
+        issued = 0
+        for _ in range(200):
+            n = pol.decide(s)
+            assert "fallback" not in n.diagnostics or s.global_state != "engaged", n.diagnostics
+            issued += n.diagnostics["info"].get("issued") is not None if "info" in n.diagnostics else 0
+            o = world.step(n)
+            pol.observe(o)
+            s = o.snapshot
+            if o.trial_done:
+                break
+        assert issued > 0
+    assert any(r.channel == "dynamic" for r in pol.drain_records())

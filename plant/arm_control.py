@@ -403,6 +403,49 @@ def jjt_factor(J, gains, L):  # pragma: no cover - compiled
 
 
 @njit
+def null_space_project(J, tau0, out):  # pragma: no cover - compiled
+    """out = N tau0 = (I - J^T (J J^T)^-1 J) tau0, computed as tau0 minus its projection on an
+    orthonormal basis of range(J^T) (modified Gram-Schmidt, twice) — orthogonal to the rows of
+    J to round-off, where the normal equations would lose cond(J J^T) digits. Directions that
+    vanish (a singular J) are dropped: the projector of the rank that remains."""
+    n = J.shape[1]
+    Q = np.zeros((6, n))
+    rank = 0
+    for r in range(6):
+        v = np.empty(n)
+        norm0 = 0.0
+        for c in range(n):
+            v[c] = J[r, c]
+            norm0 += v[c] * v[c]
+        norm0 = math.sqrt(norm0)
+        for _ in range(2):
+            for k in range(rank):
+                d = 0.0
+                for c in range(n):
+                    d += Q[k, c] * v[c]
+                for c in range(n):
+                    v[c] -= d * Q[k, c]
+        nv = 0.0
+        for c in range(n):
+            nv += v[c] * v[c]
+        nv = math.sqrt(nv)
+        if nv > 1e-9 * max(norm0, 1e-300):
+            for c in range(n):
+                Q[rank, c] = v[c] / nv
+            rank += 1
+    for c in range(n):
+        out[c] = tau0[c]
+    for _ in range(2):
+        for k in range(rank):
+            d = 0.0
+            for c in range(n):
+                d += Q[k, c] * out[c]
+            for c in range(n):
+                out[c] -= d * Q[k, c]
+    return rank
+
+
+@njit
 def impedance_law(p, R, J, grav, q, qd, p_ref, R_ref, gains, q0, k_null, d_null, tau_limit, tau_prev, dt, L,
                   tau_out, F_out, tau_null_out):  # pragma: no cover - compiled
     """Eqs. 3.1-3.6 with saturation and rate limiting (see the module docstring).
@@ -428,23 +471,13 @@ def impedance_law(p, R, J, grav, q, qd, p_ref, R_ref, gains, q0, k_null, d_null,
     tau0 = np.empty(7)
     for c in range(7):
         tau0[c] = k_null[c] * (q0[c] - q[c]) - d_null[c] * qd[c]
-    Jt0 = np.empty(6)
-    for r in range(6):
-        s = 0.0
-        for c in range(7):
-            s += J[r, c] * tau0[c]
-        Jt0[r] = s
-    y = np.empty(6)
-    cholesky_solve6(L, Jt0, y)
+    null_space_project(J, tau0, tau_null_out)
     rate = gains[G_RATE] * dt
     for c in range(7):
         s_task = 0.0
-        s_proj = 0.0
         for r in range(6):
             s_task += J[r, c] * F_out[r]
-            s_proj += J[r, c] * y[r]
-        tn = tau0[c] - s_proj
-        tau_null_out[c] = tn
+        tn = tau_null_out[c]
         t = s_task + tn + grav[c]  # eq. 3.6
         lo = tau_prev[c] - rate
         hi = tau_prev[c] + rate

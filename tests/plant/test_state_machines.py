@@ -482,6 +482,7 @@ def _run_sequence(events, config=CONFIG):
     aligned = False  # oracle: handshake devices physically at origin since the last (re)entry
     estop_held = {d: 0 for d in DEVICES}
     settle_ticks = int(round(config.settle_time / DT))
+    last_phys = {d: _CALM for d in DEVICES}  # what the devices saw at the previous tick
     for k, (cmd, *phys) in enumerate(events):
         t = k * DT
         phys = dict(zip(DEVICES, phys))
@@ -541,7 +542,6 @@ def _run_sequence(events, config=CONFIG):
         prev_g = g
     # the records replay the observed state sequence, each transition with a reason
     replay, state = [], G.offline
-    recs = iter(sup.records)
     by_time = {}
     for r in sup.records:
         by_time.setdefault(r.t, []).append(r)
@@ -552,7 +552,6 @@ def _run_sequence(events, config=CONFIG):
             state = G(r.next)
         replay.append(state)
     assert replay == history
-    del recs
     return history, [r.as_dict() for r in sup.records]
 
 

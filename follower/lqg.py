@@ -376,11 +376,19 @@ class GainSet:
         if assist is None or self.grid.shape[0] == 1:
             return 0
         v = assist.as_vector() if isinstance(assist, AssistParams) else np.asarray(assist, dtype=float)[:4]
+        return int(self.grid_indices(v[None, :])[0])
+
+    def grid_indices(self, assists: np.ndarray) -> np.ndarray:
+        """:meth:`grid_index` for a batch of assist vectors (B, >=4) -> (B,) ints."""
         from teleonudge.models.vocabulary import AssistRanges
 
+        v = np.atleast_2d(np.asarray(assists, dtype=float))[:, :4]
+        if self.grid.shape[0] == 1:
+            return np.zeros(v.shape[0], dtype=int)
         r = AssistRanges.default()
         span = np.maximum(r.upper() - r.lower(), 1e-12)
-        return int(np.argmin(np.sum(((self.grid - v) / span) ** 2, axis=1)))
+        d2 = np.sum(((self.grid[None, :, :] - v[:, None, :]) / span) ** 2, axis=2)
+        return np.argmin(d2, axis=1)
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

@@ -743,6 +743,41 @@ class TeleopModel:
         a, b, _ = self.jacobians(zero_x, zero_u, theta)
         return a, b, self.step(zero_x, zero_u, theta)
 
+    # ---- structure accessors for batched users (the leader's rollout) ---------------------
+
+    @property
+    def axis_constants(self) -> _AxisConstants:
+        """Per-axis numeric constants (masses, stiffnesses, dampers, noise PSDs; length-n arrays)."""
+        return self._k
+
+    @property
+    def axis_groups(self) -> list[tuple[int, int]]:
+        """Axis groups ``[(lo, hi), ...]``: translation, and rotation for 6-DoF."""
+        return list(self._groups)
+
+    def handle_exponentials(self, theta: np.ndarray) -> list[np.ndarray]:
+        """Per axis group, the exact per-axis ZOH exponential of the linear handle part at each
+        theta row (guidance as the linear spring s_g k_g): (B, 3, 3) for d >= 1 (columns x_h,
+        v_h, handle force), (B, 5, 5) for d = 0 (x_h, v_h, y, w, handle force; see
+        :meth:`_zoh_blocks`). ``theta`` (B, ntheta). Not memoised."""
+        th = np.atleast_2d(np.asarray(theta, dtype=float))
+        return [self._zoh_blocks(self._np, th, g) for g in self._groups]  # (_zoh_blocks returns the exponential alone since b022752)
+
+    def robot_exponentials(self) -> list[np.ndarray]:
+        """Per axis group, the robot's per-axis exp([[A_r, b], [0, 0]] dt) (3, 3) (d >= 1)."""
+        return [e.copy() for e in self._robot_zoh]
+
+    def guidance_force_batch(self, guidance_scale: np.ndarray, error: np.ndarray) -> np.ndarray:
+        """The guidance force F_g(e; s_g) of the model for a batch: ``guidance_scale`` (B, 1),
+        ``error`` = target - handle in handle coordinates (B, n) -> (B, n) [N]."""
+        return self._guidance_force(self._np, np.asarray(guidance_scale, dtype=float), np.asarray(error, dtype=float))
+
+    def contact_force_batch(self, robot_position: np.ndarray) -> np.ndarray:
+        """Spring part of the environment force on the tool point for a batch of robot poses
+        (B, n) -> (B, n) [N] (zero in free space)."""
+        pos = np.atleast_2d(np.asarray(robot_position, dtype=float))
+        return self._contact(self._np, pos, None)[0]
+
     # ---- process noise ------------------------------------------------------------------
 
     def _continuous_free_space(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

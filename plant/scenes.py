@@ -27,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import mujoco
 import numpy as np
@@ -63,11 +63,22 @@ __all__ = [
     "home_configuration",
     "joint_pd_torque",
     "PEG_DRIVER",
+    "SpecDecoration",
 ]
 
 #: Name of the mocap body that drives the active peg through a stiff weld (insertion scene with
 #: ``peg_driver=True``).
 PEG_DRIVER = "peg_driver"
+
+
+class SpecDecoration(Protocol):
+    """Optional visual additions to a scene (e.g. :class:`teleonudge.plant.apriltag.TagDecals`:
+    AprilTag cards on parts and reference tags on the table). ``add_to_spec`` is called after
+    the task's bodies exist and before the initial keyframe is recorded; it must not add
+    anything that collides or has mass."""
+
+    def add_to_spec(self, spec: Any) -> None: ...
+
 
 _PART_RGBA = {
     "shaft": [0.75, 0.75, 0.8, 1.0],
@@ -546,10 +557,13 @@ def sample_training_layout(task: TrainingTask, rng: np.random.Generator, robot: 
 # --------------------------------------------------------------------------------------------
 
 
-def build_arm_scene(robot: RobotConfig | None = None) -> Scene:
-    """The bare platform: table, wall, arm at home, head, cameras."""
+def build_arm_scene(robot: RobotConfig | None = None, *, tags: SpecDecoration | None = None) -> Scene:
+    """The bare platform: table, wall, arm at home, head, cameras (``tags``: see
+    :class:`SpecDecoration`; None adds nothing)."""
     robot = robot or RobotConfig.default()
     spec = _platform(robot, True)
+    if tags is not None:
+        tags.add_to_spec(spec)
     _finish(spec, robot, True, None, robot.gripper.max_width / 2, robot.gripper.max_width)
     return Scene(spec, None, None, robot, (), True)
 
@@ -562,6 +576,7 @@ def build_gearbox_scene(
     layout: Layout | None = None,
     options: SceneOptions | None = None,
     with_robot: bool = True,
+    tags: SpecDecoration | None = None,
 ) -> Scene:
     """Gearbox scene: base plate with two seats (static), shaft holders with the shafts standing
     in them, gears lying flat. Layout: ``layout``, else drawn from ``rng``, else the nominal
@@ -592,6 +607,8 @@ def build_gearbox_scene(
                  friction=task.friction, rgba=_PART_RGBA["gear"], options=options, condim=options.part_condim)
         add_ring(body, f"{g.name}_hub", r_bore, r_hub, g.thickness, g.hub_height, segments=options.ring_segments,
                  friction=task.friction, rgba=_PART_RGBA["gear"], options=options, condim=options.part_condim)
+    if tags is not None:  # optional visual cards (SpecDecoration); off by default
+        tags.add_to_spec(spec)
     _finish(spec, robot, with_robot, None, robot.gripper.max_width / 2, robot.gripper.max_width)
     return Scene(spec, task, layout, robot, task.parts, with_robot)
 
@@ -605,6 +622,7 @@ def build_insertion_scene(
     with_robot: bool = True,
     peg_driver: bool = False,
     driver_tilt: float = 0.0,
+    tags: SpecDecoration | None = None,
 ) -> Scene:
     """Insertion scene: the receptacle (static) with three blind holes, the active peg grasped
     in the gripper at the task's start pose (thesis 5.1.3), the other pegs in their rack.
@@ -651,6 +669,8 @@ def build_insertion_scene(
             _add_shaft(spec, p.name, G.transform(None, [p.rack[0], p.rack[1], 0.0]), p.diameter, p.length, p.mass, task.friction, options, _PART_RGBA["peg"])
     if peg_driver:
         _attach_peg_driver(spec, task, active, options, driver_tilt)
+    if tags is not None:  # optional visual cards (SpecDecoration); off by default
+        tags.add_to_spec(spec)
     _finish(spec, robot, with_robot, arm_q, finger, ctrl)
     return Scene(spec, task, None, robot, task.parts, with_robot)
 
@@ -698,6 +718,7 @@ def build_training_scene(
     layout: Layout | None = None,
     options: SceneOptions | None = None,
     with_robot: bool = True,
+    tags: SpecDecoration | None = None,
 ) -> Scene:
     """Training scene: coloured cubes and the black target area (a thin visual patch)."""
     task = task or TrainingTask.from_config()
@@ -714,5 +735,7 @@ def build_training_scene(
         body = _add_free_part(spec, c.name, layout.pose(c.name, 0.0), c.mass, [c.mass * e * e / 6] * 3, e / 2)
         g = body.add_geom(name=f"{c.name}_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=[e / 2] * 3, pos=[0, 0, e / 2])
         _env_geom(g, task.friction, c.rgba, options, options.part_condim)
+    if tags is not None:  # optional visual cards (SpecDecoration); off by default
+        tags.add_to_spec(spec)
     _finish(spec, robot, with_robot, None, robot.gripper.max_width / 2, robot.gripper.max_width)
     return Scene(spec, task, layout, robot, task.parts, with_robot)

@@ -189,12 +189,18 @@ class LinearTS:
         # work buffers of the rank-one update (preallocated: the update allocates nothing big)
         self._xa = np.zeros(D)  # [x; 0] for decisions
         self._y = np.zeros(D)  # [x; r] for updates
-        self._t = np.empty(D + 1)
-        self._t[0] = 1.0
-        self._t_prev, self._t_cur = self._t[:-1], self._t[1:]
+        # Q[0] = t = [1, 1 + p_0^2, ...] (D + 1), Q[1, :D] = p: so Q[:, :D] = [t_prev; p] and
+        # one division by sqrt(t_prev t) gives [s; g] (module docstring)
+        self._Q = np.zeros((2, D + 1))
+        self._Q[0, 0] = 1.0
+        self._t = self._Q[0]
+        self._t_prev, self._t_cur = self._Q[0, :D], self._Q[0, 1:]
+        self._p = self._Q[1, :D]
+        self._tp_p = self._Q[:, :D]
+        self._u = np.empty(D)
+        self._sg = np.empty((2, D))
+        self._s, self._g = self._sg[0], self._sg[1]
         self._R_new = np.empty((D, D))
-        self._s = np.empty(D)
-        self._g = np.empty(D)
         self._g_col = self._g[:, None]
         self._M = np.empty((D, D))
         self._M_diag = self._M.reshape(-1)[:: D + 1]
@@ -371,26 +377,29 @@ class LinearTS:
         update of the factor R~ (module docstring). Non-finite input raises before any state
         changes."""
         a = action if type(action) is int and 0 <= action < self._K else self.index(action)
-        x = self._context(x)
+        x = np.asarray(x, dtype=float)
+        d = self._d
+        if x.shape != (d,):
+            self._context(x)  # raises with the expected shape
         r = float(reward)
         if not math.isfinite(r):
             raise ParameterError(f"reward must be finite, got {reward!r}")
-        d = self._d
         y = self._y
         y[:d] = x
         y[d] = r
         R = self._Rt[a]
-        p = np.dot(R, y)
+        p = self._p
+        np.dot(R, y, out=p)
         t, t_prev, t_cur = self._t, self._t_prev, self._t_cur
         np.multiply(p, p, out=t_cur)
         np.add.accumulate(t, out=t)
         if not math.isfinite(t[-1]):  # 1 + |p|^2: NaN/inf anywhere in x shows up here
             raise self._nonfinite_error(x)
-        s, g = self._s, self._g
-        np.divide(t_prev, t_cur, out=s)
-        np.sqrt(s, out=s)  # s_j = sqrt(t_{j-1} / t_j)
-        np.multiply(s, p, out=g)
-        np.divide(g, t_prev, out=g)  # g_j = s_j p_j / t_{j-1}
+        u = self._u
+        np.multiply(t_prev, t_cur, out=u)
+        np.sqrt(u, out=u)
+        np.divide(self._tp_p, u, out=self._sg)  # s_j = sqrt(t_{j-1} / t_j), g_j = s_j p_j / t_{j-1}
+        s = self._s
         M = self._M
         np.multiply(self._g_col, p, out=M)
         np.multiply(M, self._neg_strict_lower, out=M)

@@ -1,46 +1,125 @@
-"""Recommender factory for the plant runtime: ``none``, ``bandit``, ``stackelberg``.
+"""Building recommenders by name — for ``teleonudge plant run`` and for the studies.
 
 The plant never imports the recommender rooms (ARCHITECTURE.md: plant hosts any object that
-satisfies :class:`~teleonudge.models.vocabulary.Recommender`); ``studies`` may use every
-room, so the mapping from a name on the command line to a recommender object lives here and
-``teleonudge plant run`` calls it.
+satisfies :class:`~teleonudge.models.vocabulary.Recommender`); ``studies`` may use every room,
+so the mapping from a name to a recommender object lives here.
+
+=======================  ==================================================================
+name                     recommender
+=======================  ==================================================================
+``none``                 no recommender (only modes without recommender channels)
+``heuristic``            the hand-crafted deterministic policy (bandit/, thesis 4.3.3)
+``bandit``               the dynamic + informational linear-TS bandits (bandit/, 4.3)
+``stackelberg_discrete`` the receding-horizon Stackelberg leader (leader/, eqs. 4.13-4.14);
+                         ``stackelberg`` is the same
+``stackelberg_bilevel``  the continuous bilevel leader (leader/, eq. 4.2)
+=======================  ==================================================================
+
+In a study every trial builds its own recommender from the trial's seed (initialised from the
+configured prior for the bandit), so trials are independent and any executor gives the same
+result. The Stackelberg leaders reason through the *leader's follower model* — the model-matched
+participant's internal model, gains and perception, carried by :class:`RecommenderContext` —
+whatever the simulated participant really is: that mismatch is what ``teleonudge compare``
+sweeps.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import importlib
+import inspect
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from teleonudge.models.config import ConfigError, ParameterError
 
-__all__ = ["RECOMMENDERS", "make_recommender"]
+__all__ = ["RECOMMENDERS", "STUDY_RECOMMENDERS", "RecommenderSettings", "RecommenderContext", "make_recommender",
+           "leader_available"]
 
-RECOMMENDERS: tuple[str, ...] = ("none", "bandit", "heuristic", "stackelberg")
+#: Every accepted name (``stackelberg`` is ``stackelberg_discrete``).
+RECOMMENDERS: tuple[str, ...] = ("none", "bandit", "heuristic", "stackelberg", "stackelberg_discrete", "stackelberg_bilevel")
+#: The names a study lists.
+STUDY_RECOMMENDERS: tuple[str, ...] = ("none", "heuristic", "bandit", "stackelberg_discrete", "stackelberg_bilevel")
 
 
-def make_recommender(name: str, rng: np.random.Generator, *, prior: str | None = None) -> Any:
-    """The recommender called ``name`` (None for "none"), seeded by ``rng``."""
+@dataclasses.dataclass(frozen=True)
+class RecommenderSettings:
+    """Where the recommenders' configurations come from."""
+
+    bandit_config: str = "bandit"  # BanditConfig source
+    bandit_prior: str = ""  # prior file (``teleonudge bandit prior``); "" = uninformative start
+    leader_config: str = ""  # leader config source ("" = the leader's packaged default)
+
+    def __post_init__(self) -> None:
+        if self.bandit_prior and not Path(self.bandit_prior).is_file():
+            raise ConfigError(f"bandit_prior file not found: {self.bandit_prior!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RecommenderContext:
+    """What a model-based leader needs to know of its follower model and the task."""
+
+    task: str
+    follower_params: Any = None  # TeleopParams of the leader's follower model
+    observation_params: Any = None  # ObservationParams
+    gains: Any = None  # GainSet for follower_params
+    operator_params: Any = None  # OperatorParams of the leader's follower model
+    decision_period: float = 0.5  # [s]
+
+
+def _leader_factory() -> tuple[Any, str | None]:
+    """(factory, None) or (None, why it is unavailable)."""
+    try:
+        mod = importlib.import_module("teleonudge.leader.recommender")
+    except ImportError as exc:
+        return None, ("the Stackelberg leader is not available yet: teleonudge.leader has no recommender module "
+                      f"(the leader of issue 5 is still being written): {exc}")
+    factory = getattr(mod, "make_recommender", None)
+    if factory is None:
+        return None, "teleonudge.leader.recommender has no make_recommender(...) factory"
+    return factory, None
+
+
+def leader_available(name: str = "stackelberg") -> str | None:
+    """None if the Stackelberg leader ``name`` can be built, else why not."""
+    return _leader_factory()[1]
+
+
+def make_recommender(name: str, rng: np.random.Generator, *, prior: str | None = None,
+                     context: RecommenderContext | None = None, settings: RecommenderSettings | None = None) -> Any:
+    """The recommender called ``name`` (None for "none"), seeded by ``rng``. ``prior`` (or
+    ``settings.bandit_prior``) initialises the bandit; ``context`` tells a Stackelberg leader its
+    follower model (passed on to the leader's factory as far as its signature accepts)."""
     if name not in RECOMMENDERS:
         raise ParameterError(f"recommender = {name!r} is not one of {list(RECOMMENDERS)}")
+    settings = settings or RecommenderSettings()
     if name == "none":
         return None
     if name in ("bandit", "heuristic"):
         from teleonudge.bandit.config import BanditConfig
         from teleonudge.bandit.recommender import BanditRecommender, HeuristicPolicy
 
-        config = BanditConfig.load()
+        config = BanditConfig.load(settings.bandit_config)
         if name == "heuristic":
             return HeuristicPolicy(config, rng)
-        return BanditRecommender(config, rng, prior=prior)
-    try:
-        from teleonudge.leader import recommender as leader_recommender  # type: ignore[attr-defined]
-    except ImportError as exc:
-        raise ConfigError(
-            "recommender 'stackelberg' is not available yet: teleonudge.leader has no recommender module "
-            f"(the Stackelberg leader of issue 5 is still being written): {exc}"
-        ) from exc
-    factory = getattr(leader_recommender, "make_recommender", None)
+        return BanditRecommender(config, rng, prior=prior or settings.bandit_prior or None)
+    factory, why = _leader_factory()
     if factory is None:
-        raise ConfigError("teleonudge.leader.recommender has no make_recommender(rng) factory")
-    return factory(rng=rng)
+        raise ConfigError(f"recommender {name!r}: {why}")
+    kind = "bilevel" if name == "stackelberg_bilevel" else "discrete"
+    offered: dict[str, Any] = {"rng": rng, "kind": kind}
+    if context is not None:
+        offered.update(task=context.task, follower_params=context.follower_params,
+                       observation_params=context.observation_params, gains=context.gains,
+                       operator_params=context.operator_params, decision_period=context.decision_period)
+    if settings.leader_config:
+        offered["config"] = settings.leader_config
+    params = inspect.signature(factory).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return factory(**offered)
+    accepted = {k: v for k, v in offered.items() if k in params}
+    if kind == "bilevel" and "kind" not in params:
+        raise ConfigError("teleonudge.leader.recommender.make_recommender does not accept kind='bilevel'")
+    return factory(**accepted)

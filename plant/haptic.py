@@ -331,7 +331,9 @@ def limit_wrench(raw, prev, dt, gains, out):  # pragma: no cover - compiled
             v = prev[i] + r
             flags |= 1
         out[i] = v
-    if _clip_norm3(out, 0, gains[H_FMAX]) or _clip_norm3(out, 3, gains[H_TMAX]):
+    clamped_f = _clip_norm3(out, 0, gains[H_FMAX])
+    clamped_t = _clip_norm3(out, 3, gains[H_TMAX])  # both, always (no short-circuit)
+    if clamped_f or clamped_t:
         flags |= 2
     return flags
 

@@ -395,6 +395,10 @@ class LockstepRuntime:
         st = self.coordinator.update(t, tip, v, self.plant.object_poses(), grasped, placed)
         if self.spec.target_override is None:
             self.core.set_target(st.target_pose)
+        else:  # a fixed tool-point target: the TCP goes there with the start orientation
+            R0 = self.start_pose[:3, :3]
+            tcp = np.asarray(self.spec.target_override, dtype=float) - self.tool_offset * R0[:, 2]
+            self.core.set_target(np.concatenate([tcp, G.matrix_to_quat(R0)]))
         dist = self.nudge.distribute(t, self.supervisor.state.value, self.spec.task)
         if dist.assist != self.assist:
             self.assist = dist.assist

@@ -385,12 +385,13 @@ class OPEParams:
 
 @dataclasses.dataclass(frozen=True)
 class BanditConfig:
+    """Everything the bandit recommender and the heuristic policy need (``bandit.toml``);
+    :meth:`load` reads the packaged default or a user file."""
+
+    dynamic: DynamicConfig
+    info: InfoConfig
     lints: LinTSParams = dataclasses.field(default_factory=LinTSParams)
     runtime: RuntimeConfig = dataclasses.field(default_factory=RuntimeConfig)
-    dynamic: DynamicConfig = dataclasses.field(default_factory=lambda: DynamicConfig(phases={"approach": DynamicPhase((DynamicAction("hold", {}),))}))
-    info: InfoConfig = dataclasses.field(default_factory=lambda: InfoConfig(
-        budgets={m.value: ModalityBudget() for m in Modality},
-        phases={"approach": InfoPhase(1.0, {"target_highlight": 1.0})}))
     heuristic: HeuristicConfig = dataclasses.field(default_factory=HeuristicConfig)
     ope: OPEParams = dataclasses.field(default_factory=OPEParams)
     source: str = ""

@@ -8,11 +8,10 @@ import json
 import math
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from teleonudge.bandit.config import BanditConfig, InfoConfig
+from teleonudge.bandit.config import BanditConfig
 from teleonudge.bandit.info import InfoChannel
 from teleonudge.bandit.recommender import BanditRecommender, HeuristicPolicy
 from teleonudge.models.vocabulary import AssistRanges, Cue, CueCatalogue, Modality, Outcome, TaskEvent, TaskSnapshot

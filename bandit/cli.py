@@ -6,6 +6,10 @@
   order, action sets, lambda and config digest they were derived for.
 * ``teleonudge bandit show PRIOR [--config bandit.toml]`` prints a prior's metadata and
   checks it against a configuration.
+* ``teleonudge bandit ope --logs DIR --model MODEL.npz --channel dynamic --phase approach``
+  estimates, from logged records, the value of the Thompson-sampling (or, with
+  ``--exploit-only``, greedy) policy of a saved model: IPS, SNIPS and DR with bootstrap
+  intervals, printed as JSON. Refuses logs without overlap (a deterministic logger).
 """
 
 from __future__ import annotations
@@ -30,6 +34,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("prior", help="prior file (.npz)")
     s.add_argument("--config", default="bandit", help="bandit config: packaged name or path (default: bandit)")
     s.set_defaults(func=_show)
+
+    o = sub.add_parser("ope", help="off-policy value of a saved bandit model on logged records")
+    o.add_argument("--logs", required=True, help="directory (searched recursively) or file of *.jsonl logs")
+    o.add_argument("--model", required=True, help="prior/state file (.npz) holding the policy to evaluate")
+    o.add_argument("--channel", choices=("dynamic", "info"), required=True)
+    o.add_argument("--phase", required=True)
+    o.add_argument("--config", default="bandit", help="bandit config: packaged name or path (default: bandit)")
+    o.add_argument("--exploit-only", action="store_true", help="evaluate the greedy posterior-mean policy")
+    o.add_argument("--seed", type=int, default=0, help="seed of the bootstrap and Monte-Carlo draws")
+    o.set_defaults(func=_ope)
 
 
 def _prior(args: argparse.Namespace) -> int:
@@ -56,4 +70,41 @@ def _show(args: argparse.Namespace) -> int:
         print(f"{key}: {m['records']} records; features {m['features']}; actions {m['actions']}")
     prior.check(BanditConfig.load(args.config))
     print(f"fits config {args.config!r}")
+    return 0
+
+
+def _ope(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import numpy as np
+
+    from teleonudge.models.config import ConfigError
+
+    from .config import BanditConfig
+    from .lints import LinearTS
+    from .ope import evaluate, logged_from_records, summary
+    from .prior import Prior, configured_models
+    from .records import read_records
+
+    config = BanditConfig.load(args.config)
+    key = f"{args.channel}/{args.phase}"
+    want = configured_models(config)
+    if key not in want:
+        raise ConfigError(f"model {key!r} is not configured; configured: {sorted(want)}")
+    prior = Prior.load(args.model)
+    prior.check(config)
+    if key not in prior.models:
+        raise ConfigError(f"{args.model!r} holds no model {key!r}; it has {sorted(prior.models)}")
+    recs = [r for r in read_records(args.logs) if f"{r.channel}/{r.phase}" == key]
+    if not recs:
+        raise ConfigError(f"no records for {key!r} under {args.logs!r}")
+    rng = np.random.default_rng(args.seed)
+    params = dataclasses.replace(config.lints, exploit_only=args.exploit_only or config.lints.exploit_only)
+    model = LinearTS(want[key]["actions"], want[key]["features"], params, rng)
+    model.set_statistics(*prior.models[key])
+    data = logged_from_records(recs)
+    target = np.stack([model.propensities(r.x, r.allowed) for r in recs])
+    out = evaluate(data, target, config.ope, rng)
+    print(json.dumps({"model": key, "records": len(recs), "logged_value": float(data.rewards.mean()),
+                      "estimates": summary(out)}, indent=2))
     return 0

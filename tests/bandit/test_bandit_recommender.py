@@ -322,3 +322,37 @@ def test_a_new_trial_may_restart_the_clock():
                 break
         assert issued > 0
     assert any(r.channel == "dynamic" for r in pol.drain_records())
+
+
+def test_ope_command_evaluates_a_saved_model_and_refuses_deterministic_logs(tmp_path, capsys):
+    # stochastic heuristic logs (exploration 0.5) support OPE; deterministic ones do not
+    cfg_text = packaged_config_path("bandit").read_text()
+    explore = tmp_path / "explore.toml"
+    explore.write_text(cfg_text.replace("exploration = 0.0 ", "exploration = 0.5 "))
+    assert "exploration = 0.5" in explore.read_text()
+    cfg = BanditConfig.load(str(explore))
+    path = tmp_path / "logs" / "h.jsonl"
+    with JsonlRecordWriter(path) as sink:
+        pol = HeuristicPolicy(cfg, np.random.default_rng(1), record_sink=sink)
+        for trial in range(6):
+            world = ReachingWorld(np.random.default_rng(trial))
+            s = world.snapshot()
+            for _ in range(300):
+                o = world.step(pol.decide(s))
+                pol.observe(o)
+                s = o.snapshot
+                if o.trial_done:
+                    break
+    prior = tmp_path / "prior.npz"
+    assert cli_main(["bandit", "prior", "--logs", str(path), "--out", str(prior), "--config", str(explore)]) == 0
+    capsys.readouterr()
+    assert cli_main(["bandit", "ope", "--logs", str(path), "--model", str(prior), "--channel", "dynamic",
+                     "--phase", "approach", "--config", str(explore)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    for k in ("ips", "snips", "dr"):
+        e = report["estimates"][k]
+        assert e["lower"] <= e["value"] <= e["upper"]
+    det = _collect_logs(tmp_path / "det", n_trials=2)
+    assert cli_main(["bandit", "ope", "--logs", str(det), "--model", str(prior), "--channel", "dynamic",
+                     "--phase", "approach", "--config", str(explore)]) == 2
+    assert "no overlap" in capsys.readouterr().err

@@ -42,6 +42,7 @@ import io
 import json
 import math
 import os
+import types
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -512,20 +513,32 @@ def to_jsonable(obj: Any, where: str = "record") -> Any:
     value; sets -> sorted lists; dataclasses -> dicts of their shown fields (so AssistParams
     omits its ranges); objects with ``as_dict()`` (TransitionRecord) -> that. Anything else
     raises :class:`LogError` naming where it was found."""
+    tp = type(obj)
+    # fast paths by exact type: a TaskSnapshot per 5 ms is mostly floats, arrays and dicts
+    if tp is float:
+        return obj if obj - obj == 0.0 else None  # inf - inf and nan - nan are nan
+    if tp is str or tp is int or tp is bool or obj is None:
+        return obj
+    if tp is np.ndarray:
+        return _array(obj)
+    if tp is list or tp is tuple:
+        return [to_jsonable(v, where) for v in obj]
+    if tp is dict or tp is types.MappingProxyType:
+        return {str(to_jsonable(k, where)): to_jsonable(v, f"{where}.{k}") for k, v in obj.items()}
     if isinstance(obj, enum.Enum):
         return to_jsonable(obj.value, where)
-    if obj is None or isinstance(obj, bool):
-        return obj
+    if isinstance(obj, bool):
+        return bool(obj)
     if isinstance(obj, str):
         return str(obj)
     if isinstance(obj, int):
         return int(obj)
     if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
+        return to_jsonable(float(obj), where)
     if isinstance(obj, np.generic):
         return to_jsonable(obj.item(), where)
     if isinstance(obj, np.ndarray):
-        return to_jsonable(obj.tolist(), where)
+        return _array(np.asarray(obj))
     if isinstance(obj, Mapping):
         return {str(to_jsonable(k, where)): to_jsonable(v, f"{where}.{k}") for k, v in obj.items()}
     if isinstance(obj, (set, frozenset)):
@@ -543,6 +556,22 @@ def to_jsonable(obj: Any, where: str = "record") -> Any:
             if f.repr
         }
     raise LogError(f"{where}: cannot write a {type(obj).__name__} to the JSONL log")
+
+
+def _array(a: np.ndarray) -> Any:
+    if a.dtype.kind == "f" and a.ndim == 1 and a.size <= 64:
+        # small vectors (poses, twists): a list comprehension beats numpy's reductions
+        return [x if x - x == 0.0 else None for x in a.tolist()]
+    if a.dtype.kind == "f":
+        finite = np.isfinite(a)
+        if finite.all():
+            return a.tolist()
+        o = a.astype(object)
+        o[~finite] = None
+        return o.tolist()
+    if a.dtype.kind in "biu":
+        return a.tolist()
+    return [to_jsonable(v, "array") for v in a.tolist()]
 
 
 def _dumps(record: Mapping[str, Any]) -> str:

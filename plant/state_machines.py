@@ -59,6 +59,8 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import numpy as np
+
 from teleonudge.models.config import (
     ParameterError,
     load_section,
@@ -733,24 +735,39 @@ def _time(t: Any, last: float | None, who: str) -> float:
     return t
 
 
-def _coerce_mapping(data: Mapping[Any, Any], kind: str, convert: Any) -> tuple[Any, Any, Any]:
-    """A mapping device -> value (keys Device or their names) as a tuple in DEVICES order."""
+def _coerce_mapping(data: Any, kind: str, convert: Any) -> tuple[Any, Any, Any]:
+    """A mapping device -> value (keys Device or their names), or a 3-tuple in DEVICES
+    order, as a tuple in DEVICES order with converted values."""
+    if isinstance(data, tuple):
+        if len(data) != 3:
+            raise ParameterError(f"{kind} as a tuple needs 3 values in the order {list(_DEVICE_NAMES)}, got {len(data)}")
+        return (convert(DEVICES[0], data[0]), convert(DEVICES[1], data[1]), convert(DEVICES[2], data[2]))
     if not isinstance(data, Mapping):
         raise ParameterError(f"{kind} must be a mapping of device -> value, got {type(data).__name__}")
-    out: dict[Device, Any] = {}
+    out: list[Any] = [_MISSING, _MISSING, _MISSING]
     for key, value in data.items():
-        try:
-            dev = Device(key)
-        except ValueError as exc:
-            raise ParameterError(f"{kind}: unknown device {key!r}; allowed: {[d.value for d in DEVICES]}") from exc
-        out[dev] = convert(dev, value)
-    missing = [d.value for d in DEVICES if d not in out]
+        # identity first: hashing an Enum member costs a Python-level call
+        if key is DEVICES[0] or key == "operator":
+            i = 0
+        elif key is DEVICES[1] or key == "avatar":
+            i = 1
+        elif key is DEVICES[2] or key == "haptic":
+            i = 2
+        else:
+            raise ParameterError(f"{kind}: unknown device {key!r}; allowed: {list(_DEVICE_NAMES)}")
+        out[i] = convert(DEVICES[i], value)
+    missing = [_DEVICE_NAMES[i] for i in range(3) if out[i] is _MISSING]
     if missing:
         raise ParameterError(f"{kind}: missing device(s) {missing}")
-    return (out[Device.operator], out[Device.avatar], out[Device.haptic])
+    return (out[0], out[1], out[2])
+
+
+_MISSING = object()
 
 
 def _to_local(dev: Device, value: Any) -> LocalState:
+    if type(value) is LocalState:
+        return value
     try:
         return LocalState(value)
     except ValueError as exc:
@@ -760,7 +777,9 @@ def _to_local(dev: Device, value: Any) -> LocalState:
 
 
 def _to_flag(dev: Device, value: Any) -> bool:
-    if isinstance(value, bool) or type(value).__name__ == "bool_":
+    if value is True or value is False:
+        return value
+    if isinstance(value, np.bool_):
         return bool(value)
     raise ParameterError(f"connected[{dev.value}] must be a bool, got {value!r}")
 
@@ -802,12 +821,13 @@ class Supervisor:
 
     def update(
         self,
-        local: Mapping[Device | str, LocalState | str],
-        connected: Mapping[Device | str, bool],
+        local: Mapping[Device | str, LocalState | str] | tuple[LocalState, LocalState, LocalState],
+        connected: Mapping[Device | str, bool] | tuple[bool, bool, bool],
         command: Command | str | None,
         t: float,
     ) -> GlobalState:
-        """One supervisor tick at time ``t`` [s]; returns s_t."""
+        """One supervisor tick at time ``t`` [s]; returns s_t. ``local`` / ``connected``: a
+        mapping keyed by :class:`Device` (or its name) or a 3-tuple in :data:`DEVICES` order."""
         t = _time(t, self._last_t, "Supervisor")
         loc = _coerce_mapping(local, "local", _to_local)
         con = _coerce_mapping(connected, "connected", _to_flag)

@@ -32,22 +32,25 @@ def _closed_form(X, r, lam):
     lam=st.floats(0.05, 20.0),
     noise=st.floats(0.01, 3.0),
     scale=st.floats(0.01, 10.0),
+    n_prior=st.sampled_from([0, 0, 40]),
 )
-def test_posterior_equals_closed_form_ridge(seed, n, lam, noise, scale):
+def test_posterior_equals_closed_form_ridge(seed, n, lam, noise, scale, n_prior):
     rng = np.random.default_rng(seed)
     K, d = 3, 5
     m = _model(K, d, seed, regularization=lam, noise_scale=noise)
-    X = scale * rng.standard_normal((n, d)) * rng.uniform(0.1, 2.0, (n, 1))
-    a = rng.integers(0, K, n)
-    r = 3.0 * rng.standard_normal(n) + X @ rng.standard_normal(d)
-    m.update_batch(a, X, r)
+    X = scale * rng.standard_normal((n + n_prior, d)) * rng.uniform(0.1, 2.0, (n + n_prior, 1))
+    a = rng.integers(0, K, n + n_prior)
+    r = 3.0 * rng.standard_normal(n + n_prior) + X @ rng.standard_normal(d)
+    if n_prior:  # start from a prior (eq. 4.32) of the first rows, then update with the rest
+        m.set_statistics(*ridge_statistics(X[:n_prior], a[:n_prior], r[:n_prior], K, lam))
+    m.update_batch(a[n_prior:], X[n_prior:], r[n_prior:])
     for k in range(K):
         mu, inv, _ = _closed_form(X[a == k], r[a == k], lam)
         # tolerance 1e-10 relative to the magnitudes involved: both sides are O(eps * cond)
         assert np.allclose(m.mean(k), mu, rtol=1e-10, atol=1e-10 * max(1.0, np.abs(mu).max()))
         cov = m.covariance(k)
         assert np.allclose(cov, noise**2 * inv, rtol=1e-10, atol=1e-10 * noise**2 * np.abs(inv).max())
-    assert m.counts.tolist() == np.bincount(a, minlength=K).tolist()
+    assert m.counts.tolist() == np.bincount(a, minlength=K).tolist()  # prior counts carried over
 
 
 def test_cholesky_factor_stays_consistent_over_1e4_rank_one_updates():

@@ -31,8 +31,8 @@ NOISE = 0.5
 
 
 def _per_call_us(fn, n: int, repeats: int) -> float:
-    """Best over ``repeats`` of the mean wall time of ``n`` calls [us] (the best run is the
-    one least disturbed by other processes on a shared machine)."""
+    """Best over ``repeats`` blocks of the mean wall time of ``n`` calls [us] (the best block
+    is the one least disturbed by other processes on a shared machine)."""
     out = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -45,7 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer calls (smoke test)")
     args = ap.parse_args(argv)
-    n_ours, n_peer, repeats = (2000, 100, 3) if args.quick else (20000, 1000, 7)
+    # many short blocks, best block kept: on a shared machine some blocks run undisturbed
+    n_ours, n_peer, repeats = (400, 40, 5) if args.quick else (400, 40, 60)
 
     try:
         from mabwiser.mab import MAB, LearningPolicy

@@ -179,9 +179,11 @@ def _exhaustive(config, elapsed_values, prev_states=tuple(GlobalState)):
 
 
 def test_exhaustive_guards_and_reachability_over_every_input_combination():
-    # elapsed 0 (inside the settle time) and 1 s (settled, before any timeout)
-    n, succ = _exhaustive(CONFIG, (0.0, 1.0))
-    assert n == len(GlobalState) * 10**3 * 2**3 * len(COMMANDS) * 2  # 1 584 000 evaluations
+    # every previous state x local states x connectivity flags x command, 1 s after entering
+    # the state (settled, before any timeout): the settle-time rules are then all active;
+    # the same product inside the settle time (elapsed 0) runs in the slow test below
+    n, succ = _exhaustive(CONFIG, (1.0,))
+    assert n == len(GlobalState) * 10**3 * 2**3 * len(COMMANDS)  # 792 000 evaluations
     # reachability over F: every state from offline; stop in one step from every state
     seen, frontier = {"offline"}, ["offline"]
     while frontier:
@@ -212,7 +214,8 @@ def test_exhaustive_guards_after_the_timeouts():
 
 
 @pytest.mark.slow
-def test_exhaustive_guards_without_resume_and_with_avatar_only_handshake():
+def test_exhaustive_guards_inside_the_settle_time_and_for_other_configs():
+    _exhaustive(CONFIG, (0.0, 0.5 * CONFIG.settle_time, CONFIG.settle_time))
     for cfg in (
         build(SupervisorConfig, {"allow_resume_from_pause": False}, "t"),
         build(SupervisorConfig, {"handshake_devices": ["avatar"]}, "t"),

@@ -325,36 +325,44 @@ class PredictionModel:
         src = [0] + list(range(4, 4 + d - 1)) + [2] + list(range(4 + d, 4 + 2 * d - 1))
         return dyn, np.array(dst), np.array(src)
 
+    def _block_types(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-axis state indices of handle-type blocks, robot-type blocks, and the robot
+        *position* blocks (which carry the offset p_BH)."""
+        d = self.d
+        handle = [0, 1] + list(range(4, 4 + d))
+        robot = [2, 3] + list(range(4 + d, 4 + 2 * d))
+        pos = [2] + list(range(4 + d, 4 + 2 * d))
+        return np.array(handle), np.array(robot), np.array(pos)
+
     def block_transforms(self, frames: np.ndarray) -> list[np.ndarray]:
         """Per per-axis state j, the (N, n, n) rotation from frame to model coordinates."""
         robot = np.einsum("ij,njk->nik", self._rot, frames)
-        out = []
-        for j in range(self.m):
-            is_robot = j in (2, 3) or j >= 4 + self.d
-            out.append(robot if is_robot else frames)
-        return out
+        _, rob, _ = self._block_types()
+        return [robot if j in set(rob.tolist()) else frames for j in range(self.m)]
 
     def to_frame(self, x: np.ndarray, frames: np.ndarray) -> np.ndarray:
         """Model-coordinate states (N, nx) (or (nx,)) -> per-axis frame coordinates (m, N, n)."""
-        x = np.broadcast_to(np.asarray(x, dtype=float), (frames.shape[0], self.model.nx))
-        blocks = x.reshape(frames.shape[0], self.m, self.n)
-        out = np.empty((self.m, frames.shape[0], self.n))
-        for j, t in enumerate(self.block_transforms(frames)):
-            v = blocks[:, j, :]
-            if j == 2 or j >= 4 + self.d:
-                v = v - self._offset
-            out[j] = np.einsum("nba,nb->na", t, v)
+        nc = frames.shape[0]
+        x = np.broadcast_to(np.asarray(x, dtype=float), (nc, self.model.nx))
+        blocks = x.reshape(nc, self.m, self.n).copy()
+        hnd, rob, pos = self._block_types()
+        blocks[:, pos, :] -= self._offset
+        robot = np.einsum("ij,njk->nik", self._rot, frames)
+        out = np.empty((self.m, nc, self.n))
+        out[hnd] = np.einsum("nba,njb->jna", frames, blocks[:, hnd, :])
+        out[rob] = np.einsum("nba,njb->jna", robot, blocks[:, rob, :])
         return out
 
     def from_frame(self, s: np.ndarray, frames: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`to_frame`: (m, N, n) -> (N, nx)."""
-        out = np.empty((frames.shape[0], self.m, self.n))
-        for j, t in enumerate(self.block_transforms(frames)):
-            v = np.einsum("nab,nb->na", t, s[j])
-            if j == 2 or j >= 4 + self.d:
-                v = v + self._offset
-            out[:, j, :] = v
-        return out.reshape(frames.shape[0], self.model.nx)
+        nc = frames.shape[0]
+        hnd, rob, pos = self._block_types()
+        robot = np.einsum("ij,njk->nik", self._rot, frames)
+        out = np.empty((nc, self.m, self.n))
+        out[:, hnd, :] = np.einsum("nab,jnb->nja", frames, s[hnd])
+        out[:, rob, :] = np.einsum("nab,jnb->nja", robot, s[rob])
+        out[:, pos, :] += self._offset
+        return out.reshape(nc, self.model.nx)
 
     # ------------------------------------------------------------------------------------
     # candidate-dependent pieces
@@ -410,24 +418,25 @@ class PredictionModel:
     def frames(self, info: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """Task frames (N, n, n) (columns = frame axes in handle coordinates): per axis group,
         eigenvectors of the cue information, each degenerate eigenspace turned so that its
-        first axis is the projection of ``direction`` (N, n) (the guidance direction)."""
+        first axis is the projection of ``direction`` (N, n) (the guidance direction).
+        The eigen-decomposition is done once per distinct information matrix (one per cue
+        set); the turn towards the direction is vectorised over the candidates."""
         nc, n = info.shape[0], self.n
         out = np.zeros((nc, n, n))
-        keyed: dict[bytes, np.ndarray] = {}
+        keys: dict[bytes, list[int]] = {}
         for c in range(nc):
-            key = info[c].tobytes() + direction[c].tobytes()
-            hit = keyed.get(key)
-            if hit is None:
-                hit = np.zeros((n, n))
-                for lo, hi in self._groups:
-                    hit[lo:hi, lo:hi] = _group_frame(info[c, lo:hi, lo:hi], direction[c, lo:hi])
-                keyed[key] = hit
-            out[c] = hit
+            keys.setdefault(info[c].tobytes(), []).append(c)
+        for rows in keys.values():
+            idx = np.array(rows)
+            for lo, hi in self._groups:
+                out[np.ix_(idx, np.arange(lo, hi), np.arange(lo, hi))] = _group_frames(
+                    info[rows[0], lo:hi, lo:hi], direction[idx, lo:hi])
         return out
 
     def _process_noise(self, assist: np.ndarray) -> np.ndarray:
         """Per-axis process noise of the plant states [x_h, v_h, x_r, v_r]: (B, n, 4, 4), the
-        model's Van Loan discretisation (TeleopModel.process_noise_cov) one axis at a time."""
+        model's Van Loan discretisation (TeleopModel.process_noise_cov), one axis group at a
+        time (the axes of a group are identical); memoised per assist vector."""
         b = assist.shape[0]
         out = np.empty((b, self.n, 4, 4))
         todo: list[int] = []
@@ -441,25 +450,26 @@ class PredictionModel:
             a = assist[todo]
             k = self._k
             dt = self.model.params.dt
-            scale = self._scale(a)  # (B', n)
-            bb = len(todo)
-            m_h, m_r = k.handle_mass, k.robot_mass
-            k_eff = k.handle_stiffness + k.coupling_stiffness + a[:, 0:1] * k.guidance_stiffness
-            d_eff = k.handle_damping + k.coupling_damping + a[:, 2:3] * k.resist_damping
-            ac = np.zeros((bb, self.n, 4, 4))
+            bb, ng = len(todo), len(self._groups)
+            lo = np.array([g[0] for g in self._groups])
+            scale = self._scale(a)[:, lo]  # (B', G)
+            m_h, m_r = k.handle_mass[lo], k.robot_mass[lo]
+            k_eff = k.handle_stiffness[lo] + k.coupling_stiffness[lo] + a[:, 0:1] * k.guidance_stiffness[lo]
+            d_eff = k.handle_damping[lo] + k.coupling_damping[lo] + a[:, 2:3] * k.resist_damping[lo]
+            ac = np.zeros((bb, ng, 4, 4))
             ac[..., 0, 1] = 1.0
             ac[..., 2, 3] = 1.0
             ac[..., 1, 0] = -k_eff / m_h
             ac[..., 1, 1] = -d_eff / m_h
-            ac[..., 3, 2] = -k.robot_stiffness / m_r
-            ac[..., 3, 3] = -k.robot_damping / m_r
+            ac[..., 3, 2] = -k.robot_stiffness[lo] / m_r
+            ac[..., 3, 3] = -k.robot_damping[lo] / m_r
             if self.d == 0:
-                ac[..., 1, 2] = k.coupling_stiffness / (scale * m_h)
-                ac[..., 3, 0] = k.robot_stiffness * scale / m_r
-            w = np.zeros((bb, self.n, 4, 4))
-            w[..., 1, 1] = k.handle_noise_psd / m_h**2
-            w[..., 3, 3] = k.robot_noise_psd / m_r**2
-            vl = np.zeros((bb * self.n, 8, 8))
+                ac[..., 1, 2] = k.coupling_stiffness[lo] / (scale * m_h)
+                ac[..., 3, 0] = k.robot_stiffness[lo] * scale / m_r
+            w = np.zeros((bb, ng, 4, 4))
+            w[..., 1, 1] = k.handle_noise_psd[lo] / m_h**2
+            w[..., 3, 3] = k.robot_noise_psd[lo] / m_r**2
+            vl = np.zeros((bb * ng, 8, 8))
             vl[:, :4, :4] = -ac.reshape(-1, 4, 4)
             vl[:, :4, 4:] = w.reshape(-1, 4, 4)
             vl[:, 4:, 4:] = np.swapaxes(ac.reshape(-1, 4, 4), 1, 2)
@@ -468,7 +478,7 @@ class PredictionModel:
             e = expm_taylor(NumpyOps(), vl, expm_squarings(norm), order=14, like=vl)
             q = np.swapaxes(e[:, 4:, 4:], 1, 2) @ e[:, :4, 4:]
             q = 0.5 * (q + np.swapaxes(q, 1, 2))
-            q = q.reshape(bb, self.n, 4, 4)
+            q = q.reshape(bb, ng, 4, 4)[:, self._group_of_axis]
             for j, i in enumerate(todo):
                 out[i] = q[j]
                 if len(self._q_cache) < 4096:
@@ -699,20 +709,18 @@ class PredictionModel:
         """Per-axis blocks (m, m, N, n) of Sigma0 in each frame and the relative Frobenius size of
         the cross-axis part that is dropped (N,)."""
         nc = frames.shape[0]
-        t = self.block_transforms(frames)
         c = np.asarray(cov, dtype=float).reshape(self.m, self.n, self.m, self.n)
+        hnd, rob, _ = self._block_types()
+        robot = np.einsum("ij,njk->nik", self._rot, frames)
         out = np.empty((self.m, self.m, nc, self.n))
-        total = np.zeros(nc)
-        kept = np.zeros(nc)
-        for i in range(self.m):
-            for j in range(self.m):
-                blk = np.einsum("nba,bc,ncd->nad", t[i], c[i, :, j, :], t[j])
-                dg = np.einsum("naa->na", blk)
-                out[i, j] = dg
-                total += np.sum(blk * blk, axis=(1, 2))
-                kept += np.sum(dg * dg, axis=1)
-        scale = np.sqrt(np.maximum(total, 1e-300))
-        return out, np.sqrt(np.maximum(total - kept, 0.0)) / scale
+        for rows, ti in ((hnd, frames), (rob, robot)):
+            for cols, tj in ((hnd, frames), (rob, robot)):
+                sub = c[np.ix_(rows, np.arange(self.n), cols, np.arange(self.n))]  # (I, b, J, c)
+                left = np.einsum("nba,ibjc->nijac", ti, sub, optimize=True)
+                out[np.ix_(rows, cols)] = np.einsum("nijac,nca->ijna", left, tj, optimize=True)
+        total = float(np.sum(c * c))  # rotation invariant
+        kept = np.sum(out * out, axis=(0, 1, 3))
+        return out, np.sqrt(np.maximum(total - kept, 0.0)) / math.sqrt(max(total, 1e-300))
 
     # ------------------------------------------------------------------------------------
     # rollout
@@ -762,40 +770,51 @@ class PredictionModel:
         )
 
 
-def _group_frame(info: np.ndarray, direction: np.ndarray) -> np.ndarray:
-    """Orthonormal basis (columns) diagonalising the symmetric ``info`` whose degenerate
-    eigenspaces start with the projection of ``direction``."""
-    k = info.shape[0]
+def _group_frames(info: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Orthonormal bases (B, k, k) (columns) diagonalising the symmetric ``info`` (k, k), each
+    degenerate eigenspace starting with the projection of the row of ``direction`` (B, k)."""
+    b, k = direction.shape
     if k == 1:
-        return np.ones((1, 1))
+        return np.ones((b, 1, 1))
     vals, vecs = np.linalg.eigh(info)
     scale = max(1.0, float(np.max(np.abs(vals))))
-    out = np.zeros((k, k))
+    out = np.zeros((b, k, k))
     i = 0
-    col = 0
-    dnorm = float(np.linalg.norm(direction))
-    dhat = direction / dnorm if dnorm > 0 else np.zeros(k)
     while i < k:
         j = i + 1
         while j < k and abs(vals[j] - vals[i]) <= 1e-9 * scale:
             j += 1
-        sub = vecs[:, i:j]
-        if j - i > 1:
-            p = sub @ (sub.T @ dhat)
-            basis = []
-            if np.linalg.norm(p) > 1e-9:
-                basis.append(p / np.linalg.norm(p))
-            for c in range(sub.shape[1]):
-                v = sub[:, c].copy()
-                for b in basis:
-                    v -= (b @ v) * b
-                nv = np.linalg.norm(v)
-                if nv > 1e-9 and len(basis) < j - i:
-                    basis.append(v / nv)
-            sub = np.column_stack(basis[: j - i])
-        out[:, col : col + (j - i)] = sub
-        col += j - i
+        sub = vecs[:, i:j]  # (k, c)
+        c = j - i
+        if c == 1:
+            out[:, :, i] = sub[:, 0]
+        else:
+            q = direction @ sub  # (B, c) subspace coordinates of the direction
+            nq = np.linalg.norm(q, axis=1, keepdims=True)
+            ok = nq[:, 0] > 1e-12
+            q = np.where(ok[:, None], q / np.where(ok[:, None], nq, 1.0), np.eye(c)[0])
+            basis = _complete(q)  # (B, c, c) orthonormal, first column q
+            out[:, :, i:j] = np.einsum("kc,bcd->bkd", sub, basis)
         i = j
+    return out
+
+
+def _complete(q: np.ndarray) -> np.ndarray:
+    """Orthonormal bases (B, c, c) whose first column is the unit vector q (B, c), c = 2 or 3."""
+    b, c = q.shape
+    out = np.zeros((b, c, c))
+    out[:, :, 0] = q
+    if c == 2:
+        out[:, 0, 1] = -q[:, 1]
+        out[:, 1, 1] = q[:, 0]
+        return out
+    # c == 3: the coordinate axis least aligned with q, orthogonalised, then the cross product
+    pick = np.argmin(np.abs(q), axis=1)
+    e = np.eye(3)[pick]
+    v = e - np.sum(e * q, axis=1, keepdims=True) * q
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    out[:, :, 1] = v
+    out[:, :, 2] = np.cross(q, v)
     return out
 
 

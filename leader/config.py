@@ -42,7 +42,8 @@ class CostWeights:
 
     task_error: float = 400.0  # on |x_r - r_ref|^2 (robot position to the phase reference) [1/(m^2 s)]
     contact_force: float = 1e-3  # on |F_contact|^2 at the predicted robot pose [1/(N^2 s)]
-    belief_variance: float = 2e4  # on tr Sigma_rr, the believed robot-position variance [1/(m^2 s)]
+    belief_variance: float = 1e5  # on the believed robot-position variance [1/(m^2 s)], see variance_lateral
+    variance_lateral: float = 0.25  # weight of the variance across the direction to the target, relative to along it [-]
     assist_strength: float = 0.05  # on sum ((theta - theta_base)/span)^2 over ASSIST_FIELDS [1/s]
     cue_cost: float = 0.5  # on the summed cognitive cost of the cues shown (cues.toml) [1/s]
     assist_change: float = 0.02  # one-time, on sum ((theta - theta_now)/span)^2 [-] (not a rate)
@@ -50,6 +51,7 @@ class CostWeights:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             require_nonnegative(f"cost.{f.name}", require_finite(f"cost.{f.name}", getattr(self, f.name)))
+        require_range("cost.variance_lateral", self.variance_lateral, 0.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -51,6 +51,7 @@ def rollout_numba(p) -> dict[str, np.ndarray]:
     hor = p.steps
     out_task = np.empty((nc, hor + 1))
     out_var = np.empty((nc, hor + 1))
+    out_trace = np.empty((nc, hor + 1))
     out_alpha = np.empty((nc, hor + 1))
     out_robot = np.empty((hor + 1, nc, n))
     out_u = np.empty((nc, hor, n))
@@ -73,18 +74,19 @@ def rollout_numba(p) -> dict[str, np.ndarray]:
         float(p.max_force), float(p.alpha_kappa), float(p.alpha_sigma_ref),
         int(p.reaction_steps), np.ascontiguousarray(p.pending), np.ascontiguousarray(p.frames),
         flat(p.state0), flat(p.belief0), flat(p.cov0),
-        bool(p.unbiased), flat(p.ref_robot),
-        out_task, out_var, out_alpha, out_robot, out_u, final,
+        bool(p.unbiased), flat(p.ref_robot), flat(p.var_weights),
+        out_task, out_var, out_trace, out_alpha, out_robot, out_u, final,
     )
-    return {"task": out_task, "var": out_var, "alpha": out_alpha, "robot": out_robot, "commands": out_u, "final_var": final}
+    return {"task": out_task, "var": out_var, "trace": out_trace, "alpha": out_alpha, "robot": out_robot,
+            "commands": out_u, "final_var": final}
 
 
 def _kernel_py(seg, dyn_rows, dyn_srcs, dyn_nrows, shift_dst, shift_src, w_lin, w_cov, b_in, c0, q,
                target_frame, guidance_gain, guidance_sat, group_of_axis, obs_handle_var, ri,
                cue_info, cue_dist_weight, cue_dist_dir, cue_align, vis_trans, vis_const_var,
                vis_std0, vis_std1, dist_eps, target_robot, gain, x_ref, u_ref, max_force, kappa, sigma_ref,
-               reaction_steps, pending, frames, state0, belief0, cov0, unbiased, ref_robot,
-               out_task, out_var, out_alpha, out_robot, out_u, final):  # pragma: no cover - compiled
+               reaction_steps, pending, frames, state0, belief0, cov0, unbiased, ref_robot, var_weights,
+               out_task, out_var, out_trace, out_alpha, out_robot, out_u, final):  # pragma: no cover - compiled
     # Layout: every per-axis quantity is flattened to U = N * n (index i = c * n + a), the batch
     # index last. Candidates are independent, so they are processed in chunks of CH candidates
     # over the whole horizon: a chunk's arrays stay in cache and the innermost loops run over
@@ -206,18 +208,21 @@ def _kernel_py(seg, dyn_rows, dyn_srcs, dyn_nrows, shift_dst, shift_src, w_lin, 
             for c in range(ncl):
                 t_acc = 0.0
                 v_acc = 0.0
+                w_acc = 0.0
                 p_acc = 0.0
                 for a in range(n):
                     i = c * n + a
                     pv = cov[2, 2, i]
                     p_acc += pv
+                    w_acc += var_weights[i0 + i] * pv
                     if vis_trans[a]:
                         d = world[2, i] - ref_robot[s, i0 + i]
                         t_acc += d * d
                         v_acc += pv
                     out_robot[k, cs + c, a] = world[2, i]
                 out_task[cs + c, k] = t_acc
-                out_var[cs + c, k] = v_acc
+                out_var[cs + c, k] = w_acc
+                out_trace[cs + c, k] = v_acc
                 alpha[c] = 1.0 / (1.0 + kappa * (p_acc / n) / (sigma_ref * sigma_ref))
                 out_alpha[cs + c, k] = alpha[c]
             if k == hor:

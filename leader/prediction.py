@@ -206,6 +206,7 @@ class Prepared:
     unbiased: bool
     ref_robot: np.ndarray  # (S, N, n) phase reference of the robot position, frame coordinates
     trans_mask: np.ndarray  # (n,) bool
+    var_weights: np.ndarray  # (N, n) weight of each frame axis's robot-position variance in the cost
     weights: CostWeights
     step_weights: np.ndarray  # (H+1,) gamma^k dt
     assist_cost: np.ndarray  # (S, N) per-second assistance-strength cost of each segment
@@ -223,7 +224,8 @@ class RolloutResult:
     ``cost`` (N,) is J_l; ``terms`` maps each of :data:`COST_TERMS` to (N,) parts (summing to
     ``cost``); ``robot_position`` (N, H+1, n) the predicted robot pose in {B};
     ``position_variance`` (N, H+1) the believed robot-position variance (trace over the
-    translational axes, posterior at each step); ``final_variance`` (N, n) its per-axis values
+    translational axes, posterior at each step; the cost weighs it by direction, see
+    CostWeights.variance_lateral); ``final_variance`` (N, n) its per-axis values
     in {B} at the horizon (diagonal of T diag(v) T^T); ``variance_along_target`` (N,) at the
     horizon, along the direction to the target; ``alpha`` (N, H+1) the gain scaling;
     ``commands`` (N, H, nu) the follower's forces [N]."""
@@ -265,8 +267,11 @@ class PredictionModel:
     ) -> None:
         if not model.params.environment.is_free_space:
             raise ParameterError("the prediction model must be the free-space design model (see follower.lqg.design_model)")
-        if gains.params.fingerprint() != model.params.fingerprint():
-            raise ParameterError("gains were derived for a different model: " + "; ".join(gains.params.differences(model.params)))
+        from teleonudge.follower.lqg import design_model
+
+        designed_for = design_model(gains.params).params
+        if designed_for.fingerprint() != model.params.fingerprint():
+            raise ParameterError("gains were derived for a different model: " + "; ".join(designed_for.differences(model.params)))
         if observation.model is not model:
             raise ParameterError("observation model must be built on the prediction model")
         self.model = model
@@ -650,6 +655,11 @@ class PredictionModel:
         seen_rel = -c_d
         norm = float(np.linalg.norm(seen_rel))
         direction_robot = seen_rel / norm if norm > 0 else np.zeros(n)
+        # task-relevant variance: along the direction to the target with weight 1, across it
+        # with weight variance_lateral (translational axes only)
+        along = np.einsum("nba,b->na", robot_frames, direction_robot)
+        lam = self.weights.variance_lateral
+        var_w = np.where(self._trans[None, :], lam + (1.0 - lam) * along * along, 0.0)
         op = self.observation.params
         vis_const = np.where(self._trans, 0.0, op.visual_orientation_std**2)
         unc = self.phases.uncertainty if self.operator.uncertainty_scaling else UncertaintyScaling(kappa=0.0)
@@ -671,7 +681,7 @@ class PredictionModel:
             alpha_kappa=unc.kappa, alpha_sigma_ref=unc.sigma_ref,
             reaction_steps=r, pending=pending,
             state0=state0, belief0=belief0, cov0=cov0, unbiased=unbiased,
-            ref_robot=ref_robot, trans_mask=self._trans.copy(), weights=self.weights, step_weights=step_w,
+            ref_robot=ref_robot, trans_mask=self._trans.copy(), var_weights=var_w, weights=self.weights, step_weights=step_w,
             assist_cost=strength, change_cost=change, cue_cost=cue_cost,
             dropped_coupling=dropped_coupling, dropped_cov=dropped_cov, direction_robot=direction_robot,
         )
@@ -764,7 +774,7 @@ class PredictionModel:
         along_f = np.einsum("nba,b->na", t_r, prep.direction_robot)
         along = np.sum(along_f * along_f * fin, axis=1)
         return RolloutResult(
-            cost=cost, terms=terms, robot_position=robot, position_variance=raw["var"],
+            cost=cost, terms=terms, robot_position=robot, position_variance=raw["trace"],
             final_variance=final_b, variance_along_target=along, alpha=raw["alpha"],
             commands=raw["commands"], engine=engine,
         )
@@ -831,6 +841,7 @@ def _rollout_numpy(p: Prepared) -> dict[str, np.ndarray]:
     pend = [p.pending[i].copy() for i in range(p.reaction_steps)]
     out_task = np.empty((nc, hor + 1))
     out_var = np.empty((nc, hor + 1))
+    out_trace = np.empty((nc, hor + 1))
     out_alpha = np.empty((nc, hor + 1))
     out_robot = np.empty((hor + 1, nc, n))
     out_u = np.empty((nc, hor, n))
@@ -863,7 +874,8 @@ def _rollout_numpy(p: Prepared) -> dict[str, np.ndarray]:
         dr = (world[2] - p.ref_robot[s])[:, trans]
         out_task[:, k] = np.sum(dr * dr, axis=1)
         pv = cov[2, 2]  # (N, n)
-        out_var[:, k] = np.sum(pv[:, trans], axis=1)
+        out_var[:, k] = np.sum(pv * p.var_weights, axis=1)
+        out_trace[:, k] = np.sum(pv[:, trans], axis=1)
         alpha = 1.0 / (1.0 + p.alpha_kappa * np.mean(pv, axis=1) / p.alpha_sigma_ref**2)
         out_alpha[:, k] = alpha
         out_robot[k] = world[2]
@@ -882,7 +894,7 @@ def _rollout_numpy(p: Prepared) -> dict[str, np.ndarray]:
         world = _step(p, s, world, u_f, group_masks)
         belief = world if p.unbiased else _step(p, s, belief, u_f, group_masks)
         cov = _predict_cov(p, s, cov)
-    return {"task": out_task, "var": out_var, "alpha": out_alpha, "robot": out_robot,
+    return {"task": out_task, "var": out_var, "trace": out_trace, "alpha": out_alpha, "robot": out_robot,
             "commands": out_u, "final_var": cov[2, 2].copy()}
 
 

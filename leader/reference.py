@@ -116,6 +116,7 @@ def reference_rollout(pm: PredictionModel, point: DecisionPoint, candidates: Can
     hor = pm.horizon
     robot = np.empty((hor + 1, n))
     pvar = np.empty(hor + 1)
+    wvar = np.empty(hor + 1)
     task = np.empty(hor + 1)
     commands = np.empty((hor, n))
     for k in range(hor + 1):
@@ -128,6 +129,10 @@ def reference_rollout(pm: PredictionModel, point: DecisionPoint, candidates: Can
         dr = (x[rpos] - x_ref[rpos])[: min(n, 3)]
         task[k] = float(dr @ dr)
         pvar[k] = float(np.trace(cov[trans, trans]))
+        u_dir = prep.direction_robot[: min(n, 3)]
+        blk = cov[trans, trans]
+        lam = pm.weights.variance_lateral
+        wvar[k] = lam * pvar[k] + (1.0 - lam) * float(u_dir @ blk @ u_dir)
         robot[k] = x[rpos]
         if k == hor:
             break
@@ -150,7 +155,7 @@ def reference_rollout(pm: PredictionModel, point: DecisionPoint, candidates: Can
     terms = {
         "task_error": w.task_error * float(task @ sw),
         "contact_force": 0.0,
-        "belief_variance": w.belief_variance * float(pvar @ sw),
+        "belief_variance": w.belief_variance * float(wvar @ sw),
         "assist_strength": float(w.assist_strength * np.sum(prep.assist_cost[seg, i] * sw)),
         "cue_cost": float(w.cue_cost * prep.cue_cost[i] * np.sum(sw)),
         "assist_change": float(w.assist_change * prep.change_cost[i]),

@@ -1,0 +1,340 @@
+"""The receding-horizon Stackelberg leader (thesis 4.1.1, 4.1.3, eqs. 4.13-4.14).
+
+At each decision: take the state and follower belief as initial condition
+(:class:`~teleonudge.leader.prediction.DecisionPoint`); build the candidates — an AssistParams
+grid around the parameters in force times the subsets of the informational cues allowed by the
+budgets and cool-downs (:mod:`teleonudge.leader.budget`); predict the follower and the dynamics
+for all of them at once (:mod:`teleonudge.leader.prediction`); score each with the discounted
+leader cost J_l; issue the argmin if it beats the baseline ("no change": the parameters in force,
+no new cue) by the configured margins. Every decision's reasons go into ``Nudge.diagnostics``
+(JSON-serialisable; the recommender log carries them).
+
+Bayesian-persuasion view (4.1.3): informational candidates differ only in the observation model
+and so only in the follower's belief; each candidate's predicted posterior variance of the robot
+position (per axis of {B} at the horizon, along the direction to the target, and its discounted
+mean) is in the diagnostics, so a user sees *why* a cue was chosen.
+
+A property of this model, not a bug (thesis 4.2, second limitation): the cost rewards a
+tighter belief wherever the variance is large — the uncertainty-scaled follower then acts more
+decisively and the variance term itself falls — so with the default weights the leader shows the
+distance cue when the belief is uncertain far from the target, where a human does not yet need
+precise numbers; near the target the visual estimate is already good (its noise grows with the
+distance), the marginal benefit is small and the cue is not chosen. ``tests/leader`` shows both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from teleonudge.follower.lqg import GainSet, design_model
+from teleonudge.follower.operator import OperatorParams
+from teleonudge.models.config import ParameterError
+from teleonudge.models.observation import ObservationModel, ObservationParams
+from teleonudge.models.params import TeleopParams
+from teleonudge.models.teleop import TeleopModel
+from teleonudge.models.vocabulary import (
+    ASSIST_FIELDS,
+    AssistParams,
+    AssistRanges,
+    Cue,
+    CueCatalogue,
+    Nudge,
+    Outcome,
+    TaskSnapshot,
+)
+
+from . import kernels
+from .budget import NudgeLedger
+from .config import LeaderConfig
+from .prediction import COST_TERMS, CandidateSet, DecisionPoint, PredictionModel, RolloutResult
+from .tracker import BeliefTracker, SnapshotMapper
+
+__all__ = ["Decision", "StackelbergLeader"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Decision:
+    """What one decision computed (for programmatic inspection; ``nudge`` is what is issued)."""
+
+    nudge: Nudge
+    point: DecisionPoint
+    candidates: CandidateSet
+    new_cues: tuple[frozenset[Cue], ...]
+    result: RolloutResult | None
+    chosen: int | None  # index into candidates (0 = baseline)
+    best: int | None  # argmin, issued or not
+    improvement: float
+
+
+def _round(x: float, digits: int = 9) -> float:
+    x = float(x)
+    if not math.isfinite(x):
+        return x
+    return float(f"{x:.{digits}g}")
+
+
+class StackelbergLeader:
+    """Receding-horizon leader; satisfies :class:`~teleonudge.models.vocabulary.Recommender`.
+
+    ``params`` is the follower's internal teleoperation model (with the task environment, for
+    the contact term of the cost; predictions use its free-space design model); ``gains`` were
+    derived for it (:func:`teleonudge.follower.lqg.derive_gains`)."""
+
+    source = "stackelberg"
+
+    def __init__(
+        self,
+        params: TeleopParams,
+        gains: GainSet,
+        config: LeaderConfig | None = None,
+        operator: OperatorParams | None = None,
+        observation: ObservationParams | None = None,
+        catalogue: CueCatalogue | None = None,
+        ranges: AssistRanges | None = None,
+        base: AssistParams | None = None,
+    ) -> None:
+        self.config = config or LeaderConfig.default()
+        self.params = params
+        self.gains = gains
+        self.operator = operator or OperatorParams()
+        self.catalogue = catalogue or CueCatalogue.default()
+        self.ranges = ranges or AssistRanges.default()
+        self.base = base or AssistParams.base()
+        self.design = design_model(params)
+        self.observation = ObservationModel(self.design, observation)
+        world = TeleopModel(params) if not params.environment.is_free_space else None
+        self.prediction = PredictionModel(
+            self.design, self.observation, gains, self.operator, self.config.cost, self.config.horizon,
+            self.config.discount, world=world, ranges=self.ranges, base=self.base,
+            cue_costs={c.cue: c.total_cost for c in self.catalogue},
+        )
+        self.ledger = NudgeLedger(self.config.budgets, self.catalogue)
+        self.mapper = SnapshotMapper(self.design, self.config.snapshot)
+        self.tracker = BeliefTracker(self.design, self.observation, self.operator, self.config.snapshot.max_tracker_gap)
+        self.engine = self._engine(self.config.engine)
+        self.assist_now: AssistParams | None = None
+        self.last: Decision | None = None
+        self.outcomes = 0
+
+    @staticmethod
+    def _engine(name: str) -> str:
+        if name == "auto":
+            return "numba" if kernels.available() else "numpy"
+        if name == "numba" and not kernels.available():
+            raise ParameterError("engine = 'numba' but numba is not installed (pip install 'teleonudge[fast]')")
+        return name
+
+    # ---- candidates ---------------------------------------------------------------------
+
+    def assist_grid(self, current: AssistParams) -> np.ndarray:
+        """(G, 4) distinct assistance vectors around ``current`` (row 0 = ``current``)."""
+        grid = self.config.candidates
+        now = current.as_vector()
+        lo, hi = self.ranges.lower(), self.ranges.upper()
+        offs = [grid.offsets(f) for f in ASSIST_FIELDS]
+        if grid.layout == "product":
+            combos = itertools.product(*offs)
+        else:
+            combos = [tuple(0.0 for _ in ASSIST_FIELDS)]
+            for j, o in enumerate(offs):
+                for v in o:
+                    if v != 0.0:
+                        c = [0.0] * len(ASSIST_FIELDS)
+                        c[j] = v
+                        combos.append(tuple(c))
+        rows = [now.copy()]
+        seen = {now.tobytes()}
+        for c in combos:
+            v = np.clip(now + np.asarray(c, dtype=float), lo, hi)
+            key = v.tobytes()
+            if key not in seen:
+                seen.add(key)
+                rows.append(v)
+        return np.array(rows)
+
+    def cue_subsets(self, active: frozenset[Cue]) -> list[frozenset[Cue]]:
+        """New-cue subsets (row 0 = none) of the configured cues not already on display."""
+        pool = [Cue(c) for c in self.config.candidates.cues if Cue(c) not in active]
+        out = [frozenset()]
+        for k in range(1, min(self.config.candidates.max_new_cues, len(pool)) + 1):
+            out += [frozenset(c) for c in itertools.combinations(pool, k)]
+        return out
+
+    # ---- the decision -----------------------------------------------------------------------
+
+    def decide_state(self, point: DecisionPoint, snapshot: TaskSnapshot | None = None) -> Nudge:
+        """Decide from a model-level decision point (the model-level world's entry point)."""
+        t0 = time.perf_counter()
+        t = float(point.t)
+        self.ledger.advance(t)
+        self.assist_now = point.assist
+        budgets = dict(snapshot.budgets) if snapshot is not None else {}
+        cooldowns = dict(snapshot.cooldowns) if snapshot is not None else {}
+        active = frozenset(point.active_cues) | self.ledger.active_cues()
+        grid = self.assist_grid(point.assist)
+        now = point.assist.as_vector()
+        assist_ok, assist_rej = [], []
+        for v in grid:
+            changed = [f for f, a, b in zip(ASSIST_FIELDS, v, now) if a != b]
+            reasons = self.ledger.assist_reasons(changed, t, cooldowns)
+            if reasons:
+                assist_rej.append({"assist": [_round(a) for a in v], "reasons": reasons})
+            else:
+                assist_ok.append(v)
+        cue_ok, cue_rej = [], []
+        for cs in self.cue_subsets(active):
+            reasons = self.ledger.cue_set_reasons(cs, t, budgets, cooldowns)
+            if reasons:
+                cue_rej.append({"cues": sorted(c.value for c in cs), "reasons": reasons})
+            else:
+                cue_ok.append(cs)
+        rows, new_cues = [], []
+        for v in assist_ok:
+            for cs in cue_ok:
+                rows.append(v)
+                new_cues.append(cs)
+        cands = CandidateSet(np.array(rows)[:, None, :], tuple(frozenset(active | cs) for cs in new_cues), (self.config.horizon,))
+        t1 = time.perf_counter()
+        prep = self.prediction.prepare(point, cands)
+        t2 = time.perf_counter()
+        res = self.prediction.rollout(prep, self.engine)
+        t3 = time.perf_counter()
+        cost = res.cost
+        j0 = float(cost[0])
+        best = int(np.argmin(cost))
+        improvement = j0 - float(cost[best])
+        rel = improvement / j0 if j0 > 0 else 0.0
+        rule = self.config.choice
+        issued = best != 0 and improvement >= rule.min_improvement and rel >= rule.min_relative_improvement
+        why = None
+        if best == 0:
+            why = "no candidate predicts a lower cost than no change"
+        elif not issued:
+            why = (f"predicted improvement {improvement:.4g} (relative {rel:.3g}) below the threshold "
+                   f"(min_improvement {rule.min_improvement:g}, min_relative_improvement {rule.min_relative_improvement:g})")
+        diag = self._diagnostics(point, cands, new_cues, res, prep, best, issued, improvement, rel, why,
+                                 assist_rej, cue_rej, {"candidates": (t1 - t0) * 1e3, "prepare": (t2 - t1) * 1e3,
+                                                       "rollout": (t3 - t2) * 1e3})
+        diag["timing_ms"]["total"] = _round((time.perf_counter() - t0) * 1e3, 4)
+        if issued:
+            v = cands.assist[best, 0]
+            changed = [f for f, a, b in zip(ASSIST_FIELDS, v, now) if a != b]
+            assist = AssistParams.from_vector(v, self.ranges) if changed else None
+            nudge = Nudge(assist=assist, cues=new_cues[best], start_time=t, duration=self.config.nudge_duration,
+                          source=self.source, diagnostics=diag)
+            self.ledger.commit(t, new_cues[best], changed)
+            if assist is not None:
+                self.assist_now = assist
+        else:
+            nudge = Nudge(assist=None, cues=frozenset(), start_time=t, duration=0.0, source=self.source, diagnostics=diag)
+        self.last = Decision(nudge, point, cands, tuple(new_cues), res, best if issued else None, best, improvement)
+        return nudge
+
+    def decide(self, snapshot: TaskSnapshot) -> Nudge:
+        """Recommender protocol: map the snapshot (see :mod:`teleonudge.leader.tracker`), then
+        :meth:`decide_state`. Unusable snapshots give "no nudge" with the reason."""
+        t = float(snapshot.t)
+        if snapshot.global_state != "engaged":
+            return Nudge.none(t, source=self.source, why_none=f"not engaged (global_state {snapshot.global_state!r})")
+        if snapshot.has_nonfinite():
+            return Nudge.none(t, source=self.source, why_none="snapshot has non-finite values")
+        if snapshot.task != self.gains.task:
+            return Nudge.none(t, source=self.source, why_none=f"task {snapshot.task!r}: gains are for {self.gains.task!r}")
+        if snapshot.phase not in self.gains.phases.names:
+            return Nudge.none(t, source=self.source, why_none=f"phase {snapshot.phase!r} is not a phase of {self.gains.task!r}")
+        if snapshot.target_pose is None:
+            return Nudge.none(t, source=self.source, why_none="no target pose in the snapshot")
+        assist = snapshot.assist or self.assist_now or self.base
+        state = self.mapper.state(snapshot)
+        target = self.mapper.target(snapshot)
+        theta = self.design.theta(assist, target)
+        active = frozenset(c for nd in snapshot.active_nudges for c in nd.cues
+                           if nd.start_time <= t < nd.expires_at()) | self.ledger.active_cues()
+        phi = self.observation.phi(active)
+        cov = self.tracker.advance(t, state, theta, phi)
+        point = DecisionPoint(t, state, state, cov, snapshot.phase, target, assist, active)
+        return self.decide_state(point, snapshot)
+
+    def observe(self, outcome: Outcome) -> None:
+        """The leader is model-based and does not learn; it counts outcomes (and forgets its
+        belief estimate when a trial ends)."""
+        self.outcomes += 1
+        if outcome.trial_done:
+            self.tracker.reset()
+
+    # ---- diagnostics ----------------------------------------------------------------------
+
+    def _diagnostics(self, point, cands, new_cues, res, prep, best, issued, improvement, rel, why,
+                     assist_rej, cue_rej, timing) -> dict[str, Any]:
+        def terms(i: int) -> dict[str, float]:
+            return {k: _round(res.terms[k][i]) for k in COST_TERMS}
+
+        rows = []
+        disc = prep.step_weights / float(np.sum(prep.step_weights))
+        mean_var = res.position_variance @ disc
+        for i in range(cands.size):
+            status = "baseline" if i == 0 else ("chosen" if (issued and i == best) else
+                                                ("best, below threshold" if i == best else "higher cost"))
+            rows.append({
+                "assist": [_round(a) for a in cands.assist[i, 0]],
+                "new_cues": sorted(c.value for c in new_cues[i]),
+                "cost": _round(res.cost[i]),
+                "terms": terms(i),
+                "posterior_variance": {
+                    "final_diag": [_round(v) for v in res.final_variance[i]],
+                    "along_target": _round(res.variance_along_target[i]),
+                    "discounted_mean_trace": _round(mean_var[i]),
+                },
+                "status": status,
+            })
+        chosen = None
+        if issued:
+            chosen = {"index": best, "assist": rows[best]["assist"], "new_cues": rows[best]["new_cues"],
+                      "cost": rows[best]["cost"], "terms": rows[best]["terms"]}
+        return {
+            "leader": self.source,
+            "t": _round(point.t),
+            "phase": point.phase,
+            "engine": res.engine,
+            "horizon": self.config.horizon,
+            "n_candidates": int(cands.size),
+            "baseline": {"cost": rows[0]["cost"], "terms": rows[0]["terms"]},
+            "best": best,
+            "chosen": chosen,
+            "issued": bool(issued),
+            "improvement": _round(improvement),
+            "relative_improvement": _round(rel),
+            "threshold": {"min_improvement": self.config.choice.min_improvement,
+                          "min_relative_improvement": self.config.choice.min_relative_improvement},
+            "why_none": why,
+            "candidates": rows,
+            "rejected": {"assist": assist_rej, "cues": cue_rej},
+            "approximation": {"max_dropped_coupling": _round(float(np.max(prep.dropped_coupling)), 4),
+                              "max_dropped_initial_covariance": _round(float(np.max(prep.dropped_cov)), 4)},
+            "belief": {"position_std": _round(math.sqrt(float(np.mean(np.diag(point.belief_cov)[self.design.layout["robot_position"]])))),
+                       "unbiased": bool(prep.unbiased)},
+            "ledger": self.ledger.state(),
+            "timing_ms": {k: _round(v, 4) for k, v in timing.items()},
+        }
+
+    # ---- helpers for the model-level world ------------------------------------------------
+
+    def point(self, t: float, state: np.ndarray, phase: str, target: Sequence[float], assist: AssistParams,
+              belief_mean: np.ndarray | None = None, belief_cov: np.ndarray | None = None,
+              active_cues: frozenset[Cue] = frozenset(), pending: np.ndarray | None = None) -> DecisionPoint:
+        """A DecisionPoint from model quantities; without a belief, the leader's tracker
+        supplies the covariance and the mean is the state."""
+        state = np.asarray(state, dtype=float)
+        target = np.asarray(target, dtype=float)
+        if belief_cov is None:
+            theta = self.design.theta(assist, target)
+            belief_cov = self.tracker.advance(t, state, theta, self.observation.phi(active_cues))
+        mean = state if belief_mean is None else np.asarray(belief_mean, dtype=float)
+        return DecisionPoint(t, state, mean, belief_cov, phase, target, assist, frozenset(active_cues), pending)

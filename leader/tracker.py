@@ -1,0 +1,156 @@
+"""From a TaskSnapshot to the leader's decision point (model state and follower belief).
+
+The model-level world hands the leader the model state (and, if it has one, the follower's
+actual belief) through :meth:`StackelbergLeader.decide_state`; the plant hands it a
+:class:`~teleonudge.models.vocabulary.TaskSnapshot`. For a snapshot:
+
+* the model state is read off the snapshot: handle pose and velocity (device frame = the
+  model's handle frame {H}), robot pose and velocity (world frame {W} -> robot base {B} by
+  ``[leader.snapshot]``); the channel's shift registers, which no snapshot carries, are filled
+  by constant-velocity back-extrapolation x[k-l] = x[k] - l dt v[k];
+* the follower's belief is the leader's own estimate (:class:`BeliefTracker`): its mean is the
+  model state (an unbiased follower: the leader has no better guess of the operator's error),
+  its covariance the follower's EKF covariance propagated from the previous decision with the
+  cues that were actually on display in between (Jacobians at the current state, at most
+  ``max_tracker_gap`` seconds); it starts at the follower's prior (OperatorParams).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from teleonudge.follower.ekf import ekf_predict, ekf_update
+from teleonudge.follower.operator import OperatorParams
+from teleonudge.models.config import ParameterError
+from teleonudge.models.observation import ObservationModel
+from teleonudge.models.teleop import TeleopModel
+from teleonudge.models.vocabulary import TaskSnapshot
+
+from .config import SnapshotFrame
+
+__all__ = ["prior_covariance", "SnapshotMapper", "BeliefTracker"]
+
+
+def prior_covariance(model: TeleopModel, operator: OperatorParams) -> np.ndarray:
+    """The follower's initial belief covariance (as teleonudge.follower.operator builds it)."""
+    lay = model.layout
+    var = np.zeros(model.nx)
+    for name in ("handle_position", "robot_position", "handle_history", "robot_history"):
+        var[lay[name]] = operator.prior_position_std**2
+    for name in ("handle_velocity", "robot_velocity"):
+        var[lay[name]] = operator.prior_velocity_std**2
+    return np.diag(var)
+
+
+def _rpy(rpy_deg) -> np.ndarray:
+    roll, pitch, yaw = np.deg2rad(np.asarray(rpy_deg, dtype=float))
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _rotvec(quat_wxyz: np.ndarray) -> np.ndarray:
+    """Rotation vector of a unit quaternion (w, x, y, z) [rad]."""
+    q = np.asarray(quat_wxyz, dtype=float)
+    q = q / np.linalg.norm(q)
+    if q[0] < 0:
+        q = -q
+    s = float(np.linalg.norm(q[1:]))
+    if s < 1e-12:
+        return 2.0 * q[1:]
+    return 2.0 * math.atan2(s, q[0]) * q[1:] / s
+
+
+class SnapshotMapper:
+    """TaskSnapshot -> (model state (nx,), target (n,) in {B})."""
+
+    def __init__(self, model: TeleopModel, frame: SnapshotFrame) -> None:
+        self.model = model
+        self.rot_wb = _rpy(frame.base_rpy_deg)
+        self.p_wb = np.asarray(frame.base_position, dtype=float)
+
+    def to_base(self, p_world: np.ndarray) -> np.ndarray:
+        return self.rot_wb.T @ (np.asarray(p_world, dtype=float) - self.p_wb)
+
+    def state(self, snapshot: TaskSnapshot) -> np.ndarray:
+        mdl = self.model
+        n, lay, dt = mdl.n, mdl.layout, mdl.params.dt
+        lin = min(n, 3)
+        x = np.zeros(mdl.nx)
+        x_h = np.zeros(n)
+        v_h = np.zeros(n)
+        x_r = np.zeros(n)
+        v_r = np.zeros(n)
+        x_h[:lin] = snapshot.handle_position[:lin]
+        v_h[:lin] = snapshot.handle_twist[:lin]
+        x_r[:lin] = self.to_base(snapshot.ee_position)[:lin]
+        v_r[:lin] = (self.rot_wb.T @ snapshot.ee_twist[:3])[:lin]
+        if n == 6:
+            v_h[3:] = snapshot.handle_twist[3:]
+            v_r[3:] = self.rot_wb.T @ snapshot.ee_twist[3:]
+            x_r[3:] = self.rot_wb.T @ _rotvec(snapshot.ee_orientation)
+        x[lay["handle_position"]] = x_h
+        x[lay["handle_velocity"]] = v_h
+        x[lay["robot_position"]] = x_r
+        x[lay["robot_velocity"]] = v_r
+        for lag in range(1, mdl.d + 1):
+            i = lay.index("handle_history", 0, lag)
+            x[i : i + n] = x_h - lag * dt * v_h
+            j = lay.index("robot_history", 0, lag)
+            x[j : j + n] = x_r - lag * dt * v_r
+        return x
+
+    def target(self, snapshot: TaskSnapshot) -> np.ndarray:
+        if snapshot.target_pose is None:
+            raise ParameterError("TaskSnapshot.target_pose is needed by the Stackelberg leader (it predicts towards the target)")
+        n = self.model.n
+        out = np.zeros(n)
+        out[: min(n, 3)] = self.to_base(snapshot.target_pose[:3])[: min(n, 3)]
+        if n == 6:
+            out[3:] = self.rot_wb.T @ _rotvec(snapshot.target_pose[3:])
+        return out
+
+
+class BeliefTracker:
+    """The leader's estimate of the follower's belief covariance between decisions."""
+
+    def __init__(self, model: TeleopModel, observation: ObservationModel, operator: OperatorParams, max_gap: float) -> None:
+        self.model = model
+        self.observation = observation
+        self.operator = operator
+        self.max_gap = max_gap
+        self.reset()
+
+    def reset(self) -> None:
+        self.cov = prior_covariance(self.model, self.operator)
+        self.t: float | None = None
+        self.theta: np.ndarray | None = None
+        self.phi: np.ndarray | None = None
+
+    def advance(self, t: float, state: np.ndarray, theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+        """Propagate the covariance to ``t`` with the information structure in force since the
+        last call (``phi`` of the previous call) and return it (nx, nx)."""
+        if self.t is not None and t > self.t and self.theta is not None:
+            dt = self.model.params.dt
+            steps = int(min(round((t - self.t) / dt), round(self.max_gap / dt)))
+            th, ph = self.theta, self.phi
+            u = np.zeros(self.model.nu)
+            a = self.model.jacobians(state, u, th)[0]
+            q = self.model.process_noise_cov(th)
+            c = self.observation.jacobian(state, th)
+            r = self.observation.noise_cov(state, th, ph)
+            y = self.observation.observe(state, th)
+            cov = self.cov
+            for _ in range(steps):
+                cov = ekf_predict(state, cov, u, lambda x, v: x, lambda x, v: a, q)[1]
+                cov = ekf_update(state, cov, y, lambda x: y, lambda x: c, r).cov
+            self.cov = cov
+        if self.t is None or t >= self.t:
+            self.t = t
+        self.theta = np.asarray(theta, dtype=float).copy()
+        self.phi = np.asarray(phi, dtype=float).copy()
+        return self.cov.copy()

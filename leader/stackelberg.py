@@ -170,11 +170,24 @@ class StackelbergLeader:
     # ---- the decision -----------------------------------------------------------------------
 
     def decide_state(self, point: DecisionPoint, snapshot: TaskSnapshot | None = None) -> Nudge:
-        """Decide from a model-level decision point (the model-level world's entry point)."""
+        """Decide from a model-level decision point (the model-level world's entry point) and
+        commit the issued nudge to the ledger (budgets spent, cool-downs started)."""
+        decision = self.evaluate(point, snapshot)
+        if decision.chosen is not None:
+            nudge = decision.nudge
+            changed = [f for f, a, b in zip(ASSIST_FIELDS, decision.candidates.assist[decision.chosen, 0],
+                                            point.assist.as_vector()) if a != b]
+            self.ledger.commit(float(point.t), decision.new_cues[decision.chosen], changed)
+            if nudge.assist is not None:
+                self.assist_now = nudge.assist
+        self.last = decision
+        return decision.nudge
+
+    def evaluate(self, point: DecisionPoint, snapshot: TaskSnapshot | None = None) -> Decision:
+        """The decision at ``point`` without committing it (nothing is spent)."""
         t0 = time.perf_counter()
         t = float(point.t)
         self.ledger.advance(t)
-        self.assist_now = point.assist
         budgets = dict(snapshot.budgets) if snapshot is not None else {}
         cooldowns = dict(snapshot.cooldowns) if snapshot is not None else {}
         active = frozenset(point.active_cues) | self.ledger.active_cues()
@@ -229,13 +242,9 @@ class StackelbergLeader:
             assist = AssistParams.from_vector(v, self.ranges) if changed else None
             nudge = Nudge(assist=assist, cues=new_cues[best], start_time=t, duration=self.config.nudge_duration,
                           source=self.source, diagnostics=diag)
-            self.ledger.commit(t, new_cues[best], changed)
-            if assist is not None:
-                self.assist_now = assist
         else:
             nudge = Nudge(assist=None, cues=frozenset(), start_time=t, duration=0.0, source=self.source, diagnostics=diag)
-        self.last = Decision(nudge, point, cands, tuple(new_cues), res, best if issued else None, best, improvement)
-        return nudge
+        return Decision(nudge, point, cands, tuple(new_cues), res, best if issued else None, best, improvement)
 
     def decide(self, snapshot: TaskSnapshot) -> Nudge:
         """Recommender protocol: map the snapshot (see :mod:`teleonudge.leader.tracker`), then
@@ -260,6 +269,7 @@ class StackelbergLeader:
         phi = self.observation.phi(active)
         cov = self.tracker.advance(t, state, theta, phi)
         point = DecisionPoint(t, state, state, cov, snapshot.phase, target, assist, active)
+        self.assist_now = assist
         return self.decide_state(point, snapshot)
 
     def observe(self, outcome: Outcome) -> None:

@@ -22,6 +22,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "teleonudge.follower.cli",
     "teleonudge.bandit.cli",
     "teleonudge.plant.cli",
+    "teleonudge.plant.live_cli",
 )
 
 

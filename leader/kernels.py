@@ -22,6 +22,9 @@ except ImportError:  # pragma: no cover
 
 __all__ = ["available", "rollout_numba"]
 
+#: Candidates per chunk (a chunk's covariance blocks stay in the L1/L2 cache).
+CHUNK = 32
+
 
 def available() -> bool:
     """True if numba can be imported."""
@@ -102,9 +105,12 @@ def _kernel_py(seg, dyn_rows, dyn_srcs, dyn_nrows, shift_dst, shift_src, w_lin, 
     for a in range(n):
         if group_of_axis[a] + 1 > ngroups:
             ngroups = group_of_axis[a] + 1
-    ch = 16
+    ch = CHUNK
     chu = ch * n
     cov = np.empty((m, m, chu))
+    nxt_cov = np.empty((m, m, chu))
+    dev = np.empty((m, chu))
+    fbv = np.empty((n, chu))
     left = np.empty((m, m, chu))
     k1 = np.empty((m, chu))
     row = np.empty((m, chu))
@@ -175,9 +181,10 @@ def _kernel_py(seg, dyn_rows, dyn_srcs, dyn_nrows, shift_dst, shift_src, w_lin, 
                 for i in range(nul):
                     row[r, i] = cov[0, r, i]
             for i in range(nul):
-                s1 = row[0, i] + obs_handle_var[i % n]
-                for r in range(m):
-                    k1[r, i] = cov[r, 0, i] / s1
+                rv[i] = 1.0 / (row[0, i] + obs_handle_var[i % n])  # rv is free again here
+            for r in range(m):
+                for i in range(nul):
+                    k1[r, i] = cov[r, 0, i] * rv[i]
             if not unbiased:
                 for r in range(m):
                     for i in range(nul):
@@ -193,9 +200,10 @@ def _kernel_py(seg, dyn_rows, dyn_srcs, dyn_nrows, shift_dst, shift_src, w_lin, 
                 for i in range(nul):
                     row[r, i] = cov[ri, r, i]
             for i in range(nul):
-                s2 = row[ri, i] + 1.0 / info[i]
-                for r in range(m):
-                    k1[r, i] = cov[r, ri, i] / s2
+                rv[i] = 1.0 / (row[ri, i] + 1.0 / info[i])
+            for r in range(m):
+                for i in range(nul):
+                    k1[r, i] = cov[r, ri, i] * rv[i]
             if not unbiased:
                 for r in range(m):
                     for i in range(nul):
@@ -229,13 +237,22 @@ def _kernel_py(seg, dyn_rows, dyn_srcs, dyn_nrows, shift_dst, shift_src, w_lin, 
                 break
             # ---- follower command (handle coordinates) ------------------------------------
             src = world if unbiased else belief
+            for j in range(m):
+                xr_row = x_ref[s, j, i0 : i0 + nul]
+                for i in range(nul):
+                    dev[j, i] = src[j, i] - xr_row[i]
+            for o in range(n):
+                for i in range(nul):
+                    fbv[o, i] = 0.0
+                for j in range(m):
+                    g_row = gain[s, o, j, i0 : i0 + nul]
+                    for i in range(nul):
+                        fbv[o, i] = fbv[o, i] + g_row[i] * dev[j, i]
             for c in range(ncl):
                 for o in range(n):
                     fb = 0.0
-                    for j in range(m):
-                        for a in range(n):
-                            i = c * n + a
-                            fb += gain[s, o, j, i0 + i] * (src[j, i] - x_ref[s, j, i0 + i])
+                    for a in range(n):
+                        fb += fbv[o, c * n + a]
                     v = u_ref[s, cs + c, o] - alpha[c] * fb
                     if v > max_force:
                         v = max_force
@@ -298,44 +315,58 @@ def _kernel_py(seg, dyn_rows, dyn_srcs, dyn_nrows, shift_dst, shift_src, w_lin, 
                     for i in range(nul):
                         x[r, i] = nxt[r, i]
             # ---- predict: covariance, A P A^T + Q (sparse rows, batch innermost) -------------
+            # P is symmetric: L = A_dyn P only for the dynamic rows; P'[dyn, dyn] = L A_dyn^T;
+            # P'[dyn, shift] = L[:, src(shift)] (and its transpose); P'[shift, shift] = P[src, src]
             for g in range(groups):
                 for rr in range(dyn_nrows[g]):
                     r = dyn_rows[g, rr]
                     s0 = dyn_srcs[g, 0]
+                    w0 = w_cov[s, g, rr, 0, i0 : i0 + nul]
                     for j in range(m):
+                        out_row = left[r, j, :nul]
+                        c_row = cov[s0, j, :nul]
                         for i in range(nul):
-                            left[r, j, i] = w_cov[s, g, rr, 0, i0 + i] * cov[s0, j, i]
+                            out_row[i] = w0[i] * c_row[i]
                         for t in range(1, tmax):
-                            st = dyn_srcs[g, t]
+                            wt_ = w_cov[s, g, rr, t, i0 : i0 + nul]
+                            c_row = cov[dyn_srcs[g, t], j, :nul]
                             for i in range(nul):
-                                left[r, j, i] = left[r, j, i] + w_cov[s, g, rr, t, i0 + i] * cov[st, j, i]
-            for h in range(nsh):
-                for j in range(m):
+                                out_row[i] = out_row[i] + wt_[i] * c_row[i]
+            for h1 in range(nsh):
+                for h2 in range(nsh):
                     for i in range(nul):
-                        left[shift_dst[h], j, i] = cov[shift_src[h], j, i]
-            # right product into cov (cov is no longer needed)
-            for g in range(groups):
-                for rr in range(dyn_nrows[g]):
-                    col = dyn_rows[g, rr]
-                    s0 = dyn_srcs[g, 0]
-                    for r2 in range(m):
+                        nxt_cov[shift_dst[h1], shift_dst[h2], i] = cov[shift_src[h1], shift_src[h2], i]
+            for g2 in range(groups):
+                for r2r in range(dyn_nrows[g2]):
+                    r2 = dyn_rows[g2, r2r]
+                    for h in range(nsh):
                         for i in range(nul):
-                            cov[r2, col, i] = w_cov[s, g, rr, 0, i0 + i] * left[r2, s0, i]
-                        for t in range(1, tmax):
-                            st = dyn_srcs[g, t]
+                            v = left[r2, shift_src[h], i]
+                            nxt_cov[r2, shift_dst[h], i] = v
+                            nxt_cov[shift_dst[h], r2, i] = v
+                    for g in range(groups):
+                        for rr in range(dyn_nrows[g]):
+                            col = dyn_rows[g, rr]
+                            out_row = nxt_cov[r2, col, :nul]
+                            w0 = w_cov[s, g, rr, 0, i0 : i0 + nul]
+                            l_row = left[r2, dyn_srcs[g, 0], :nul]
                             for i in range(nul):
-                                cov[r2, col, i] = cov[r2, col, i] + w_cov[s, g, rr, t, i0 + i] * left[r2, st, i]
-            for h in range(nsh):
-                for r2 in range(m):
-                    for i in range(nul):
-                        cov[r2, shift_dst[h], i] = left[r2, shift_src[h], i]
+                                out_row[i] = w0[i] * l_row[i]
+                            for t in range(1, tmax):
+                                wt_ = w_cov[s, g, rr, t, i0 : i0 + nul]
+                                l_row = left[r2, dyn_srcs[g, t], :nul]
+                                for i in range(nul):
+                                    out_row[i] = out_row[i] + wt_[i] * l_row[i]
             for r in range(4):
                 for j in range(4):
                     for i in range(nul):
-                        cov[r, j, i] = cov[r, j, i] + q[s, r, j, i0 + i]
+                        nxt_cov[r, j, i] = nxt_cov[r, j, i] + q[s, r, j, i0 + i]
+            swap = cov
+            cov = nxt_cov
+            nxt_cov = swap
         for c in range(ncl):
             for a in range(n):
                 final[cs + c, a] = cov[2, 2, c * n + a]
 
 
-_kernel = numba.njit(cache=True)(_kernel_py) if _HAVE_NUMBA else None
+_kernel = numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(_kernel_py) if _HAVE_NUMBA else None

@@ -619,11 +619,11 @@ class PredictionModel:
         x_ref, u_ref, r_ref = self._references(flat, spec, target)
         x_ref_f = self.to_frame(x_ref, frames_s).reshape(m, nc, ns, n).transpose(2, 0, 1, 3)
         ref_robot = x_ref_f[:, 2]  # (S, N, n)
-        transforms = self.block_transforms(frames)
         kb = k_full.reshape(nc, ns, n, m, n)  # (N, S, nu, j, b)
         gain = np.empty((ns, n, m, nc, n))
-        for j in range(m):
-            gain[:, :, j] = np.einsum("nsub,nba->suna", kb[:, :, :, j, :], transforms[j])
+        hnd, rob, _ = self._block_types()
+        gain[:, :, hnd] = np.einsum("nsujb,nba->sujna", kb[:, :, :, hnd, :], frames)
+        gain[:, :, rob] = np.einsum("nsujb,nba->sujna", kb[:, :, :, rob, :], robot_frames)
         u_ref = u_ref.reshape(nc, ns, n).transpose(1, 0, 2)
         # ---- initial condition ---------------------------------------------------------
         state0 = self.to_frame(point.state, frames)
@@ -717,20 +717,24 @@ class PredictionModel:
 
     def _cov_blocks(self, cov: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-axis blocks (m, m, N, n) of Sigma0 in each frame and the relative Frobenius size of
-        the cross-axis part that is dropped (N,)."""
+        the cross-axis part that is dropped (N,). Computed once per distinct frame."""
         nc = frames.shape[0]
+        uniq, inverse = np.unique(frames.reshape(nc, -1), axis=0, return_inverse=True)
+        fu = uniq.reshape(-1, self.n, self.n)
         c = np.asarray(cov, dtype=float).reshape(self.m, self.n, self.m, self.n)
         hnd, rob, _ = self._block_types()
-        robot = np.einsum("ij,njk->nik", self._rot, frames)
-        out = np.empty((self.m, self.m, nc, self.n))
-        for rows, ti in ((hnd, frames), (rob, robot)):
-            for cols, tj in ((hnd, frames), (rob, robot)):
+        robot = np.einsum("ij,njk->nik", self._rot, fu)
+        out = np.empty((self.m, self.m, fu.shape[0], self.n))
+        for rows, ti in ((hnd, fu), (rob, robot)):
+            for cols, tj in ((hnd, fu), (rob, robot)):
                 sub = c[np.ix_(rows, np.arange(self.n), cols, np.arange(self.n))]  # (I, b, J, c)
-                left = np.einsum("nba,ibjc->nijac", ti, sub, optimize=True)
-                out[np.ix_(rows, cols)] = np.einsum("nijac,nca->ijna", left, tj, optimize=True)
+                left = np.einsum("nba,ibjc->nijac", ti, sub)
+                out[np.ix_(rows, cols)] = np.einsum("nijac,nca->ijna", left, tj)
         total = float(np.sum(c * c))  # rotation invariant
         kept = np.sum(out * out, axis=(0, 1, 3))
-        return out, np.sqrt(np.maximum(total - kept, 0.0)) / math.sqrt(max(total, 1e-300))
+        dropped = np.sqrt(np.maximum(total - kept, 0.0)) / math.sqrt(max(total, 1e-300))
+        inverse = inverse.reshape(-1)
+        return out[:, :, inverse, :], dropped[inverse]
 
     # ------------------------------------------------------------------------------------
     # rollout

@@ -42,6 +42,7 @@ __all__ = [
     "MODE_NAMES",
     "FeedbackMode",
     "HelperConfig",
+    "RenderingConfig",
     "ModeSet",
     "load_modes",
     "mode_teleop_params",
@@ -101,12 +102,25 @@ class HelperConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class RenderingConfig:
+    """How strongly contact forces are rendered at the handle when a mode renders them."""
+
+    contact_gain: float = 0.2  # TeleopParams contact.feedback_gain [-]
+    insertion_gain: float = 0.2  # TeleopParams contact.insertion_gain [-]
+
+    def __post_init__(self) -> None:
+        require_range("rendering.contact_gain", self.contact_gain, 0.0, 1.0, lo_open=True)
+        require_range("rendering.insertion_gain", self.insertion_gain, 0.0, 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
 class ModeSet:
     """All modes with their order and the helper settings."""
 
     modes: Mapping[str, FeedbackMode]
     order: tuple[str, ...]
     helper: HelperConfig = HelperConfig()
+    rendering: RenderingConfig = RenderingConfig()
 
     def __post_init__(self) -> None:
         missing = [n for n in self.order if n not in self.modes]
@@ -134,9 +148,9 @@ class ModeSet:
 
 def _load_modes(source: str | Path) -> ModeSet:
     data = load_toml(source)
-    extra = sorted(set(data) - {"order", "helper", "modes"})
+    extra = sorted(set(data) - {"order", "helper", "modes", "rendering"})
     if extra:
-        raise ConfigError(f"{source}: unknown key(s) {extra}; allowed: ['helper', 'modes', 'order']")
+        raise ConfigError(f"{source}: unknown key(s) {extra}; allowed: ['helper', 'modes', 'order', 'rendering']")
     table = data.get("modes", {})
     if not isinstance(table, Mapping) or not table:
         raise ConfigError(f"{source}: [modes] must define at least one mode")
@@ -146,8 +160,9 @@ def _load_modes(source: str | Path) -> ModeSet:
             raise ConfigError(f"{source} [modes.{name}]: expected a table")
         modes[name] = build(FeedbackMode, {"name": name, **body}, f"{source} [modes.{name}]")
     helper = build(HelperConfig, data.get("helper", {}), f"{source} [helper]")
+    rendering = build(RenderingConfig, data.get("rendering", {}), f"{source} [rendering]")
     order = tuple(data.get("order", list(modes)))
-    return ModeSet(modes=modes, order=order, helper=helper)
+    return ModeSet(modes=modes, order=order, helper=helper, rendering=rendering)
 
 
 @functools.cache
@@ -160,11 +175,13 @@ def load_modes(source: str | Path | None = None) -> ModeSet:
     return _default_modes() if source is None else _load_modes(source)
 
 
-def mode_teleop_params(mode: FeedbackMode, params: TeleopParams) -> TeleopParams:
+def mode_teleop_params(mode: FeedbackMode, params: TeleopParams, rendering: RenderingConfig = RenderingConfig()) -> TeleopParams:
     """The teleoperation model of a trial in ``mode``: without coupling rendering the handle
-    feels no coupling spring (k_c = 0, and no coupling damping); without contact rendering the
-    contact force and the insertion helper are not rendered (feedback and insertion gains 0)."""
-    out = params
+    feels no coupling spring (k_c = 0, and no coupling damping); with contact rendering the
+    contact force is rendered with ``rendering.contact_gain`` and the insertion helper with
+    ``rendering.insertion_gain``; without it neither is rendered (both gains 0)."""
+    out = dataclasses.replace(params, contact=dataclasses.replace(
+        params.contact, feedback_gain=rendering.contact_gain, insertion_gain=rendering.insertion_gain))
     if not mode.coupling_rendering:
         out = dataclasses.replace(
             out,

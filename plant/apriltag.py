@@ -63,7 +63,6 @@ import numpy as np
 
 from teleonudge.models import geometry as G
 from teleonudge.models.config import (
-    ConfigError,
     ParameterError,
     build,
     load_toml,
@@ -100,11 +99,16 @@ __all__ = [
     "tag_corners",
     "calibrate_camera",
     "to_gray",
+    "library_detector",
     "AprilTagDetector",
     "AprilTagPerception",
     "TagDecals",
     "PerceptionRenderer",
     "true_tag_poses",
+    "TagError",
+    "tag_error",
+    "RenderedAccuracy",
+    "rendered_accuracy",
     "HARDWARE_EXTRA_HINT",
 ]
 
@@ -621,6 +625,7 @@ def refine_pose(T: np.ndarray, X: np.ndarray, uv: np.ndarray, fx: float, fy: flo
         J = np.concatenate([dR, -dR @ skew], axis=2).reshape(2 * n, 6)  # d P / d w = -R [X]x
         JtJ, g = J.T @ J, J.T @ r
         improved = False
+        cost_before = cost
         for _ in range(10):
             step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -g)
             T_new = T @ G.exp_se3(step)
@@ -632,7 +637,7 @@ def refine_pose(T: np.ndarray, X: np.ndarray, uv: np.ndarray, fx: float, fy: flo
                 improved = True
                 break
             lam *= 10.0
-        if not improved or np.linalg.norm(step) < 1e-12:
+        if not improved or np.linalg.norm(step) < 1e-12 or cost_before - cost <= 1e-10 * cost_before:
             break
     return T, math.sqrt(cost / len(X))
 
@@ -897,12 +902,60 @@ def _import_apriltags() -> Any:
     return pupil_apriltags
 
 
+def _detach_families(backend: Any) -> None:
+    """``apriltag_detector_clear_families`` on a pupil-apriltags detector: afterwards its own
+    destructor order is harmless (see :func:`library_detector`)."""
+    libc, ptr = getattr(backend, "libc", None), getattr(backend, "tag_detector_ptr", None)
+    if libc is None or not ptr:
+        return
+    libc.apriltag_detector_clear_families.restype = None
+    libc.apriltag_detector_clear_families(ptr)
+
+
+_SAFE_DETECTOR: list[type] = []  # the patched Detector class, made on first use
+
+
+def library_detector(settings: DetectorSettings | None = None) -> Any:
+    """A ``pupil_apriltags.Detector`` for ``settings`` with two defects of pupil-apriltags
+    1.0.4 worked around:
+
+    - its ``Detector.__del__`` frees the tag family before the detector, whose destructor then
+      writes into the freed family (a heap use-after-free, found with valgrind; the process
+      aborts later at random, e.g. "malloc(): mismatching next->prev_size"): the subclass
+      detaches the families first;
+    - it stores ``int(decode_sharpening)`` (0 for the default 0.25): the C field is set to the
+      configured value.
+    """
+    s = settings or DetectorSettings()
+    pa = _import_apriltags()
+    if not _SAFE_DETECTOR:
+
+        class SafeDetector(pa.Detector):
+            def __del__(self) -> None:
+                _detach_families(self)
+                super().__del__()
+
+        _SAFE_DETECTOR.append(SafeDetector)
+    det = _SAFE_DETECTOR[0](
+        families=s.family,
+        nthreads=s.threads,
+        quad_decimate=s.quad_decimate,
+        quad_sigma=s.quad_sigma,
+        refine_edges=int(s.refine_edges),
+        decode_sharpening=s.decode_sharpening,
+    )
+    det.tag_detector_ptr.contents.decode_sharpening = float(s.decode_sharpening)
+    return det
+
+
 class AprilTagDetector:
     """Tags in an image -> accepted :class:`TagObservation` records and object
     :class:`~teleonudge.plant.perception.Detection` records.
 
     ``rejected`` counts the tags not passed on, by reason: ``unknown_id``, ``hamming``,
-    ``decision_margin``, ``small``, ``no_pose``, ``reprojection``.
+    ``decision_margin``, ``small``, ``no_pose``, ``reprojection``. ``backend``: the tag finder,
+    by default :func:`library_detector`; any object whose ``detect(gray)`` returns records with
+    ``tag_id``, ``hamming``, ``decision_margin`` and ``corners`` (the pupil-apriltags fields).
     """
 
     def __init__(self, config: AprilTagConfig, intrinsics: CameraIntrinsics, backend: Any = None) -> None:
@@ -917,21 +970,7 @@ class AprilTagDetector:
         self.rejected: collections.Counter[str] = collections.Counter()
         self.refine_fallbacks = 0  # tags kept with the library's corners (refinement not usable)
         if backend is None:
-            s = config.detector
-            pa = _import_apriltags()
-            backend = pa.Detector(
-                families=s.family,
-                nthreads=s.threads,
-                quad_decimate=s.quad_decimate,
-                quad_sigma=s.quad_sigma,
-                refine_edges=int(s.refine_edges),
-                decode_sharpening=s.decode_sharpening,
-            )
-            # pupil-apriltags 1.0.4 stores int(decode_sharpening) (0 for the default 0.25):
-            # set the C field directly so the configured value is the one used
-            ptr = getattr(backend, "tag_detector_ptr", None)
-            if ptr is not None:
-                ptr.contents.decode_sharpening = float(s.decode_sharpening)
+            backend = library_detector(config.detector)
         self._backend = backend
 
     def observe(self, image: np.ndarray) -> list[TagObservation]:
@@ -1141,48 +1180,54 @@ def true_tag_poses(scene: Any, config: AprilTagConfig) -> dict[str, np.ndarray]:
 
 
 class PerceptionRenderer:
-    """Offscreen RGB images of a scene's perception camera at ``width x height`` [px] (MuJoCo
-    ``Renderer``; set ``MUJOCO_GL=egl`` or ``osmesa`` on a machine without a display) and the
-    matching ideal intrinsics. Use as a context manager or call :meth:`close`.
+    """Offscreen RGB images of a scene's overhead perception camera at ``width x height`` [px]
+    (default: the camera's configured size) with the matching ideal intrinsics (MuJoCo
+    ``Renderer``; set ``MUJOCO_GL=egl`` or ``osmesa`` on a machine without a display). Use as
+    a context manager or call :meth:`close`.
 
-    ``shadows`` is off by default: MuJoCo's shadow map darkens the edges of tag cards above the
-    table unevenly (shadow acne), which moves the corners of a 30 px tag inwards by ~0.1 px
-    and its depth by ~5 mm at 1 m — an artefact of the renderer, not of a camera.
+    Two choices make the images behave like a camera's rather than like a rasteriser's, both
+    measured on the tag poses (see tests/plant/test_apriltag.py):
+
+    - ``supersampling`` (default 2): the scene is rendered ``s`` times larger and each output
+      pixel is the mean of its ``s x s`` block, as a sensor pixel integrates light over its
+      area. MuJoCo samples the tag texture at pixel centres, so texture edges alias; along an
+      edge near 45 deg all pixels alias alike and a 30 px tag's depth was off by up to 2.5 mm
+      (0.4 mm with s = 2). The model's offscreen buffer is enlarged when needed (a visual
+      setting only).
+    - ``shadows`` off: MuJoCo's shadow map darkens the edges of tag cards above the table
+      unevenly (shadow acne), moving the corners of a 30 px tag inwards by ~0.1 px, i.e. ~5 mm
+      of depth at 1 m.
     """
 
-    def __init__(
-        self,
-        scene: Any,
-        width: int | None = None,
-        height: int | None = None,
-        camera: str = PERCEPTION_CAMERA,
-        shadows: bool = False,
-    ) -> None:
+    def __init__(self, scene: Any, width: int | None = None, height: int | None = None, *, supersampling: int = 2, shadows: bool = False) -> None:
         import mujoco
 
-        self._shadow_flag = mujoco.mjtRndFlag.mjRND_SHADOW
+        if isinstance(supersampling, bool) or not isinstance(supersampling, int) or not 1 <= supersampling <= 4:
+            raise ParameterError(f"supersampling = {supersampling!r} must be an integer in [1, 4]")
+        self.intrinsics = CameraIntrinsics.from_camera(scene.robot.perception_camera, width, height)
+        self.supersampling = supersampling
         self.shadows = bool(shadows)
-
-        cam = scene.robot.perception_camera
-        self.intrinsics = CameraIntrinsics.from_camera(cam, width, height)
-        m = scene.model
-        if self.intrinsics.width > m.vis.global_.offwidth or self.intrinsics.height > m.vis.global_.offheight:
-            raise ParameterError(
-                f"render size {self.intrinsics.width}x{self.intrinsics.height} exceeds the model's offscreen buffer "
-                f"{m.vis.global_.offwidth}x{m.vis.global_.offheight}"
-            )
         self.scene = scene
-        self.camera = camera
+        self._shadow_flag = mujoco.mjtRndFlag.mjRND_SHADOW
+        w, h = self.intrinsics.width * supersampling, self.intrinsics.height * supersampling
+        vis = scene.model.vis.global_
+        vis.offwidth, vis.offheight = max(vis.offwidth, w), max(vis.offheight, h)
         try:
-            self._renderer = mujoco.Renderer(m, self.intrinsics.height, self.intrinsics.width)
+            self._renderer = mujoco.Renderer(scene.model, h, w)
         except Exception as exc:
             raise RuntimeError(f"no offscreen OpenGL context (set MUJOCO_GL=egl or osmesa before importing mujoco): {exc}") from exc
 
     def render(self) -> np.ndarray:
         """(height, width, 3) uint8 RGB of the scene's current state (row 0 = image top)."""
-        self._renderer.update_scene(self.scene.data, camera=self.camera)
+        self._renderer.update_scene(self.scene.data, camera=PERCEPTION_CAMERA)
         self._renderer.scene.flags[self._shadow_flag] = self.shadows
-        return self._renderer.render().copy()
+        img = self._renderer.render()
+        s = self.supersampling
+        if s == 1:
+            return img.copy()
+        h, w = self.intrinsics.height, self.intrinsics.width
+        block = img.reshape(h, s, w, s, 3).astype(np.uint32).sum(axis=(1, 3))
+        return ((block + (s * s) // 2) // (s * s)).astype(np.uint8)  # rounded mean
 
     def close(self) -> None:
         self._renderer.close()
@@ -1192,3 +1237,126 @@ class PerceptionRenderer:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# --------------------------------------------------------------------------------------------
+# accuracy against the simulator's ground truth
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class TagError:
+    """Error of one estimated tag pose against the truth: position [mm] in total, across and
+    along the camera's line of sight; rotation [deg] about the tag's normal (in-plane; the yaw
+    of a part lying flat) and of the normal itself (tilt, the poorly observable part of a small
+    tag's pose)."""
+
+    name: str
+    position_mm: float
+    lateral_mm: float
+    depth_mm: float
+    in_plane_deg: float
+    tilt_deg: float
+
+
+def tag_error(name: str, T_est: np.ndarray, T_true: np.ndarray, T_C_true: np.ndarray | None = None) -> TagError:
+    """:class:`TagError` of ``T_est`` against ``T_true`` (same frame); the line of sight is that
+    of ``T_C_true`` (the true pose in the camera frame; default ``T_true``)."""
+    e = T_est[:3, 3] - T_true[:3, 3]
+    ray = (T_true if T_C_true is None else T_C_true)[:3, 3]
+    if T_C_true is not None:
+        # express the error in the camera frame to split it along the ray
+        e = G.transform_inverse(T_true)[:3, :3] @ e
+        e = T_C_true[:3, :3] @ e
+    los = ray / np.linalg.norm(ray)
+    along = float(e @ los)
+    w = G.log_so3(T_true[:3, :3].T @ T_est[:3, :3])  # in the tag frame: z = the normal
+    return TagError(
+        name,
+        1e3 * float(np.linalg.norm(e)),
+        1e3 * float(np.linalg.norm(e - along * los)),
+        1e3 * abs(along),
+        math.degrees(abs(float(w[2]))),
+        math.degrees(float(np.linalg.norm(w[:2]))),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderedAccuracy:
+    """One rendered image of a scene through the pipeline: the object tags' errors in the
+    camera frame and in {W} (through the reference-tag calibration), the calibration's
+    position [mm] and angle [deg] errors against the scene's camera, and the configured
+    objects of the scene that were not reported."""
+
+    camera_frame: tuple[TagError, ...]
+    world_frame: tuple[TagError, ...]
+    calibration_mm: float
+    calibration_deg: float
+    missing: tuple[str, ...]
+
+
+def rendered_accuracy(scene: Any, config: AprilTagConfig, width: int | None = None, height: int | None = None, detector: AprilTagDetector | None = None) -> RenderedAccuracy:
+    """Render ``scene`` (decorated with ``config.decals()``) with :class:`PerceptionRenderer`,
+    run the detector and the calibration, and compare with the simulator's poses."""
+    with PerceptionRenderer(scene, width, height) as r:
+        image = r.render()
+        K = r.intrinsics
+    det = detector or AprilTagDetector(config, K)
+    obs = det.observe(image)
+    T_WC = scene.robot.perception_camera.T_WC
+    T_CW = G.transform_inverse(T_WC)
+    truth = true_tag_poses(scene, config)
+    cal = calibrate_camera([obs], config, K)
+    objects = [o for o in obs if o.role == "object"]
+    cam = tuple(tag_error(o.name, o.T_camera_tag, T_CW @ truth[o.name]) for o in objects)
+    world = tuple(tag_error(o.name, cal.T_WC @ o.T_camera_tag, truth[o.name], T_CW @ truth[o.name]) for o in objects) if cal else ()
+    # (the world-frame error includes the calibration's; its line of sight is the true one)
+    missing = tuple(sorted(set(n for n in config.objects if n in scene.parts) - {o.name for o in objects}))
+    if cal is None:
+        return RenderedAccuracy(cam, (), math.nan, math.nan, missing)
+    return RenderedAccuracy(
+        cam,
+        world,
+        1e3 * float(np.linalg.norm(cal.T_WC[:3, 3] - T_WC[:3, 3])),
+        math.degrees(G.rotation_angle(cal.T_WC[:3, :3].T @ T_WC[:3, :3])),
+        missing,
+    )
+
+
+def _main(argv: Sequence[str] | None = None) -> None:
+    """``python -m teleonudge.plant.apriltag``: the pose errors of the pipeline on rendered
+    gearbox and training layouts (needs the hardware extra and MUJOCO_GL=egl/osmesa)."""
+    import argparse
+
+    from . import scenes
+
+    ap = argparse.ArgumentParser(prog="python -m teleonudge.plant.apriltag", description=_main.__doc__)
+    ap.add_argument("--width", type=int, default=960)
+    ap.add_argument("--height", type=int, default=540)
+    ap.add_argument("--layouts", type=int, default=10, help="seeded layouts per task (gearbox, training)")
+    ap.add_argument("--library-corners", action="store_true", help="use the library's corners (subpixel_corners = false)")
+    ap.add_argument("--config", default="plant/apriltag")
+    args = ap.parse_args(argv)
+    config = AprilTagConfig.load(args.config)
+    if args.library_corners:
+        config = dataclasses.replace(config, detector=dataclasses.replace(config.detector, subpixel_corners=False))
+    cam, world, cal_mm, cal_deg, missing = [], [], [], [], []
+    for task, builder in (("gearbox", scenes.build_gearbox_scene), ("training", scenes.build_training_scene)):
+        for seed in range(args.layouts):
+            scene = builder(rng=np.random.default_rng(seed), with_robot=False, tags=config.decals())
+            acc = rendered_accuracy(scene, config, args.width, args.height)
+            cam += acc.camera_frame
+            world += acc.world_frame
+            cal_mm.append(acc.calibration_mm)
+            cal_deg.append(acc.calibration_deg)
+            missing += [f"{task}/{seed}/{n}" for n in acc.missing]
+    print(f"{len(cam)} object tags ({config.objects[next(iter(config.objects))].size * 1e3:.0f} mm) in {2 * args.layouts} layouts at {args.width}x{args.height}; missing: {missing or 'none'}")
+    for label, errs in (("camera frame", cam), ("{W} via reference tags", world)):
+        for f in ("position_mm", "lateral_mm", "depth_mm", "in_plane_deg", "tilt_deg"):
+            v = np.array([getattr(e, f) for e in errs])
+            print(f"  {label:24s} {f:13s} median {np.median(v):7.3f}  p95 {np.percentile(v, 95):7.3f}  max {v.max():7.3f}")
+    print(f"  calibration T_WC: position max {max(cal_mm):.3f} mm, angle max {max(cal_deg):.4f} deg")
+
+
+if __name__ == "__main__":
+    _main()

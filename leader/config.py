@@ -174,8 +174,8 @@ class BilevelConfig:
     ``segments`` pieces over the horizon, solved by IPOPT."""
 
     segments: int = 4
-    max_iter: int = 60
-    tol: float = 1e-7  # IPOPT tol on the scaled problem
+    max_iter: int = 40
+    tol: float = 1e-5  # IPOPT tol (central differences carry ~1e-9 relative noise)
     fd_step: float = 1e-4  # central-difference step in units of each field's safe-range span
     optimise: tuple[str, ...] = ("guidance_scale", "workspace_scale", "haptic_resistance_scale")
 

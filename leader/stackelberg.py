@@ -283,25 +283,25 @@ class StackelbergLeader:
 
     def _diagnostics(self, point, cands, new_cues, res, prep, best, issued, improvement, rel, why,
                      assist_rej, cue_rej, timing) -> dict[str, Any]:
-        def terms(i: int) -> dict[str, float]:
-            return {k: _round(res.terms[k][i]) for k in COST_TERMS}
-
-        rows = []
+        # plain floats via tolist() (fast); JSON-serialisable
+        term_cols = {k: res.terms[k].tolist() for k in COST_TERMS}
+        costs = res.cost.tolist()
+        assists = cands.assist[:, 0].tolist()
+        final = res.final_variance.tolist()
+        along = res.variance_along_target.tolist()
         disc = prep.step_weights / float(np.sum(prep.step_weights))
-        mean_var = res.position_variance @ disc
+        mean_var = (res.position_variance @ disc).tolist()
+        rows = []
         for i in range(cands.size):
             status = "baseline" if i == 0 else ("chosen" if (issued and i == best) else
                                                 ("best, below threshold" if i == best else "higher cost"))
             rows.append({
-                "assist": [_round(a) for a in cands.assist[i, 0]],
+                "assist": assists[i],
                 "new_cues": sorted(c.value for c in new_cues[i]),
-                "cost": _round(res.cost[i]),
-                "terms": terms(i),
-                "posterior_variance": {
-                    "final_diag": [_round(v) for v in res.final_variance[i]],
-                    "along_target": _round(res.variance_along_target[i]),
-                    "discounted_mean_trace": _round(mean_var[i]),
-                },
+                "cost": costs[i],
+                "terms": {k: term_cols[k][i] for k in COST_TERMS},
+                "posterior_variance": {"final_diag": final[i], "along_target": along[i],
+                                       "discounted_mean_trace": mean_var[i]},
                 "status": status,
             })
         chosen = None

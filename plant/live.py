@@ -292,9 +292,11 @@ class LiveSettings:
     shutdown_grace_s: float = 3.0  # the launcher waits this long for a process to exit after SIGINT [s]
     stop_broadcast_s: float = 0.3  # central broadcasts 'stop' this long before it exits [s]
     fault_seed: int = 0  # seed of the injected faults (faults.<endpoint>)
+    process_priority: int = 0  # SCHED_RR priority of every thread of a live process (0: normal scheduling)
 
     def __post_init__(self) -> None:
         require_range("live.switch_interval_s", self.switch_interval_s, 1e-5, 0.1)
+        require_range("live.process_priority", self.process_priority, 0, 98)
         require_positive("live.shutdown_grace_s", self.shutdown_grace_s)
         require_nonnegative("live.stop_broadcast_s", self.stop_broadcast_s)
 
@@ -619,8 +621,14 @@ class LiveDevice:
         if not ep.peer_alive("central"):
             return False
         if self.teleop_peer is not None and state in (LocalState.engaged, LocalState.pause):
-            return ep.peer_alive(self.teleop_peer)
+            # the control thread's own watchdog (setpoint / feedback age) counts as well: once
+            # it has latched the hold, the machine leaves engaged (no "engaged but held")
+            return ep.peer_alive(self.teleop_peer) and not self.teleop_lost()
         return True
+
+    def teleop_lost(self) -> bool:
+        """True while the control thread holds because its teleoperation input went stale."""
+        return False
 
     def _requested(self) -> GlobalState | None:
         r = self.endpoint.latest("central", "central_state")
@@ -757,10 +765,22 @@ def install_signal_handlers(request_shutdown: Callable[[], None]) -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
-def configure_interpreter(config: LiveConfig) -> None:
-    """Process-wide settings for a device process: a short GIL switch interval so the control
-    thread gets the interpreter back quickly from the Python-heavy threads."""
+def configure_interpreter(config: LiveConfig) -> bool:
+    """Process-wide settings for a live process, before any thread starts: a short GIL switch
+    interval (the control thread gets the interpreter back quickly from the Python-heavy
+    threads) and, with ``live.process_priority``, SCHED_RR for the process — the threads
+    created afterwards (comms included) inherit it, so other programs on the machine cannot
+    starve the watchdogs. Returns whether the priority was set."""
     sys.setswitchinterval(config.live.switch_interval_s)
+    prio = config.live.process_priority
+    if prio <= 0:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(prio))
+        return True
+    except (AttributeError, OSError, PermissionError) as exc:
+        log.warning("live.process_priority = %d: SCHED_RR not available (%s); normal scheduling", prio, exc)
+        return False
 
 
 def load_key_for(config: LiveConfig, name: str) -> bytes | None:

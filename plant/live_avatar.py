@@ -549,6 +549,9 @@ class AvatarDevice(LiveDevice):
                 times.append(st.last_seen + w)
         return min(times) if times else None
 
+    def teleop_lost(self) -> bool:
+        return self._watchdog_latched
+
     def on_state(self, prev: LocalState, new: LocalState, t: float) -> None:
         self._local_code = new.code
         if new is LocalState.handshake and prev is not LocalState.handshake and prev is not LocalState.awaiting_engagement:

@@ -373,6 +373,9 @@ class HapticDevice(LiveDevice):
                 self._relay_id = int(cr.payload["command_id"])
                 self._clutch = bool(cr.payload["clutch"])
 
+    def teleop_lost(self) -> bool:
+        return self._latched
+
     def on_state(self, prev: LocalState, new: LocalState, t: float) -> None:
         self._local_code = new.code
         if new in (LocalState.handshake, LocalState.awaiting_engagement, LocalState.home):
@@ -509,7 +512,8 @@ class HapticDevice(LiveDevice):
                 mode = MODE_HOLD
         ctl[H_MODE] = mode
         self.backend.set_operator_wrench(op if mode == MODE_ENGAGED else np.zeros(6))
-        c.tick()
+        for _ in range(due):  # a late tick catches up, so the virtual handle's time keeps up with the wall clock
+            c.tick()
         wall = time.time()
         if hold_event is not None and mode in (MODE_HOLD, MODE_PAUSE):
             with self.lock:
@@ -524,13 +528,19 @@ class HapticDevice(LiveDevice):
             self._mapping[:] = c.mapping
 
     # -- the operator (a simulated human) ----------------------------------------------------------------
+    def max_due(self) -> int:
+        # the virtual handle is simulated: a late control tick integrates the missed periods
+        return 5 if isinstance(self.backend, VirtualHapticBackend) else 1
+
     def make_threads(self) -> list[PeriodicLoop]:
         threads = super().make_threads()
         threads[2].paced = bool(getattr(self.backend, "self_paced", False))
         if self.operator is not None:
             period = float(self.operator.period)
+            # the follower's model steps dt per call: a late call is repeated (up to 3) so its
+            # model time keeps up with the wall clock
             threads.append(PeriodicLoop("haptic-operator", 1.0 / period, self.operator_tick, self.stop_event,
-                                        on_error=self._on_error("operator")))
+                                        on_error=self._on_error("operator"), max_due=3))
         return threads
 
     def observation(self) -> Any:
@@ -565,7 +575,9 @@ class HapticDevice(LiveDevice):
         if reset:
             time.sleep(0.005)  # let the control thread anchor the mapping first
             self.operator.reset(self.observation())
-        u = np.asarray(self.operator.act(self.observation()), dtype=float)
+        obs = self.observation()
+        for _ in range(due):
+            u = np.asarray(self.operator.act(obs), dtype=float)
         if u.shape != (6,) or not np.isfinite(u).all():
             raise ParameterError(f"operator returned {u!r}; expected 6 finite values [N, N m]")
         with self.lock:

@@ -23,7 +23,7 @@ except ImportError:  # pragma: no cover
 __all__ = ["available", "rollout_numba"]
 
 #: Candidates per chunk (a chunk's covariance blocks stay in the L1/L2 cache).
-CHUNK = 32
+CHUNK = 64
 
 
 def available() -> bool:

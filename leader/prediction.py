@@ -723,13 +723,13 @@ class PredictionModel:
         fu = uniq.reshape(-1, self.n, self.n)
         c = np.asarray(cov, dtype=float).reshape(self.m, self.n, self.m, self.n)
         hnd, rob, _ = self._block_types()
-        robot = np.einsum("ij,njk->nik", self._rot, fu)
+        robot = self._rot @ fu  # (F, n, n)
         out = np.empty((self.m, self.m, fu.shape[0], self.n))
         for rows, ti in ((hnd, fu), (rob, robot)):
             for cols, tj in ((hnd, fu), (rob, robot)):
-                sub = c[np.ix_(rows, np.arange(self.n), cols, np.arange(self.n))]  # (I, b, J, c)
-                left = np.einsum("nba,ibjc->nijac", ti, sub)
-                out[np.ix_(rows, cols)] = np.einsum("nijac,nca->ijna", left, tj)
+                sub = c[np.ix_(rows, np.arange(self.n), cols, np.arange(self.n))].transpose(0, 2, 1, 3)  # (I, J, b, c)
+                z = np.tensordot(sub, tj, axes=([3], [1]))  # (I, J, b, F, a): sum_c C[b, c] T_j[f, c, a]
+                out[np.ix_(rows, cols)] = np.sum(z * ti.transpose(1, 0, 2)[None, None], axis=2)  # sum_b T_i[f, b, a] (.)
         total = float(np.sum(c * c))  # rotation invariant
         kept = np.sum(out * out, axis=(0, 1, 3))
         dropped = np.sqrt(np.maximum(total - kept, 0.0)) / math.sqrt(max(total, 1e-300))

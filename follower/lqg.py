@@ -21,6 +21,7 @@ of the robot position: a very uncertain operator acts less aggressively.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from collections.abc import Sequence
@@ -251,8 +252,12 @@ def _newton_kleinman(a, b, q, r, p, steps: int = 2):
 # ---------------------------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=16)
 def design_model(params: TeleopParams) -> TeleopModel:
-    """The LQG design model: the same teleoperation parameters in free space."""
+    """The LQG design model: the same teleoperation parameters in free space. Cached per
+    (frozen, hashable) parameter set — TeleopModel is built once per TeleopParams and not
+    mutated — so a new FollowerOperator (every engagement of a live trial) costs no CasADi
+    rebuild (~0.2 s)."""
     return TeleopModel(dataclasses.replace(params, environment=EnvironmentParams()))
 
 

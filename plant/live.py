@@ -480,11 +480,13 @@ class PeriodicLoop(threading.Thread):
     more are skipped and counted as missed), so a simulation can catch up. An exception in
     ``step`` is counted, logged and handed to ``on_error`` (the device's fault input); the loop
     goes on. ``paced=True``: ``step`` blocks on its own clock (e.g. the robot's 1 kHz packets)
-    and the loop does not sleep."""
+    and the loop does not sleep. ``normal_scheduling``: the thread drops a real-time process
+    policy (``live.process_priority``) for SCHED_OTHER."""
 
     def __init__(self, name: str, rate_hz: float, step: Callable[[float, int], None], stop: threading.Event, *,
                  max_due: int = 1, on_error: Callable[[BaseException], None] | None = None,
-                 realtime_priority: int = 0, paced: bool = False, capacity: int = 1 << 17) -> None:
+                 realtime_priority: int = 0, paced: bool = False, capacity: int = 1 << 17,
+                 normal_scheduling: bool = False) -> None:
         super().__init__(name=name, daemon=True)
         require_positive(f"{name} rate_hz", rate_hz)
         self.period = 1.0 / rate_hz
@@ -496,8 +498,16 @@ class PeriodicLoop(threading.Thread):
         self.paced = paced
         self.stats = RateStats(rate_hz, capacity)
         self.realtime = False
+        self.normal_scheduling = normal_scheduling
 
     def run(self) -> None:
+        if self.normal_scheduling:
+            # CPU-heavy, not latency-critical (a simulated operator, a recommender): under a
+            # real-time process policy it would hold a core for whole round-robin quanta
+            try:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            except (AttributeError, OSError):
+                pass
         self.realtime = set_realtime(self.realtime_priority, self.name)
         period = self.period
         clock = time.monotonic

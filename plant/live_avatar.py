@@ -473,7 +473,12 @@ class AvatarDevice(LiveDevice):
         self._sp_rx = -math.inf  # arrival, monotonic [s]
         self._mode = MODE_HOLD
         self._target = self.start_pose.copy()
-        self._s_ws = 1.0
+        from teleonudge.models.vocabulary import AssistParams
+
+        # the base parameters until the central controller's first assist_params (the haptic
+        # device starts from the same set, so both ends of the mapping agree)
+        self._s_ws = float(AssistParams.base().workspace_scale)
+        b.ctl[A_SWS] = self._s_ws
         self._anchor_pending = False
         self._fb = b.state.copy()
         self._fb_lock = threading.Lock()
@@ -780,7 +785,8 @@ class AvatarDevice(LiveDevice):
 
 def _insertion_task_and_plant(with_plant: bool, seed: int) -> tuple[Any, Any]:
     """The insertion task model and (optionally) its MuJoCo plant (as the lockstep runtime)."""
-    from .runtime import RuntimeConfig, _scene_for
+    from . import scenes
+    from .runtime import RuntimeConfig
 
     if not with_plant:
         from teleonudge.models.tasks import InsertionTask
@@ -788,7 +794,7 @@ def _insertion_task_and_plant(with_plant: bool, seed: int) -> tuple[Any, Any]:
         return InsertionTask.from_config(), None
     from .mujoco_plant import MujocoPlant
 
-    scene = _scene_for("insertion")
+    scene = scenes.build_insertion_scene()
     plant = MujocoPlant(scene, np.random.default_rng([seed, 7]), sleep=RuntimeConfig.from_config().sleep)
     plant.forward()
     return scene.task, plant

@@ -490,7 +490,8 @@ class CentralController:
         self.threads = [
             PeriodicLoop("central-supervisor", sc.update_rate_hz, self.supervisor_tick, self.stop_event),
             PeriodicLoop("central-distribution", self.nudge_config.distribution_rate_hz, self.distribution_tick, self.stop_event),
-            PeriodicLoop("central-decision", self.nudge_config.decision_rate_hz, self.decision_tick, self.stop_event),
+            PeriodicLoop("central-decision", self.nudge_config.decision_rate_hz, self.decision_tick, self.stop_event,
+                         normal_scheduling=True),
         ]
         for th in self.threads:
             th.start()

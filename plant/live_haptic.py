@@ -246,7 +246,9 @@ def make_operator(kind: str, task: str, base: AssistParams, rng: np.random.Gener
     """The simulated operator of the lockstep runtime: the follower (model matched to the
     plant's gains, gains derived for the configured grid) or the scripted PD hand."""
     from .operators import FollowerDriver, ScriptedOperator, ScriptedPath, operator_model_params
-    from .runtime import FollowerSetup, RuntimeConfig, _packaged
+    from teleonudge.models.config import packaged_config_path
+
+    from .runtime import FollowerSetup, RuntimeConfig
 
     if kind == "scripted":
         return ScriptedOperator(ScriptedPath(), period=0.01)
@@ -271,8 +273,11 @@ def make_operator(kind: str, task: str, base: AssistParams, rng: np.random.Gener
     phases = TaskPhases.from_config(task)
     grid = [base.replace(guidance_scale=g, workspace_scale=w) for g in setup.guidance_grid for w in setup.workspace_grid]
     gains = derive_gains(params, phases, grid)
-    return FollowerDriver(params, phases, gains, OperatorParams.from_config() if _packaged("follower/operator") else OperatorParams(),
-                          rng, ObservationParams.from_config())
+    try:
+        op_params = OperatorParams.from_config() if packaged_config_path("follower/operator").is_file() else OperatorParams()
+    except Exception:  # noqa: BLE001 - no packaged operator config: the dataclass defaults
+        op_params = OperatorParams()
+    return FollowerDriver(params, phases, gains, op_params, rng, ObservationParams.from_config())
 
 
 class HapticDevice(LiveDevice):
@@ -540,7 +545,7 @@ class HapticDevice(LiveDevice):
             # the follower's model steps dt per call: a late call is repeated (up to 3) so its
             # model time keeps up with the wall clock
             threads.append(PeriodicLoop("haptic-operator", 1.0 / period, self.operator_tick, self.stop_event,
-                                        on_error=self._on_error("operator"), max_due=3))
+                                        on_error=self._on_error("operator"), max_due=3, normal_scheduling=True))
         return threads
 
     def observation(self) -> Any:

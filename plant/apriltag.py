@@ -5,7 +5,10 @@ Pipeline (one call per camera image, clock-free: the caller passes the image tim
 
 1. :class:`AprilTagDetector` finds and decodes tags with the AprilTag 3 library (the
    ``pupil-apriltags`` package of the ``hardware`` extra, imported only when a detector is
-   made) and estimates each tag's pose from its four corners with our own planar PnP:
+   made), re-locates the four corners from the black square's edges to ~0.02 px
+   (:func:`refine_tag_corners`; the library's corners are ~0.1 px off, which for a 30 px tag
+   is several mm of depth and up to tens of degrees of tilt), and estimates each tag's pose
+   from its corners with our own planar PnP:
    IPPE (Collins & Bartoli 2014) gives the two candidate poses of the planar ambiguity, both
    are refined by Levenberg-Marquardt on the corner reprojection error, the better one is
    kept. Doing the pose ourselves allows a size per tag (large reference tags, small object
@@ -34,8 +37,9 @@ Frames and conventions:
 - **camera**: the OpenCV optical frame (z forward, x right, y down in the image), as
   :class:`~teleonudge.models.robot.CameraConfig`.
 - **pixels**: continuous coordinates in which pixel ``(col, row)`` covers
-  ``[col, col + 1) x [row, row + 1)``; the AprilTag library reports corners this way and a
-  rendered image's optical axis passes through ``(width / 2, height / 2)``. Intrinsics from
+  ``[col, col + 1) x [row, row + 1)``; the AprilTag library reports corners this way, a
+  rendered image's optical axis passes through ``(width / 2, height / 2)``, and the tests'
+  lateral errors of ~0.01 mm (a half-pixel slip would be ~0.6 mm) confirm the pairing. Intrinsics from
   an OpenCV calibration (pixel centres at integers) go through
   :meth:`CameraIntrinsics.from_opencv`, which adds the half pixel.
 - **tag size**: the side of the black square (8 of the 10 cells of a tag36h11 tag; the
@@ -552,6 +556,8 @@ def ippe_rotations(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     B = np.array([[1.0, 0.0, -p], [0.0, 1.0, -q]]) @ Rv[:, :2]
     A = np.linalg.solve(B, J)
     gamma = np.linalg.svd(A, compute_uv=False)[0]  # largest singular value
+    if not np.isfinite(gamma) or gamma < 1e-12:
+        raise np.linalg.LinAlgError("degenerate homography Jacobian")
     Rt = A / gamma
     b0 = math.sqrt(max(0.0, 1.0 - Rt[0, 0] ** 2 - Rt[1, 0] ** 2))
     b1 = math.sqrt(max(0.0, 1.0 - Rt[0, 1] ** 2 - Rt[1, 1] ** 2))
@@ -583,12 +589,19 @@ def _translation_given_rotation(R: np.ndarray, X: np.ndarray, uv: np.ndarray) ->
 def planar_pose_candidates(points_plane: np.ndarray, uv: np.ndarray) -> list[np.ndarray]:
     """The two IPPE poses ``T_camera_plane`` (4x4) of coplanar points ``points_plane`` (n, 3)
     with z = 0, centred on the plane origin, seen at undistorted normalised coordinates ``uv``
-    (n, 2). Candidates with the plane origin behind the camera are dropped."""
-    H = homography_dlt(points_plane[:, :2], uv)
+    (n, 2). Candidates with the plane origin behind the camera are dropped; a degenerate
+    point set (e.g. a self-intersecting quad) gives none."""
+    try:
+        H = homography_dlt(points_plane[:, :2], uv)
+        rotations = ippe_rotations(H)
+    except (ParameterError, np.linalg.LinAlgError):
+        return []
     out = []
-    for R in ippe_rotations(H):
+    for R in rotations:
+        if not np.isfinite(R).all():
+            continue
         t = _translation_given_rotation(R, points_plane, uv)
-        if t[2] > 0.0:
+        if np.isfinite(t).all() and t[2] > 0.0:
             out.append(G.transform(R, t))
     return out
 
@@ -711,18 +724,22 @@ def refine_tag_corners(
 ) -> np.ndarray | None:
     """Sub-pixel corners of a tag's black square from the image edges (4, 2) [px], or None.
 
-    Each side's edge is located at points along it (the middle 76 %, every 0.5 px) by the
-    integral edge estimator: across the edge, over +-half a cell (black border inside, white
-    quiet zone outside), ``e = h - integral of (I - I_black) / (I_white - I_black)``, which is
-    unbiased for any symmetric blur; a line is fitted to the edge points (total least squares)
-    and adjacent lines are intersected. The library's corners are the start; ``border_cells``
+    Each side's edge is located at points along it (the middle 76 %, every 0.5 px, at most 200)
+    by the integral edge estimator: across the edge, over +-half a cell (black border inside,
+    white quiet zone outside), ``e = h - integral of (I - I_black) / (I_white - I_black)``,
+    which is unbiased for a symmetric blur narrower than half a cell; a line is fitted to the
+    edge points (total least squares) and adjacent lines are intersected. The library's corners are the start; ``border_cells``
     cells span the black square. None when a side has less than ``min_contrast`` grey levels
     between black and white or the window leaves the image (then keep the library's corners).
     """
     img = np.asarray(gray, dtype=float)
     H, W = img.shape
     c = np.asarray(corners, dtype=float).copy()
+    if c.shape != (4, 2) or not np.isfinite(c).all():
+        return None
     for _ in range(iterations):
+        if c[:, 0].min() < 1.0 or c[:, 1].min() < 1.0 or c[:, 0].max() > W - 1.0 or c[:, 1].max() > H - 1.0:
+            return None  # (also bounds the work: every side is shorter than the image diagonal)
         centre = c.mean(axis=0)
         lines = []
         for i in range(4):
@@ -735,9 +752,9 @@ def refine_tag_corners(
             if n @ (0.5 * (p + q) - centre) < 0.0:
                 n = -n  # outward normal
             h = 0.5 * L / border_cells
-            s = np.arange(0.12, 0.88, 0.5 / L)
+            s = np.arange(0.12, 0.88, max(0.5 / L, 0.76 / 200))  # every 0.5 px, at most 200 points
             base = p[None, :] + s[:, None] * (q - p)[None, :]
-            r = np.arange(-h, h + 1e-9, step)
+            r = np.arange(-h, h + 1e-9, max(step, 2.0 * h / 200))  # at most ~200 steps across
             X = base[:, None, 0] + r[None, :] * n[0]
             Y = base[:, None, 1] + r[None, :] * n[1]
             if X.min() < 1.0 or Y.min() < 1.0 or X.max() > W - 1.0 or Y.max() > H - 1.0:
@@ -952,8 +969,9 @@ class AprilTagDetector:
     """Tags in an image -> accepted :class:`TagObservation` records and object
     :class:`~teleonudge.plant.perception.Detection` records.
 
-    ``rejected`` counts the tags not passed on, by reason: ``unknown_id``, ``hamming``,
-    ``decision_margin``, ``small``, ``no_pose``, ``reprojection``. ``backend``: the tag finder,
+    ``rejected`` counts the tags not passed on, by reason: ``duplicate_id`` (an id seen more
+    than once in an image), ``unknown_id``, ``hamming``, ``decision_margin``, ``small``,
+    ``no_pose``, ``reprojection``. ``backend``: the tag finder,
     by default :func:`library_detector`; any object whose ``detect(gray)`` returns records with
     ``tag_id``, ``hamming``, ``decision_margin`` and ``corners`` (the pupil-apriltags fields).
     """
@@ -978,8 +996,13 @@ class AprilTagDetector:
         gray = to_gray(image, self.intrinsics)
         s = self.config.detector
         out = []
-        for d in self._backend.detect(gray):
+        found = list(self._backend.detect(gray))
+        counts = collections.Counter(int(d.tag_id) for d in found)
+        for d in found:
             tid = int(d.tag_id)
+            if counts[tid] > 1:  # a tag seen twice: a copy or a false decode, cannot tell which
+                self.rejected["duplicate_id"] += 1
+                continue
             if tid in self._refs:
                 role, name, size = "reference", f"reference_{tid}", self._refs[tid].size
             elif tid in self._names:
@@ -1060,6 +1083,8 @@ class AprilTagPerception:
         T_WC: np.ndarray | None = None,
         detector: AprilTagDetector | None = None,
     ) -> None:
+        if detector is not None and (detector.config != config or detector.intrinsics != intrinsics):
+            raise ParameterError("detector was made with another config or intrinsics than the ones given")
         self.config = config
         self.detector = detector or AprilTagDetector(config, intrinsics)
         self.intrinsics = self.detector.intrinsics

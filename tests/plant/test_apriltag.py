@@ -182,6 +182,22 @@ def test_tag_pose_from_exact_corners_is_exact(distortion) -> None:
         assert min(np.abs(c - T).max() for c in candidates) < 1e-8
 
 
+def test_arbitrary_quads_never_raise() -> None:
+    """Any finite corner set (random, collinear, repeated, huge) gives a pose or None from the
+    pose estimate, and refined corners or None from the edge refinement: a malformed detection
+    is rejected by the detector, never an exception inside a frame."""
+    rng = np.random.default_rng(4)
+    K = K_RENDER
+    img = rng.integers(0, 256, (H, W), dtype=np.uint8)
+    quads = [rng.uniform(-50, 1000, (4, 2)) for _ in range(100)]
+    quads += [np.array([[10.0, 10.0], [20.0, 20.0], [30.0, 30.0], [40.0, 40.0]]), np.full((4, 2), 100.0), np.array([[0, 0], [1e9, 0], [1e9, 1e9], [0, 1e9]], float)]
+    for q in quads:
+        pose = A.estimate_tag_pose(q, 0.03, K)
+        assert pose is None or (np.isfinite(pose.T_camera_tag).all() and pose.T_camera_tag[2, 3] > 0)
+        r = A.refine_tag_corners(img, q)
+        assert r is None or np.isfinite(r).all()
+
+
 def test_homography_dlt_reproduces_a_known_homography() -> None:
     Ht = np.array([[1.2, 0.1, 0.3], [-0.2, 0.9, -0.1], [0.05, -0.02, 1.0]])
     src = np.random.default_rng(2).uniform(-1, 1, (6, 2))
@@ -341,6 +357,24 @@ def test_online_calibration_follows_the_low_pass_closed_form(layouts) -> None:
         assert abs(np.linalg.norm(T[:3, 3] - fit[:3, 3]) - (1 - a) ** n * e0) < 1e-7
         assert abs(G.rotation_angle(fit[:3, :3].T @ T[:3, :3]) - (1 - a) ** n * math.radians(1.0)) < 1e-7
         np.testing.assert_array_equal(perception.tracker.T_WC, T)
+
+
+def test_a_moved_reference_tag_is_not_blended_into_the_calibration(layouts) -> None:
+    """If one reference tag is not where the config says (moved 2 cm on the table), the
+    frame's joint fit cannot explain all corners (RMS >> 1 px): the frame is skipped and
+    counted, T_WC stays as it was, and object poses keep flowing."""
+    scene, img = layouts[0]
+    cal = A.calibrate_camera([A.AprilTagDetector(CONFIG, K_RENDER).observe(img)], CONFIG, K_RENDER)
+    refs = list(CONFIG.reference_tags)
+    refs[1] = dataclasses.replace(refs[1], xyz=(refs[1].xyz[0] - 0.02, refs[1].xyz[1], refs[1].xyz[2]))
+    wrong = dataclasses.replace(CONFIG, reference_tags=tuple(refs))
+    perception = A.AprilTagPerception(wrong, K_RENDER, T_WC=cal.T_WC)
+    result = perception.update(img, 0.0)
+    assert result.frame_calibration is None and perception.rejected["calibration_fit"] == 1
+    np.testing.assert_array_equal(perception.T_WC, cal.T_WC)
+    assert set(perception.tracker.fresh_poses(0.0)) == set(scene.parts)
+    with pytest.raises(ParameterError, match="another config"):
+        A.AprilTagPerception(CONFIG, K_RENDER, detector=A.AprilTagDetector(wrong, K_RENDER, backend=_NoBackend()))
 
 
 def test_pipeline_feeds_the_pose_tracker_like_any_detector(layouts) -> None:
@@ -503,6 +537,51 @@ def test_bad_images_are_refused_naming_the_problem() -> None:
     with pytest.raises(ParameterError, match="t must be finite"):
         det.detect(np.zeros((H, W), np.uint8), float("nan"))
     assert det.observe(np.zeros((H, W), np.uint8)) == []
+
+
+class _FakeTag:
+    def __init__(self, tag_id: int, corners, hamming: int = 0, margin: float = 80.0) -> None:
+        self.tag_id, self.hamming, self.decision_margin = tag_id, hamming, margin
+        self.corners = np.asarray(corners, dtype=float)
+
+
+class _FakeBackend:
+    """Stands in for the library: returns the given detections whatever the image."""
+
+    def __init__(self, tags) -> None:
+        self.tags = tags
+
+    def detect(self, gray):
+        return list(self.tags)
+
+
+def test_doubtful_detections_are_rejected_and_counted_by_reason() -> None:
+    """A square tag seen head-on (exact corners) passes; an unknown id, too many corrected bits,
+    a weak decode, a tiny quad, a bow-tie quad and an id seen twice are each rejected and
+    counted under their reason, never passed to the tracker."""
+    K = K_RENDER
+    T = G.transform(G.rpy_to_matrix([math.pi, 0.0, 0.0]), [0.05, 0.02, 1.0])
+    good = K.project(G.transform_point(T, A.tag_corners(0.032)))
+    tiny = K.project(G.transform_point(T, A.tag_corners(0.005)))
+    bowtie = good[[0, 2, 1, 3]]
+    tags = [
+        _FakeTag(12, good),  # gear_large: accepted
+        _FakeTag(50, good + 40),  # not configured
+        _FakeTag(13, good + 80, hamming=2),
+        _FakeTag(14, good + 120, margin=5.0),
+        _FakeTag(30, tiny),
+        _FakeTag(31, bowtie + 160),
+        _FakeTag(32, good - 40),
+        _FakeTag(32, good - 80),
+    ]
+    det = A.AprilTagDetector(CONFIG, K, backend=_FakeBackend(tags))
+    (obs,) = det.observe(np.zeros((H, W), np.uint8))
+    assert obs.name == "gear_large" and A.tag_error("g", obs.T_camera_tag, T).position_mm < 1e-6
+    bad_pose = det.rejected.pop("no_pose", 0) + det.rejected.pop("reprojection", 0)
+    assert bad_pose == 1
+    assert dict(det.rejected) == {"unknown_id": 1, "hamming": 1, "decision_margin": 1, "small": 1, "duplicate_id": 2}
+    assert det.refine_fallbacks >= 1  # a black image has no edges to refine: the corners are kept
+    assert [d.object_id for d in det.detect(np.zeros((H, W), np.uint8), 0.5)] == ["gear_large"]
 
 
 def test_bad_intrinsics_are_refused() -> None:

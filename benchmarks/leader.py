@@ -164,11 +164,12 @@ def main(argv: list[str] | None = None) -> int:
     dec = lead.evaluate(point)  # warm-up (numba compiles or loads its cache)
     n_cand = dec.candidates.size
     reps = 5 if args.quick else 40
-    times, prep_ms, roll_ms = [], [], []
+    times, cpu, prep_ms, roll_ms = [], [], [], []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         dec = lead.evaluate(point)
         times.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
         prep_ms.append(dec.nudge.diagnostics["timing_ms"]["prepare"])
         roll_ms.append(dec.nudge.diagnostics["timing_ms"]["rollout"])
     ours_med, ours_min = float(np.median(times)), float(np.min(times))
@@ -186,11 +187,12 @@ def main(argv: list[str] | None = None) -> int:
     # bilevel
     bil = BilevelLeader(lead)
     bt = []
-    for _ in range(2 if args.quick else 3):
+    for _ in range(2):
         res = bil.solve(point)
         bt.append(res.solve_ms)
     print(f"leader decision: N = {n_cand} candidates, H = {cfg.horizon} steps, engine {lead.engine}, {pinned}")
-    print(f"  ours   median {ours_med:8.2f} ms  (min {ours_min:.2f}; prepare {np.median(prep_ms):.2f}, rollout {np.median(roll_ms):.2f})")
+    print(f"  ours   median {ours_med:8.2f} ms  (min {ours_min:.2f}, CPU {np.median(cpu):.2f}; prepare {np.median(prep_ms):.2f}, "
+          f"rollout {np.median(roll_ms):.2f})")
     print(f"  naive  {naive_med:10.1f} ms  (filterpy EKF + python-control dlqr, one candidate at a time)")
     print(f"  speedup {naive_med / ours_med:7.1f}x; same argmin: {same_choice}; max relative cost difference {rel:.2e}")
     print(f"  bilevel solve median {np.median(bt):.1f} ms ({res.status}, {res.iterations} iterations, "
@@ -207,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
         "speedup": round(naive_med / ours_med, 1),
         "bilevel_solve_ms": round(float(np.median(bt)), 1),
         "decision_min_ms": round(ours_min, 3),
+        "decision_cpu_ms": round(float(np.median(cpu)), 3),  # process CPU time: robust on a shared machine
         "prepare_ms": round(float(np.median(prep_ms)), 3),
         "rollout_ms": round(float(np.median(roll_ms)), 3),
         "n_candidates": int(n_cand),

@@ -4,7 +4,7 @@ The same arithmetic as ``_rollout_numpy``, in the same order and the same batch-
 but fused into loops whose innermost index runs over the candidates' axes (contiguous, so the
 compiler vectorises them) without temporaries: numpy spends most of its time allocating and
 walking small arrays, ~40 array operations per step. Tests require agreement with the numpy
-engine to round-off. numba is an optional dependency (``pip install teleonudge[fast]``); the
+engine to round-off. numba is a core dependency (it also compiles the plant loop); without it the
 leader falls back to numpy without it.
 """
 
@@ -34,7 +34,7 @@ def available() -> bool:
 def rollout_numba(p) -> dict[str, np.ndarray]:
     """Run a :class:`~teleonudge.leader.prediction.Prepared` with the compiled kernel."""
     if not _HAVE_NUMBA:
-        raise ImportError("the numba engine needs numba (pip install 'teleonudge[fast]')")
+        raise ImportError("the numba engine needs numba (it is a core dependency of teleonudge: pip install numba)")
     m, nc, n = p.m, p.n_candidates, p.n
     groups = len(p.dyn_rows)
     rmax = max(len(r) for r, _ in p.dyn_rows)

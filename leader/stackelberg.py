@@ -128,7 +128,7 @@ class StackelbergLeader:
         if name == "auto":
             return "numba" if kernels.available() else "numpy"
         if name == "numba" and not kernels.available():
-            raise ParameterError("engine = 'numba' but numba is not installed (pip install 'teleonudge[fast]')")
+            raise ParameterError("engine = 'numba' but numba is not installed (it is a core dependency of teleonudge: pip install numba)")
         return name
 
     # ---- candidates ---------------------------------------------------------------------

@@ -4,8 +4,8 @@ The same arithmetic as ``_rollout_numpy``, in the same order and the same batch-
 but fused into loops whose innermost index runs over the candidates' axes (contiguous, so the
 compiler vectorises them) without temporaries: numpy spends most of its time allocating and
 walking small arrays, ~40 array operations per step. Tests require agreement with the numpy
-engine to round-off. numba is a core dependency (it also compiles the plant loop); without it the
-leader falls back to numpy without it.
+engine to round-off. numba is a core dependency (it also compiles the plant loop); if it cannot be imported the
+leader falls back to the numpy engine.
 """
 
 from __future__ import annotations

@@ -19,8 +19,17 @@ Tasks: ``insertion`` — candidates are the holes of the receptacle (the operato
 hole it moves towards); the admissible one is the hole of the peg in the gripper; the target
 pose is the TCP pose with the peg at full depth in that hole; one part at a time, so the
 planner is trivial. ``gearbox``/``training`` — candidates are the unplaced parts at their
-perceived poses, the planner of :mod:`teleonudge.models.planner` gives k*, admissibility and
-suboptimality; the target is the pick pose of the active part, or its place pose once grasped.
+perceived poses (else where the layout put them), the planner of
+:mod:`teleonudge.models.planner` (over the trial's layout) gives k*, admissibility and
+suboptimality; the target is the pick pose of the active part (at its perceived pose), or its
+place pose once grasped; :attr:`CoordinatorState.pick_tool` / ``place_tool`` are both TCP
+positions of the target part (what a simulated operator's pick-and-place phases refer to).
+Geometry per task: gearbox pick = part pose + grasp height, place =
+:meth:`~teleonudge.models.tasks.GearboxTask.place_position`, placed = perceived within
+``place_tolerance`` of the assembled pose; training pick = cube centre (TCP at half the edge
+above the cube's bottom), place = its slot of
+:meth:`~teleonudge.models.tasks.TrainingTask.place_positions`, placed = resting (bottom within
+``place_tolerance`` of the table) inside the target area.
 """
 
 from __future__ import annotations
@@ -89,12 +98,14 @@ class CoordinatorState:
     grasped: str | None = None
     target_changed: bool = False
     placed_changed: bool = False
+    pick_tool: np.ndarray | None = None  # (3,) TCP at the target part's pick pose (pick and place)
+    place_tool: np.ndarray | None = None  # (3,) TCP at the target part's place pose
 
 
 class TaskCoordinator:
     """See the module docstring. ``task`` is a task model of :mod:`teleonudge.models.tasks`."""
 
-    def __init__(self, task: Any, config: CoordinatorConfig | None = None, intent_config: Any = None) -> None:
+    def __init__(self, task: Any, config: CoordinatorConfig | None = None, intent_config: Any = None, layout: Any = None) -> None:
         from teleonudge.follower.intent import IntentConfig, IntentFilter
 
         self.task = task
@@ -104,17 +115,44 @@ class TaskCoordinator:
         self.config = config or CoordinatorConfig.from_config()
         self.intent = IntentFilter(intent_config or IntentConfig.from_config())
         self.state = CoordinatorState()
+        self._poses: Mapping[str, Any] = {}
         self._candidate: str | None = None
         self._candidate_since = 0.0
         self._planner: Any = None
         self._grasp_offset = 0.0
+        #: where the parts started (the planner's pick positions; picks before a detection)
+        self.layout = layout if layout is not None else getattr(task, "nominal_layout", lambda: None)()
+        self._holes: dict[str, np.ndarray] | None = None
         if self.kind == "insertion":
             self._grasp_offset = task.grasp_height(task.active_peg)
+        elif self.kind == "training":
+            self._slots = task.place_positions()
 
     # -- task geometry -------------------------------------------------------------------------
     def _insertion_targets(self) -> dict[str, np.ndarray]:
+        if self._holes is None:  # static fixture: computed once
+            t = self.task
+            self._holes = {p: t.hole_axis_pose(p)[:3, 3] for p in t.parts}
+        return self._holes
+
+    def pick_tool_position(self, part: str, pose: Any = None) -> np.ndarray:
+        """TCP position [m] in {W} that grasps ``part``: at its pose ``pose`` ((7,) or 4x4;
+        None: where the layout put it)."""
         t = self.task
-        return {p: t.hole_axis_pose(p)[:3, 3] for p in t.parts}
+        if pose is None:
+            base = self.layout.pose(part)[:3, 3]
+        else:
+            a = np.asarray(pose, dtype=float)
+            base = a[:3, 3] if a.shape == (4, 4) else a[:3]
+        if self.kind == "training":
+            return base + [0.0, 0.0, t.cube(part).edge / 2]
+        return base + [0.0, 0.0, t.grasp_height(part)]
+
+    def place_tool_position(self, part: str) -> np.ndarray:
+        """TCP position [m] in {W} with ``part`` at its place pose."""
+        if self.kind == "training":
+            return np.array(self._slots[part], dtype=float)
+        return self.task.place_position(part)
 
     def target_pose_of(self, part: str, grasped: str | None) -> tuple[np.ndarray, np.ndarray]:
         """(TCP pose (7,), tool point (3,)) of a part as the current target."""
@@ -126,11 +164,10 @@ class TaskCoordinator:
             tcp = tip + [0.0, 0.0, t.grasp_height(peg)]
             R = top_down_rotation(t.receptacle.yaw)
             return G.matrix_to_pose7(G.transform(R, tcp)), mouth
-        layout = getattr(t, "nominal_layout", lambda: None)()
         if grasped == part:
-            p = t.place_position(part)
+            p = self.place_tool_position(part)
         else:
-            p = t.pick_position(part, layout)
+            p = self.pick_tool_position(part, self._poses.get(part))
         return G.matrix_to_pose7(G.transform(top_down_rotation(0.0), p)), p
 
     def insertion_depth(self, tool_point: np.ndarray, part: str) -> tuple[float, float]:
@@ -143,6 +180,7 @@ class TaskCoordinator:
                object_poses: Mapping[str, np.ndarray], grasped: str | None, placed_events: tuple[str, ...] = ()) -> CoordinatorState:
         """One coordination step at time ``t`` [s]; positions in {W} [m]."""
         st = self.state
+        self._poses = object_poses
         prev_target, prev_placed = st.target, st.placed
         placed = set(st.placed) | set(placed_events)
         if self.kind != "insertion":
@@ -151,12 +189,12 @@ class TaskCoordinator:
         st.grasped = grasped
         remaining = [p for p in self.task.parts if p not in placed]
         if self.kind == "insertion":
-            candidates = {k: v for k, v in self._insertion_targets().items()}
+            candidates = self._insertion_targets()
             admissible = {grasped or self.task.active_peg} - placed
             planner_next = next(iter(admissible), None)
             sequence = (planner_next,) if planner_next else ()
         else:
-            candidates = {k: np.asarray(object_poses[k][:3], dtype=float) for k in remaining if k in object_poses}
+            candidates = {k: self.pick_tool_position(k, object_poses.get(k)) for k in remaining}
             planner = self._get_planner()
             admissible = set(planner.admissible(placed))
             plan = planner.plan(tool_position, placed) if remaining else None
@@ -192,6 +230,13 @@ class TaskCoordinator:
             st.target_pose, st.target_tool = self.target_pose_of(st.target, grasped)
         else:
             st.target_pose, st.target_tool = None, None
+        if self.kind != "insertion" and st.target is not None:
+            st.pick_tool = self.pick_tool_position(st.target, object_poses.get(st.target)) if grasped != st.target else st.pick_tool
+            st.place_tool = self.place_tool_position(st.target)
+            if st.pick_tool is None:
+                st.pick_tool = self.pick_tool_position(st.target)
+        else:
+            st.pick_tool = st.place_tool = None
         st.target_changed = st.target != prev_target
         st.placed_changed = st.placed != prev_placed
         st.t = t
@@ -201,27 +246,32 @@ class TaskCoordinator:
         if self._planner is None:
             from teleonudge.models.planner import SequencePlanner
 
-            inputs = self.task.planner_inputs() if self.kind == "gearbox" else None
-            if inputs is None:
-                parts = self.task.parts
-                layout = self.task.nominal_layout()
-                pick = {p: self.task.pick_position(p, layout) for p in parts}
-                place = {p: self.task.place_position(p) for p in parts}
-                self._planner = SequencePlanner(parts, pick, place, {})
+            if self.kind == "gearbox":
+                self._planner = SequencePlanner(*self.task.planner_inputs(self.layout))
             else:
-                self._planner = SequencePlanner(*inputs)
+                parts = self.task.parts
+                pick = {p: self.pick_tool_position(p) for p in parts}
+                place = {p: self.place_tool_position(p) for p in parts}
+                self._planner = SequencePlanner(parts, pick, place, {})
         return self._planner
+
+    def is_placed(self, part: str, pose: Any) -> bool:
+        """Whether ``part`` at the perceived ``pose`` ((7,) or 4x4, its bottom-centre frame)
+        counts as placed (module docstring: per task)."""
+        a = np.asarray(pose, dtype=float)
+        p = a[:3, 3] if a.shape == (4, 4) else a[:3]
+        tol = self.config.place_tolerance
+        if self.kind == "training":
+            return bool(self.task.target_area.contains(p[:2]) and abs(p[2]) <= tol)
+        goal = self.task.place_pose(part)[:3, 3]
+        return float(np.linalg.norm(p - goal)) <= tol
 
     def _placed_from_perception(self, object_poses: Mapping[str, np.ndarray], grasped: str | None) -> set[str]:
         out = set()
         for name, pose in object_poses.items():
             if name == grasped or name not in self.task.parts:
                 continue
-            try:
-                goal = self.task.place_pose(name)[:3, 3]
-            except (AttributeError, TypeError):
-                continue
-            if np.linalg.norm(np.asarray(pose[:3]) - goal) <= self.config.place_tolerance:
+            if self.is_placed(name, pose):
                 out.add(name)
         return out
 

@@ -314,6 +314,23 @@ class _LineWriter:
         if due:
             self.flush(t)
 
+    def add_block(self, t_first: float, t_last: float, text: str, n: int) -> None:
+        """``n`` complete lines (``text``) of log times ``t_first`` .. ``t_last``: buffered and
+        flushed exactly as ``n`` calls of :meth:`add` would be at the block's last row (a
+        block never spans more than the caller's drain interval)."""
+        if self._fd is None:
+            raise LogError(f"{self._who}: {str(self.path)!r} is closed")
+        self._pending.append(text)
+        self._last_t = t_last
+        self.rows += n
+        if self._flushed_t is None:
+            self._flushed_t = t_first
+        due = t_last - self._flushed_t >= self._config.flush_interval
+        if not due and self._clock is not None:
+            due = self._clock() - self._flushed_wall >= self._config.flush_interval
+        if due:
+            self.flush(t_last)
+
     def write_now(self, text: str) -> None:
         """Write ``text`` (the header) immediately, so even an instant crash leaves it."""
         self._pending.append(text)
@@ -452,6 +469,43 @@ class SensorLogWriter:
                     raise LogError(f"{self._who}: column {name} = {v!r} is not a number") from exc
             raise
         self._out.add(t, line)
+
+    def write_rows(self, t: Sequence[float] | np.ndarray, values: np.ndarray) -> None:
+        """Many rows at once (the buffered fast path): times ``t`` (n,) [s] and ``values``
+        (n, ``schema.width``) in column order. The bytes are exactly those of ``n`` calls of
+        :meth:`write_values`; the same checks apply (finite, non-decreasing times; integer
+        columns finite whole numbers; non-numbers refused), vectorised. The block is handed to
+        the flush policy as a whole, so a caller buffering rows for at most ``D`` seconds of
+        log time loses at most ``D + flush_interval`` in a crash."""
+        tt = np.asarray(t, dtype=float).reshape(-1)
+        try:
+            v = np.asarray(values, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise LogError(f"{self._who}: rows must be numbers ({exc})") from exc
+        n = tt.shape[0]
+        if v.ndim != 2 or v.shape != (n, len(self._columns)):
+            raise LogError(f"{self._who}: rows need shape ({n}, {len(self._columns)}) after t, got {v.shape}")
+        if n == 0:
+            return
+        if not np.isfinite(tt).all():
+            raise LogError(f"{self._who}: t = {tt[~np.isfinite(tt)][0]} is not finite (every row needs a time)")
+        last = self._out._last_t
+        if (n > 1 and bool((np.diff(tt) < 0.0).any())) or (last is not None and tt[0] < last):
+            raise LogError(f"{self._who}: row times must not decrease (previous row at {last} s)")
+        if self._int_idx:
+            iv = v[:, self._int_idx]
+            bad = ~(np.isfinite(iv) & (iv == np.trunc(iv)))
+            if bad.any():
+                r, c = np.argwhere(bad)[0]
+                name = self._columns[self._int_idx[c]]
+                raise LogError(f"{self._who}: integer column {name} = {iv[r, c]!r} must be a finite whole number")
+        flat = np.empty((n, 1 + v.shape[1]))
+        flat[:, 0] = tt
+        flat[:, 1:] = v
+        # one % over the whole block: '%d' of a whole float prints as the integer, '%r' of t is
+        # repr(float(t)) and '%.Ng' is the same C formatting as per row -> identical bytes
+        text = (self._format * n) % tuple(flat.ravel().tolist())
+        self._out.add_block(float(tt[0]), float(tt[-1]), text, n)
 
     def flush(self) -> None:
         """Hand the buffered rows to the OS now."""

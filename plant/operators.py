@@ -30,6 +30,13 @@ the wrench (6,) it applies to the handle in the device frame {H}, held until the
   Approximations: the follower applies forces only (its wrist is the device's passive wrist
   impedance); the model's contact and the peg's real contact differ (the follower's internal
   model is free space, as its gains are).
+
+  **Pick and place** (gearbox, training): the observation carries the active part's pick and
+  place tool points (``targets``); the phases are those of :func:`plant_phases` (approach,
+  grasp, lift, transport, place). The driver closes the gripper (:attr:`FollowerDriver.grip_closed`)
+  once the grasp reference is reached and stays in the grasp phase until the part is held; it
+  opens the gripper once the place reference is reached and waits there for the next part
+  (a new ``part`` restarts the phases; the belief carries over: it is the same person).
 """
 
 from __future__ import annotations
@@ -44,7 +51,7 @@ import numpy as np
 from teleonudge.models.config import ParameterError, require_positive
 from teleonudge.models.vocabulary import AssistParams, Cue
 
-__all__ = ["OperatorObservation", "Operator", "ScriptedOperator", "FollowerDriver", "operator_model_params"]
+__all__ = ["OperatorObservation", "Operator", "ScriptedOperator", "FollowerDriver", "operator_model_params", "plant_phases"]
 
 
 class OperatorObservation(NamedTuple):
@@ -62,6 +69,9 @@ class OperatorObservation(NamedTuple):
     R_WH: np.ndarray  # (3, 3)
     assist: AssistParams
     cues: frozenset[Cue]
+    targets: dict[str, np.ndarray] | None = None  # pick-and-place: {"pick": (3,), "place": (3,)} tool points in {W}
+    part: str | None = None  # the part the targets belong to (the coordinator's active target)
+    grasped: bool = False  # a part is held in the gripper (both fingers on it)
 
 
 class Operator(Protocol):
@@ -157,8 +167,63 @@ def operator_model_params(base: Any, *, handle_mass: float, handle_damping: floa
     )
 
 
+def plant_phases(phases: Any, lift_height: float, transport_height: float) -> Any:
+    """The follower's pick-and-place phases completed for the physical plant.
+
+    The model-level phases (configs/follower/phases.toml) may omit motions the simulated hand
+    needs: reaching the part itself (training: the approach ends 3 cm above the cube), lifting
+    it straight up before moving sideways (shafts stand in holders), and arriving above the
+    place high enough to clear what is already assembled (a gear goes over its shaft's top).
+    Returns a :class:`~teleonudge.follower.lqg.TaskPhases` ``approach.. -> grasp -> lift ->
+    transport -> place``: ``grasp`` is the last phase at the pick pose (zero offset; else a copy
+    of the last pick phase with zero offset), ``lift`` a copy of the first phase at
+    ``lift_height`` [m] above the pick, ``transport`` the phase above the place with its height
+    raised to at least ``transport_height`` [m] (else a copy of ``lift`` above the place), and
+    ``place`` the phase at the place pose. Weights and tolerances are copied, never invented."""
+    from teleonudge.follower.lqg import TaskPhases
+
+    specs = list(phases.phases)
+    rep = dataclasses.replace
+
+    def zero(p: Any) -> bool:
+        return all(abs(v) < 1e-12 for v in p.reference_offset)
+
+    picks = [p for p in specs if p.target == "pick"]
+    places = [p for p in specs if p.target == "place"]
+    if not picks or not places:
+        raise ParameterError(f"task {phases.task!r}: pick-and-place needs phases with target 'pick' and 'place'")
+    grasp = next((p for p in reversed(picks) if zero(p)), None)
+    approach = [p for p in picks if p is not grasp and not zero(p)]
+    if grasp is None:
+        grasp = rep(picks[-1], name="grasp", reference_offset=(0.0, 0.0, 0.0))
+    place = next((p for p in reversed(places) if zero(p)), None)
+    if place is None:
+        place = rep(places[-1], name="place", reference_offset=(0.0, 0.0, 0.0))
+    first = approach[0] if approach else grasp
+    lift = rep(first, name="lift", target="pick", reference_offset=(0.0, 0.0, float(lift_height)))
+    above = next((p for p in places if p is not place and not zero(p)), None)
+    if above is None:
+        transport = rep(lift, name="transport", target="place", reference_offset=(0.0, 0.0, float(transport_height)))
+    else:
+        off = list(above.reference_offset) + [0.0] * (3 - len(above.reference_offset))
+        off[2] = max(off[2], float(transport_height))
+        transport = rep(above, reference_offset=tuple(off))
+    out = [*approach, grasp, lift, transport, place]
+    seen: set[str] = set()
+    for i, p in enumerate(out):  # unique names (a config phase may already be called "lift")
+        name = p.name
+        while name in seen:
+            name = name + "_"
+        seen.add(name)
+        out[i] = p if name == p.name else rep(p, name=name)
+    return TaskPhases(task=phases.task, phases=tuple(out), uncertainty=phases.uncertainty)
+
+
 class FollowerDriver:
     """The follower operator (module docstring) behind the :class:`Operator` protocol."""
+
+    #: the gripper is closed once the grasp phase's reference is reached, opened at the place's
+    GRASP_PHASE, PLACE_PHASE = "grasp", "place"
 
     def __init__(self, params: Any, phases: Any, gains: Any, operator_params: Any, rng: np.random.Generator,
                  observation_params: Any = None) -> None:
@@ -179,29 +244,68 @@ class FollowerDriver:
         self.R_BH = params.axis_rotation()
         self.p_BH = params.axis_offset()
         self._truth_cls = GroundTruthPhases
+        self._phi_of = ObservationModel.phi
         self.truth: Any = None
         self.follower: Any = None
         self.blocks = self.obs_model.blocks
         self.lever = params.contact.lever_arm
         self.eps = self.obs_model.params.distance_smoothing
         self.last_force = np.zeros(3)
+        #: pick-and-place: the gripper command (True = squeeze)
+        self.grip_closed = False
+        self.part: str | None = None
+        self.part_done = False
+        names = phases.names
+        self._grasp = self.GRASP_PHASE if self.GRASP_PHASE in names else None
+        self._place = names[-1]
+        self._tol = {p.name: p.tolerance for p in phases.phases}
+        self._map_key: Any = None
+        self._M = np.eye(3)
+        self._phi_cache: dict[frozenset[Cue], np.ndarray] = {}
+        self._y = np.zeros(self.obs_model.ny)
+        b = self.blocks
+        self._b_hp, self._b_rv, self._b_cf = b["handle_position"], b["robot_visual"], b["contact_force"]
+        self._b_d, self._b_al, self._b_fw, self._b_tw = b["distance"], b["alignment_linear"], b["force_warning"], b["torque_warning"]
+        self._P = self.R_BH.T @ self.R_BH  # contact_force row: R_BH^T R_BH f_h (the model's axes)
+
+    def _frame(self, obs: OperatorObservation) -> np.ndarray:
+        """R_BH R_WH^T (cached per R_WH)."""
+        key = obs.R_WH.tobytes()
+        if key != self._map_key:
+            self._M = self.R_BH @ obs.R_WH.T
+            self._map_key = key
+        return self._M
 
     def to_model(self, obs: OperatorObservation, p: np.ndarray) -> np.ndarray:
-        return self.R_BH @ (obs.R_WH.T @ (p - obs.tool_origin)) + self.p_BH
+        return self._frame(obs) @ (p - obs.tool_origin) + self.p_BH
 
     def theta(self, obs: OperatorObservation, target_m: np.ndarray) -> np.ndarray:
         return self.model.theta(obs.assist, target_m)
 
+    def _phi(self, cues: frozenset[Cue]) -> np.ndarray:
+        phi = self._phi_cache.get(cues)
+        if phi is None:
+            phi = self._phi_cache[cues] = self._phi_of(tuple(cues))
+        return phi
+
+    def _targets_m(self, obs: OperatorObservation) -> np.ndarray | dict[str, np.ndarray]:
+        if obs.targets is not None:
+            return {k: self.to_model(obs, np.asarray(v, dtype=float)) for k, v in obs.targets.items()}
+        return self.to_model(obs, obs.target if obs.target is not None else obs.tool_true)
+
     def reset(self, obs: OperatorObservation) -> None:
         from teleonudge.follower.operator import FollowerOperator
-        from teleonudge.models.observation import ObservationModel
 
-        target_m = self.to_model(obs, obs.target if obs.target is not None else obs.tool_true)
-        th = self.theta(obs, target_m)
-        x0 = self.model.rest_state(th, obs.handle_position - obs.handle_origin)
-        phi = ObservationModel.phi(tuple(obs.cues))
-        self.follower = FollowerOperator(self.model, self.obs_model, self.gains, self.operator_params, self.rng, x0, th, phi)
+        targets = self._targets_m(obs)
         self.truth = self._truth_cls(self.phases, self.model)
+        goal = self.truth.target_for(self.truth.current, targets)
+        th = self.theta(obs, goal)
+        x0 = self.model.rest_state(th, obs.handle_position - obs.handle_origin)
+        self.follower = FollowerOperator(self.model, self.obs_model, self.gains, self.operator_params, self.rng, x0, th,
+                                         self._phi(frozenset(obs.cues)))
+        self.part = obs.part
+        self.part_done = False
+        self.grip_closed = bool(obs.grasped)
 
     @property
     def done(self) -> bool:
@@ -213,32 +317,52 @@ class FollowerDriver:
 
     def observation_vector(self, obs: OperatorObservation, target_m: np.ndarray) -> np.ndarray:
         """y (ny,) without noise, rows as in the module docstring."""
-        b = self.blocks
-        y = np.zeros(self.obs_model.ny)
-        y[b["handle_position"]] = obs.handle_position - obs.handle_origin
+        y = self._y.copy()
+        y[self._b_hp] = obs.handle_position - obs.handle_origin
         rel = self.to_model(obs, obs.tool_seen) - target_m
-        y[b["robot_visual"]] = rel
+        y[self._b_rv] = rel
         f_h = obs.R_WH.T @ obs.contact_wrench[:3]
-        y[b["contact_force"]] = self.R_BH.T @ (self.R_BH @ f_h)
-        y[b["distance"]] = math.sqrt(float(rel @ rel) + self.eps**2)
-        y[b["alignment_linear"]] = rel[:2]
-        y[b["force_warning"]] = math.sqrt(float(f_h @ f_h) + 1e-6)
-        lat = f_h[:2]
-        y[b["torque_warning"]] = self.lever * math.sqrt(float(lat @ lat) + 1e-6)
+        y[self._b_cf] = self._P @ f_h
+        y[self._b_d] = math.sqrt(float(rel @ rel) + self.eps**2)
+        y[self._b_al] = rel[:2]
+        y[self._b_fw] = math.sqrt(float(f_h @ f_h) + 1e-6)
+        y[self._b_tw] = self.lever * math.sqrt(float(f_h[0] * f_h[0] + f_h[1] * f_h[1]) + 1e-6)
         return y
 
-    def act(self, obs: OperatorObservation) -> np.ndarray:
-        from teleonudge.models.observation import ObservationModel
+    def _reached(self, phase: str, robot_m: np.ndarray, targets: Any) -> bool:
+        ref = self.truth.reference(phase, targets)
+        k = min(self.model.n, 3)
+        return float(np.linalg.norm((robot_m - ref)[:k])) <= self._tol[phase]
 
+    def _advance_phase(self, obs: OperatorObservation, robot_m: np.ndarray, targets: Any) -> str:
+        """Ground-truth phase progress with the gripper in the loop (pick and place)."""
+        truth = self.truth
+        if obs.targets is None:
+            return truth.update(robot_m, targets, obs.t)
+        if obs.part != self.part:  # the coordinator moved on to the next part: start over
+            self.truth = truth = self._truth_cls(self.phases, self.model)
+            self.part, self.part_done = obs.part, False
+        cur = truth.current
+        if cur == self._grasp and not obs.grasped:
+            if self._reached(cur, robot_m, targets):
+                self.grip_closed = True  # squeeze; stay until both fingers hold the part
+            return cur
+        if cur == self._place:
+            if self._reached(cur, robot_m, targets) and obs.grasped:
+                self.grip_closed = False  # release; wait at the place pose for the next part
+                self.part_done = True
+            return cur
+        return truth.update(robot_m, targets, obs.t)
+
+    def act(self, obs: OperatorObservation) -> np.ndarray:
         if self.follower is None:
             self.reset(obs)
-        target_w = obs.target if obs.target is not None else obs.tool_true
-        target_m = self.to_model(obs, target_w)
-        th = self.theta(obs, target_m)
-        phi = ObservationModel.phi(tuple(obs.cues))
-        phase = self.truth.update(self.to_model(obs, obs.tool_true), target_m, obs.t)
-        goal = self.truth.target_for(phase, target_m)
-        th[4:] = goal
+        targets = self._targets_m(obs)
+        robot_m = self.to_model(obs, obs.tool_true)
+        phase = self._advance_phase(obs, robot_m, targets)
+        goal = self.truth.target_for(phase, targets)
+        th = self.theta(obs, goal)
+        phi = self._phi(frozenset(obs.cues))
         y = self.observation_vector(obs, goal)
         std = np.sqrt(self.obs_model.noise_var(self.follower.belief.mean, th, phi))
         y = y + std * self.rng.standard_normal(y.shape)

@@ -8,24 +8,45 @@ what                   rate           where
 =====================  =============  ========================================================
 arm + haptic + device  1 kHz          :class:`~teleonudge.plant.teleop.TeleopCore` (compiled,
 + physics                             fused with ``mj_step``)
-sensor logs, head      200 Hz         arm/head/haptic rows; head control (pure Python, held
-control, HMD                          for 5 ms: the pan-tilt loop is ~9 Hz, see the report)
-state machines         100 Hz         supervisor + operator/avatar/haptic device machines
-operator               1/period       follower: its model dt (0.01 s); scripted: 100 Hz
+sensor logs            200 Hz         rows captured inside the compiled loop
+                                      (:class:`~teleonudge.plant.teleop.LoopRecorder`), written
+                                      in blocks every ``log_drain_interval``
+head control, HMD      200 Hz         head control (pure Python, torque held for 5 ms: the
+                                      pan-tilt loop is ~9 Hz)
+state machines         100 Hz         supervisor + operator/avatar/haptic device machines,
+                                      scripted protocol events (:attr:`TrialSpec.events`)
+operator               1/period       follower: its model dt (``[follower] dt``); scripted: 100 Hz
 coordination +         10 Hz          task coordinator, perception freshness, nudge
 distribution                          distribution (parameters, cues, target to the devices)
 decisions              f_nudge        TaskSnapshot -> nudge manager -> recommender
 =====================  =============  ========================================================
 
+Python runs only at the ticks where one of these is due (the greatest common divisor of their
+periods); the compiled loop runs the ticks in between in one call.
+
 The trial protocol: start -> standby -> handshake (avatar holds its start pose, the device
-centres its handle) -> awaiting_engagement -> engage -> engaged; the trial ends at
-``duration``, or ``success_hold`` seconds after the task succeeded (insertion: the peg's tip
-``insertion_depth`` below the mouth within ``insertion_lateral`` of the axis).
+centres its handle) -> awaiting_engagement -> engage -> engaged; the task ends ``success_hold``
+seconds after it succeeded (insertion: the peg's tip ``insertion_depth`` below the mouth within
+``insertion_lateral`` of the axis; gearbox / training: every part placed), then — with
+``home_after_trial`` — the experimenter presses *home* (thesis 5.1.3): the arm returns to its
+start configuration (the home pose of every scene), the handle to the device centre, and the
+trial ends once the supervisor is back in awaiting_engagement (or at ``duration``).
+:attr:`TrialSpec.events` adds scripted operator / experimenter actions: supervisor commands
+(``pause``, ``resume``, ``home``, ``stop``, ``reset``, ...) and the clutch (``clutch_on`` /
+``clutch_off``).
+
+Pick-and-place tasks (gearbox, training): the operator's gripper command
+(:attr:`~teleonudge.plant.operators.FollowerDriver.grip_closed`) drives the Franka hand (force-
+limited squeeze or fully open); a part is grasped when both fingers touch it; its weight is
+then compensated as the arm's payload.
 
 Log directory (``out``): ``arm.csv``, ``head.csv``, ``haptic.csv`` (200 Hz, semicolon CSV,
 header line; :mod:`teleonudge.plant.logs`), ``recommender.jsonl`` (inputs, detections,
 targets/sequences, decisions, cues, parameters, fallbacks, transitions, trial marks,
 success), ``summary.json`` (what :func:`run_trial` returns) and, with video, ``head_camera.*``.
+Crash safety: rows wait in the loop's buffer for at most ``log_drain_interval`` of simulated
+time and in the writers for less than ``flush_interval`` (``configs/plant/logs.toml``), so a
+killed trial loses less than their sum (checked < 1 s, thesis 5.4).
 """
 
 from __future__ import annotations
@@ -48,8 +69,11 @@ from .coordinator import CoordinatorConfig, TaskCoordinator
 from .device import D_P, D_Q, D_V, D_W, DeviceConfig
 from .haptic import HapticConfig, HapticGains
 from .nudge import NudgeConfig, NudgeManager
-from .operators import FollowerDriver, OperatorObservation, ScriptedOperator, ScriptedPath, operator_model_params
+from .operators import FollowerDriver, OperatorObservation, ScriptedOperator, ScriptedPath, operator_model_params, plant_phases
 from .teleop import (
+    A_EFFORT,
+    A_EFFORT_SQ,
+    A_MAX_CONTACT,
     MODE_ENGAGED,
     MODE_HANDSHAKE,
     MODE_HOLD,
@@ -59,10 +83,17 @@ from .teleop import (
     R_GUIDANCE,
     R_INSERTION,
     R_TOTAL,
+    LoopRecorder,
     TeleopCore,
 )
 
-__all__ = ["RuntimeConfig", "FollowerSetup", "TrialSpec", "LockstepRuntime", "run_trial"]
+__all__ = ["RuntimeConfig", "FollowerSetup", "TrialSpec", "LockstepRuntime", "run_trial", "TASKS", "EVENTS"]
+
+#: Tasks the runtime runs.
+TASKS: tuple[str, ...] = ("insertion", "gearbox", "training")
+#: Scripted events of :attr:`TrialSpec.events`: supervisor commands and the clutch.
+EVENTS: tuple[str, ...] = ("start", "shutdown", "standby", "handshake", "engage", "pause", "resume", "home", "stop",
+                           "reset", "clutch_on", "clutch_off")
 
 
 def _rate_divider(name: str, rate: float, control_rate: float) -> int:
@@ -87,17 +118,26 @@ class RuntimeConfig:
     fused: bool = True  # compiled loop with mj_step inside (falls back if unavailable)
     origin_position_tolerance: float = 0.005  # [m] "at the origin pose"
     origin_speed_tolerance: float = 0.01  # [m/s]
-    success_hold: float = 0.5  # [s] the trial ends this long after success
+    success_hold: float = 0.5  # [s] the task ends this long after success
+    home_after_trial: bool = True  # then the experimenter presses home (5.1.3)
+    log_drain_interval: float = 0.1  # [s] longest time sensor rows wait in the loop's buffer
+    fast_logs: bool = True  # rows captured in the compiled loop (False: per-row Python path)
     video_fps: float = 15.0
     video_width: int = 320
     video_height: int = 240
 
     def __post_init__(self) -> None:
         for name in ("log_rate_hz", "state_rate_hz", "coordination_rate_hz", "head_rate_hz", "wrench_filter_hz",
-                     "origin_position_tolerance", "origin_speed_tolerance", "video_fps"):
+                     "origin_position_tolerance", "origin_speed_tolerance", "video_fps", "log_drain_interval"):
             require_positive(name, getattr(self, name))
         require_nonnegative("channel_delay", self.channel_delay)
         require_nonnegative("success_hold", self.success_hold)
+        if self.log_drain_interval > 0.5:
+            raise ParameterError(f"log_drain_interval = {self.log_drain_interval} s must be <= 0.5 s: with the writers' "
+                                 "flush interval (<= 0.5 s) a crash must lose less than the last second (thesis 5.4)")
+        for name in ("sleep", "fused", "home_after_trial", "fast_logs"):
+            if not isinstance(getattr(self, name), bool):
+                raise ParameterError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.video_width < 16 or self.video_height < 16:
             raise ParameterError("video_width and video_height must be at least 16 px")
 
@@ -108,14 +148,19 @@ class RuntimeConfig:
 
 @dataclasses.dataclass(frozen=True)
 class FollowerSetup:
-    """``[follower]``: the follower operator's internal model and gain grid."""
+    """``[follower]``: the follower operator's internal model and gain grid, and the heights of
+    the plant's pick-and-place motions (:func:`~teleonudge.plant.operators.plant_phases`)."""
 
     dt: float = 0.01  # [s] the operator's model step = its call period
     guidance_grid: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0)
     workspace_grid: tuple[float, ...] = (1.0, 1.5, 2.0)
+    lift_height: float = 0.05  # [m] straight up from the pick pose after the grasp
+    transport_height: float = 0.10  # [m] above the place pose before placing (clears the shafts)
 
     def __post_init__(self) -> None:
         require_positive("follower.dt", self.dt)
+        require_positive("follower.lift_height", self.lift_height)
+        require_positive("follower.transport_height", self.transport_height)
         if not self.guidance_grid or not self.workspace_grid:
             raise ParameterError("follower.guidance_grid and follower.workspace_grid must not be empty")
 
@@ -128,7 +173,12 @@ class FollowerSetup:
 class TrialSpec:
     """One trial: task, recommender (any :class:`Recommender` or None), operator
     (``"follower"``, ``"scripted"`` or an object with ``period``/``reset``/``act``/``done``),
-    duration [s], seed, log directory (None: no logs) and video."""
+    duration [s], seed, log directory (None: no logs) and video.
+
+    ``events``: scripted actions ``(t [s], name)`` with ``name`` in :data:`EVENTS`, applied at
+    the first state-machine tick at or after ``t`` (one supervisor command per tick, in order).
+    ``layout_seed``: gearbox / training layouts are drawn from the trial's seed when True
+    (:func:`~teleonudge.plant.scenes.sample_gearbox_layout`), else the task's nominal layout."""
 
     task: str = "insertion"
     recommender: Recommender | None = None
@@ -143,15 +193,37 @@ class TrialSpec:
     initial_assist: AssistParams | None = None  # base parameters (default: configs/assist.toml [base])
     target_override: np.ndarray | None = None  # a fixed tool-point target in {W} (reach tests)
     stop_when_done: bool = True  # end at success / operator done
+    events: tuple[tuple[float, str], ...] = ()
+    layout_seed: bool = False
 
 
-def _scene_for(task: str) -> Any:
+def _scene_for(task: str, rng: np.random.Generator | None = None) -> Any:
+    """The MuJoCo scene of ``task`` (gearbox / training: random layout from ``rng`` if given)."""
     from . import scenes
 
     if task == "insertion":
         return scenes.build_insertion_scene()
-    raise ParameterError(f"task = {task!r}: the plant runtime runs 'insertion' (gearbox and training scenes exist, "
-                         "but their simulated operator needs grasp logic that is not built yet)")
+    if task == "gearbox":
+        return scenes.build_gearbox_scene(rng=rng)
+    if task == "training":
+        return scenes.build_training_scene(rng=rng)
+    raise ParameterError(f"task = {task!r} is not one of {list(TASKS)}")
+
+
+def _check_events(events: Any) -> tuple[tuple[float, str], ...]:
+    out = []
+    for i, ev in enumerate(events):
+        try:
+            t, name = ev
+            t = float(t)
+        except (TypeError, ValueError) as exc:
+            raise ParameterError(f"events[{i}] = {ev!r} must be a (time [s], name) pair") from exc
+        if not (math.isfinite(t) and t >= 0.0):
+            raise ParameterError(f"events[{i}]: time {t} must be finite and >= 0 [s]")
+        if name not in EVENTS:
+            raise ParameterError(f"events[{i}]: {name!r} is not one of {list(EVENTS)}")
+        out.append((t, str(name)))
+    return tuple(sorted(out, key=lambda e: e[0]))
 
 
 class LockstepRuntime:
@@ -164,17 +236,21 @@ class LockstepRuntime:
 
         from .head import HeadController, HeadParams
         from .mujoco_plant import MujocoPlant
-        from .state_machines import Device, DeviceStateMachine, GlobalState, Supervisor, SupervisorConfig
+        from .state_machines import DEVICES, Device, DeviceInputs, DeviceStateMachine, GlobalState, Supervisor, SupervisorConfig
 
         if not (math.isfinite(spec.duration) and spec.duration > 0):
             raise ParameterError(f"duration = {spec.duration} must be a positive number of seconds")
+        if spec.task not in TASKS:
+            raise ParameterError(f"task = {spec.task!r} is not one of {list(TASKS)}")
         self.spec = spec
+        self.scripted = _check_events(spec.events)
         src = spec.config_path
-        self.config = RuntimeConfig.from_config(src)
+        self.config = RuntimeConfig.from_config(src if src and _has(src, "runtime") else None)
         self.rng = np.random.default_rng(spec.seed)
-        rngs = self.rng.spawn(4)  # perception, operator, recommender (caller's), spare
-        self.scene = _scene_for(spec.task)
+        rngs = self.rng.spawn(4)  # perception, operator, recommender (caller's), layout
+        self.scene = _scene_for(spec.task, rngs[3] if spec.layout_seed else None)
         self.task = self.scene.task
+        self.pick_and_place = spec.task != "insertion"
         self.plant = MujocoPlant(self.scene, rngs[0], sleep=self.config.sleep)
         self.plant.forward()
         self.robot = RobotConfig.default()
@@ -190,6 +266,9 @@ class LockstepRuntime:
         self.div_state = _rate_divider("state_rate_hz", c.state_rate_hz, control_rate)
         self.div_coord = _rate_divider("coordination_rate_hz", c.coordination_rate_hz, control_rate)
         self.div_head = _rate_divider("head_rate_hz", c.head_rate_hz, control_rate)
+        self.div_drain = _rate_divider("log_drain_interval", 1.0 / c.log_drain_interval, control_rate)
+        if self.div_drain % self.div_log:
+            raise ParameterError(f"log_drain_interval = {c.log_drain_interval} s must be a whole number of log periods")
         self.nudge_config = NudgeConfig.from_config(src if src and _has(src, "nudge") else None)
         self.div_decide = _rate_divider("decision_rate_hz", self.nudge_config.decision_rate_hz, control_rate)
         delay_steps = c.channel_delay / dt
@@ -200,40 +279,76 @@ class LockstepRuntime:
                                self.R_WH, int(round(delay_steps)), c.wrench_filter_hz, fused=None if c.fused else False)
         self.core.hold_current_pose()
         self.start_pose = self.plant.ee_pose()
+        self.home_pose = self.start_pose  # every scene starts at its home configuration (module docstring)
+        self._home_p = self.home_pose[:3, 3].copy()
+        self._home_q = G.matrix_to_quat(self.home_pose[:3, :3])
         self.base = spec.initial_assist or AssistParams.base()
         self.core.set_assist(*self.base.as_vector())
-        self.peg = self.task.active_peg
-        self.core.set_payload(self.task.peg(self.peg).mass)
-        self.tool_offset = self.task.grasp_height(self.peg)  # TCP -> peg tip along the TCP z axis
+        if self.pick_and_place:
+            self.peg = None
+            self.core.set_payload(0.0)
+            self.tool_offset = 0.0  # pick / place poses are TCP poses
+        else:
+            self.peg = self.task.active_peg
+            self.core.set_payload(self.task.peg(self.peg).mass)
+            self.tool_offset = self.task.grasp_height(self.peg)  # TCP -> peg tip along the TCP z axis
         # state machines
         self.supervisor = Supervisor(SupervisorConfig.from_config())
-        self.devices = {d: DeviceStateMachine(d) for d in (Device.operator, Device.avatar, Device.haptic)}
-        self._Device, self._GlobalState = Device, GlobalState
+        self.devices = {d: DeviceStateMachine(d) for d in DEVICES}
+        self._device_list = [self.devices[d] for d in DEVICES]
+        self._Device, self._GlobalState, self._DeviceInputs = Device, GlobalState, DeviceInputs
+        self._inputs_cache: dict[tuple[Any, bool], Any] = {}
+        self._mode_of = {GlobalState.handshake: MODE_HANDSHAKE, GlobalState.awaiting_engagement: MODE_HANDSHAKE,
+                         GlobalState.home: MODE_HANDSHAKE, GlobalState.engaged: MODE_ENGAGED, GlobalState.pause: MODE_PAUSE}
+        self._connected = (True, True, True)
         # head
         self.head = HeadController(HeadParams.from_config())
         self._head_cmd: Any = None
+        self._hmd = (0.0, 0.0)
         # coordination and nudging
-        self.coordinator = TaskCoordinator(self.task, CoordinatorConfig.from_config(src if src and _has(src, "coordinator") else None))
+        self.coordinator = TaskCoordinator(self.task, CoordinatorConfig.from_config(src if src and _has(src, "coordinator") else None),
+                                           layout=getattr(self.scene, "layout", None))
         self.logs: Any = None
         if spec.out is not None:
             from .logs import TrialLogs
 
             self.logs = TrialLogs(spec.out, overwrite=spec.overwrite)
+        # the loop's recorder: sensor-log rows (with fast logs) and the effort / contact accumulators
+        self.fast_logs = self.logs is not None and c.fast_logs
+        cap = self.div_drain // self.div_log + 2
+        self.recorder = LoopRecorder(self.div_log if self.fast_logs else 0, cap, self.scene.head_qadr, self.scene.finger_qadr)
+        self.core.attach_recorder(self.recorder)
         self.nudge = NudgeManager(spec.recommender, self.nudge_config, base=self.base, log=self.logs.recommender if self.logs else None)
         # operator
         self.operator = self._make_operator(spec.operator, rngs[1], TeleopParams)
         self.div_operator = _rate_divider("operator rate", 1.0 / self.operator.period, control_rate)
+        # raw views for the per-tick-rate tasks (head, state, observations)
+        d, m = self.plant.data, self.plant.model
+        self._site_xpos = d.site_xpos[self.scene.ee_site]
+        self._site_xmat = d.site_xmat[self.scene.ee_site]
+        self._qpos = d.qpos
+        hq = self.scene.head_qadr
+        self._head_qadr = (int(hq[0]), int(hq[1])) if len(hq) == 2 else None
+        self._cam_xpos = d.cam_xpos[self.plant._camera_id] if self.plant._camera_id >= 0 else None
+        self._gripper_act = self.scene.gripper_act
+        self._grip_open = float(self.robot.gripper.max_width)
+        self._m = m
         # bookkeeping
         self.tick = 0
         self.engaged_at: float | None = None
         self.success_at: float | None = None
-        self.events: list[TaskEvent] = []
+        self.homed_at: float | None = None
+        self.events_done = 0
+        self.events: list[TaskEvent] = []  # task events since the last decision (-> Outcome)
         self.cues: frozenset[Cue] = frozenset()
         self.assist = self.base
         self.effort = 0.0  # integral of |u_op| dt [N s]
         self.effort_sq = 0.0  # integral of |u_op|^2 dt [N^2 s]
         self.max_contact = 0.0  # largest |external force| at the TCP [N]
         self.max_peg_contact = 0.0  # largest contact force on the peg (no fingers) [N]
+        self.grasped: str | None = self.peg  # insertion: the peg starts in the gripper
+        self.grip_closed = not self.pick_and_place
+        self.placed: frozenset[str] = frozenset()
         self._last_decision: Nudge | None = None
         self._last_decision_t = 0.0
         self._last_snapshot: Any = None
@@ -241,8 +356,14 @@ class LockstepRuntime:
         self._next_frame = 0.0
         self._last_target: str | None = None
         self._last_cues: frozenset[Cue] = frozenset()
-        self._command_queue: list[str] = ["start"]
+        self._pending_commands: list[str] = []
+        self._home_requested = False
+        self._was_home = False
+        self._resume_pending = False
+        self._clutch_seen = 0
+        self._tool0: np.ndarray | None = None
         self.wall_time = 0.0
+        self._started = False
 
     # -- operators -------------------------------------------------------------------------------
     def _make_operator(self, which: Any, rng: np.random.Generator, TeleopParams: Any) -> Any:
@@ -252,6 +373,8 @@ class LockstepRuntime:
                     raise ParameterError(f"operator object needs a {attr!r} attribute")
             return which
         if which == "scripted":
+            if self.pick_and_place:
+                raise ParameterError(f"operator = 'scripted' drives the insertion only; task {self.spec.task!r} needs 'follower'")
             return ScriptedOperator(ScriptedPath(), period=0.01)
         if which != "follower":
             raise ParameterError(f"operator = {which!r} must be 'follower', 'scripted' or an operator object")
@@ -268,6 +391,8 @@ class LockstepRuntime:
             guidance_stiffness=hc.guidance_stiffness, guidance_saturation=hc.guidance_saturation,
             resistance_damping=hc.resistance_damping, delay=self.config.channel_delay, dt=setup.dt)
         phases = TaskPhases.from_config(self.spec.task)
+        if self.pick_and_place:
+            phases = plant_phases(phases, setup.lift_height, setup.transport_height)
         grid = [self.base.replace(guidance_scale=g, workspace_scale=w) for g in setup.guidance_grid for w in setup.workspace_grid]
         gains = derive_gains(params, phases, grid)
         return FollowerDriver(params, phases, gains, OperatorParams.from_config() if _packaged("follower/operator") else OperatorParams(),
@@ -275,27 +400,42 @@ class LockstepRuntime:
 
     # -- observations ------------------------------------------------------------------------------
     def tool_point(self) -> np.ndarray:
-        T = self.plant.ee_pose()
-        return T[:3, 3] + self.tool_offset * T[:3, 2]
+        """The tool point in {W}: the held peg's tip (insertion) or the TCP."""
+        p, R = self._site_xpos, self._site_xmat
+        o = self.tool_offset
+        return np.array([p[0] + o * R[2], p[1] + o * R[5], p[2] + o * R[8]])
 
     def _tool_seen(self) -> np.ndarray:
         fb = self.core.fb_delayed
-        R = G.quat_to_matrix(fb[3:7])
-        return fb[:3] + self.tool_offset * R[:, 2]
+        w, x, y, z = fb[3], fb[4], fb[5], fb[6]
+        o = self.tool_offset  # third column of R(q): (2(xz + wy), 2(yz - wx), 1 - 2(x^2 + y^2))
+        return np.array([fb[0] + o * 2.0 * (x * z + w * y), fb[1] + o * 2.0 * (y * z - w * x), fb[2] + o * (1.0 - 2.0 * (x * x + y * y))])
+
+    def _tool_origin(self) -> np.ndarray:
+        """Tool point at the mapping's robot origin (recomputed after a clutch re-anchoring)."""
+        n = int(self.core.counters[6])
+        if self._tool0 is None or n != self._clutch_seen:
+            mp = self.core.mapping
+            T0 = G.transform(G.quat_to_matrix(mp[10:14]), mp[7:10])
+            self._tool0 = T0[:3, 3] + self.tool_offset * T0[:3, 2]
+            self._clutch_seen = n
+        return self._tool0
 
     def operator_observation(self) -> OperatorObservation:
         h = self.core.handle
+        st = self.coordinator.state
         target = self.spec.target_override
-        if target is None and self.coordinator.state.target_tool is not None:
-            target = self.coordinator.state.target_tool
-        mp = self.core.mapping
-        T0 = G.transform(G.quat_to_matrix(mp[10:14]), mp[7:10])
-        tool0 = T0[:3, 3] + self.tool_offset * T0[:3, 2]
+        if target is None and st.target_tool is not None:
+            target = st.target_tool
+        targets = None
+        if self.pick_and_place and st.pick_tool is not None:
+            targets = {"pick": st.pick_tool, "place": st.place_tool}
         return OperatorObservation(
             t=self.time, handle_position=h[D_P:D_P + 3].copy(), handle_velocity=h[D_V:D_V + 3].copy(),
-            handle_origin=mp[0:3].copy(), tool_seen=self._tool_seen(), tool_true=self.tool_point(), tool_origin=tool0,
-            target=None if target is None else np.asarray(target, dtype=float), contact_wrench=self.core.fb_delayed[7:13].copy(),
-            R_WH=self.R_WH, assist=self.assist, cues=self.cues)
+            handle_origin=self.core.mapping[0:3].copy(), tool_seen=self._tool_seen(), tool_true=self.tool_point(),
+            tool_origin=self._tool_origin(), target=None if target is None else np.asarray(target, dtype=float),
+            contact_wrench=self.core.fb_delayed[7:13].copy(), R_WH=self.R_WH, assist=self.assist, cues=self.cues,
+            targets=targets, part=st.target if self.pick_and_place else self.peg, grasped=self.grasped is not None)
 
     @property
     def time(self) -> float:
@@ -303,61 +443,101 @@ class LockstepRuntime:
 
     # -- state machines ------------------------------------------------------------------------------
     def _at_origin_avatar(self) -> bool:
-        T = self.plant.ee_pose()
-        v = self.core.ee[7:10]
-        return bool(np.linalg.norm(T[:3, 3] - self.start_pose[:3, 3]) < self.config.origin_position_tolerance
-                    and np.linalg.norm(v) < self.config.origin_speed_tolerance)
+        """TCP within the tolerances of the start (= home) pose and at rest."""
+        p, v, h = self._site_xpos, self.core.ee, self._home_p
+        tol, vtol = self.config.origin_position_tolerance, self.config.origin_speed_tolerance
+        dx, dy, dz = p[0] - h[0], p[1] - h[1], p[2] - h[2]
+        return dx * dx + dy * dy + dz * dz < tol * tol and v[7] * v[7] + v[8] * v[8] + v[9] * v[9] < vtol * vtol
 
     def _at_origin_haptic(self) -> bool:
         h = self.core.handle
-        return bool(np.linalg.norm(h[D_P:D_P + 3]) < self.config.origin_position_tolerance
-                    and np.linalg.norm(h[D_V:D_V + 3]) < self.config.origin_speed_tolerance)
+        tol, vtol = self.config.origin_position_tolerance, self.config.origin_speed_tolerance
+        return (h[0] * h[0] + h[1] * h[1] + h[2] * h[2] < tol * tol
+                and h[D_V] * h[D_V] + h[D_V + 1] * h[D_V + 1] + h[D_V + 2] * h[D_V + 2] < vtol * vtol)
+
+    def _inputs(self, requested: Any, at_pose: bool) -> Any:
+        """DeviceInputs (frozen) for a requested state and "at origin/home" flag, reused."""
+        key = (requested, at_pose)
+        inp = self._inputs_cache.get(key)
+        if inp is None:
+            inp = self._inputs_cache[key] = self._DeviceInputs(requested=requested, at_origin=at_pose, at_home=at_pose)
+        return inp
+
+    def _due_events(self) -> None:
+        t = self.time + 1e-12
+        while self.events_done < len(self.scripted) and self.scripted[self.events_done][0] <= t:
+            name = self.scripted[self.events_done][1]
+            self.events_done += 1
+            if name in ("clutch_on", "clutch_off"):
+                self.core.set_clutch(name == "clutch_on")
+                if self.logs:
+                    self.logs.recommender.note(self.time, f"clutch {'pressed' if name == 'clutch_on' else 'released'}")
+            else:
+                self._pending_commands.append(name)
 
     def _state_step(self) -> None:
-        from .state_machines import DeviceInputs
-
-        D, GS = self._Device, self._GlobalState
+        GS = self._GlobalState
         t = self.time
+        if self.events_done < len(self.scripted):
+            self._due_events()
         g = self.supervisor.state
-        origin = {D.operator: True, D.avatar: self._at_origin_avatar(), D.haptic: self._at_origin_haptic()}
-        for d, m in self.devices.items():
-            m.update(DeviceInputs(requested=g, at_origin=origin[d]), t)
+        op, av, ha = self._device_list
+        op.update(self._inputs(g, True), t)
+        av.update(self._inputs(g, self._at_origin_avatar()), t)
+        ha.update(self._inputs(g, self._at_origin_haptic()), t)
+        finished = self._finished()
         cmd = None
-        if g is GS.offline:
+        if self._pending_commands:
+            cmd = self._pending_commands.pop(0)
+        elif g is GS.offline:
             cmd = "start"
         elif g is GS.idle:
             cmd = "standby"
-        elif g is GS.standby and not self._finished():
+        elif g is GS.standby and not finished:
             cmd = "handshake"
-        elif g is GS.awaiting_engagement and not self._finished():
+        elif g is GS.awaiting_engagement and not finished:
             cmd = "engage"
-        elif self._finished() and g is GS.engaged:
-            cmd = "standby"
-        new = self.supervisor.update({d: m.state for d, m in self.devices.items()}, {d: True for d in self.devices}, cmd, t)
+        elif finished and g is GS.engaged:
+            cmd = "home" if self.config.home_after_trial else "standby"
+            self._home_requested = cmd == "home"
+        new = self.supervisor.update((op.state, av.state, ha.state), self._connected, cmd, t)
+        if self._was_home and new is GS.awaiting_engagement and self.homed_at is None and self._home_requested:
+            self.homed_at = t
+        self._was_home = new is GS.home
         if self.logs:
-            for rec in self.supervisor.pop_records():
-                self.logs.recommender.transition(rec)
-            for m in self.devices.values():
-                for rec in m.pop_records():
-                    self.logs.recommender.transition(rec)
-        mode = {GS.handshake: MODE_HANDSHAKE, GS.awaiting_engagement: MODE_HANDSHAKE, GS.engaged: MODE_ENGAGED,
-                GS.pause: MODE_PAUSE}.get(new, MODE_HOLD)
-        if mode == MODE_ENGAGED and not all(self.devices[d].state.value == "engaged" for d in (D.avatar, D.haptic)):
+            rec = self.logs.recommender
+            for r in self.supervisor.pop_records():
+                rec.transition(r)
+            for m in self._device_list:
+                for r in m.pop_records():
+                    rec.transition(r)
+        self.recorder.set_codes(new.code, av.state.code, ha.state.code)
+        mode = self._mode_of.get(new, MODE_HOLD)
+        if mode == MODE_ENGAGED and not (av.state.value == "engaged" and ha.state.value == "engaged"):
             # operator authority only once the avatar and the haptic device have engaged locally
             mode = MODE_HANDSHAKE
-        if mode == MODE_ENGAGED and self.core.mode != MODE_ENGAGED:
-            self._engage()
+        prev_mode = self.core.mode
+        if mode == MODE_ENGAGED and prev_mode != MODE_ENGAGED:
+            self._engage(resume=prev_mode == MODE_PAUSE)
         if mode == MODE_HANDSHAKE:
-            self.core.set_command(self.start_pose[:3, 3], G.matrix_to_quat(self.start_pose[:3, :3]))
-        self.core.set_mode(mode)
+            self.core.set_command(self._home_p, self._home_q)
+        if mode != prev_mode:
+            self.core.set_mode(mode)
+        if mode != MODE_ENGAGED:
+            self.core.op[:] = 0.0
 
-    def _engage(self) -> None:
+    def _engage(self, resume: bool = False) -> None:
+        """Operator authority: anchor the mapping at the current handle pose and reference;
+        at the first engagement also tare the wrench estimate (the held object's weight)."""
         self.core.anchor()
-        self.core.tare_wrench()
-        self.engaged_at = self.time
+        self._tool0 = None
+        if not resume:
+            self.core.tare_wrench()
+            if self.engaged_at is None:
+                self.engaged_at = self.time
         self.operator.reset(self.operator_observation())
         if self.logs:
-            self.logs.recommender.note(self.time, "engaged: mapping anchored, wrench estimate tared")
+            self.logs.recommender.note(self.time, "resumed: mapping re-anchored" if resume else "engaged: mapping anchored, wrench estimate tared")
 
     def _finished(self) -> bool:
         return self.success_at is not None and self.time >= self.success_at + self.config.success_hold
@@ -377,22 +557,61 @@ class LockstepRuntime:
             return "approach"
         return "align" if above > 0.0 else "insert"
 
+    def _grasp_update(self) -> None:
+        """Pick-and-place: the gripper command and the grasp state (both fingers on a part)."""
+        want = bool(getattr(self.operator, "grip_closed", self.grip_closed))
+        if want != self.grip_closed:
+            self.grip_closed = want
+            self.plant.data.ctrl[self._gripper_act] = 0.0 if want else self._grip_open
+            if self.logs:
+                self.logs.recommender.note(self.time, "gripper closed" if want else "gripper opened")
+        held = None
+        if self.grip_closed:
+            for name in self.scene.parts:
+                if name not in self.placed and self.plant.fingers_on(name) == 2:
+                    held = name
+                    break
+        if held != self.grasped:
+            self.grasped = held
+            self.core.set_payload(0.0 if held is None else self._part_mass(held))
+            self.events.append(TaskEvent.grasp if held else TaskEvent.release)
+
+    def _part_mass(self, name: str) -> float:
+        return float(self._m.body_subtreemass[self.scene.part_body[name]])
+
     def _coordinate(self) -> None:
         t = self.time
         self.plant.update_perception()
         tip = self.tool_point()
         v = self.core.ee[7:10]
         placed: tuple[str, ...] = ()
-        peg_T = self.scene.part_pose(self.peg)
-        depth, lateral = self.coordinator.insertion_depth(peg_T[:3, 3], self.peg)
-        if self.success_at is None and depth >= self.coordinator.config.insertion_depth and lateral <= self.coordinator.config.insertion_lateral:
-            self.success_at = t
-            self.events += [TaskEvent.insertion_complete, TaskEvent.success]
-            placed = (self.peg,)
-            if self.logs:
-                self.logs.recommender.success(t, True, task=self.spec.task, part=self.peg, depth=depth, lateral=lateral)
-        grasped = self.peg if self.plant.fingers_on(self.peg) == 2 else None
-        st = self.coordinator.update(t, tip, v, self.plant.object_poses(), grasped, placed)
+        poses = self.plant.object_poses()
+        if self.pick_and_place:
+            self._grasp_update()
+        else:
+            self.grasped = self.peg if self.plant.fingers_on(self.peg) == 2 else None
+            peg_T = self.scene.part_pose(self.peg)
+            depth, lateral = self.coordinator.insertion_depth(peg_T[:3, 3], self.peg)
+            if self.success_at is None and depth >= self.coordinator.config.insertion_depth and lateral <= self.coordinator.config.insertion_lateral:
+                self.success_at = t
+                self.events += [TaskEvent.insertion_complete, TaskEvent.success]
+                placed = (self.peg,)
+                if self.logs:
+                    self.logs.recommender.success(t, True, task=self.spec.task, part=self.peg, depth=depth, lateral=lateral)
+        st = self.coordinator.update(t, tip, v, poses, self.grasped, placed)
+        if self.pick_and_place:
+            if st.placed != self.placed:
+                for name in sorted(st.placed - self.placed):
+                    self.events.append(TaskEvent.place)
+                    if self.logs:
+                        self.logs.recommender.note(t, f"placed {name}", part=name)
+                self.placed = st.placed
+            if self.success_at is None and self.placed >= frozenset(self.scene.parts):
+                self.success_at = t
+                self.events.append(TaskEvent.success)
+                if self.logs:
+                    self.logs.recommender.success(t, True, task=self.spec.task, placed=sorted(self.placed))
+        self.recorder.set_grasped(st.grasped is not None)
         if self.spec.target_override is None:
             self.core.set_target(st.target_pose)
         else:  # a fixed tool-point target: the TCP goes there with the start orientation
@@ -404,8 +623,10 @@ class LockstepRuntime:
             self.assist = dist.assist
             self.core.set_assist(*self.assist.as_vector())
         self.cues = dist.cues
-        f = float(np.linalg.norm(self.core.wext[:3]))
-        self.max_peg_contact = max(self.max_peg_contact, self.plant.part_contact_force(self.peg))
+        w = self.core.wext
+        f = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        if self.peg is not None:
+            self.max_peg_contact = max(self.max_peg_contact, self.plant.part_contact_force(self.peg))
         if f > 10.0:
             self.events.append(TaskEvent.high_force)
         if self.logs:
@@ -419,7 +640,7 @@ class LockstepRuntime:
                 rec.cues(t, self.cues)
                 self._last_cues = self.cues
             if self.tick % 1000 == 0:
-                rec.detection(t, self.plant.object_poses())
+                rec.detection(t, poses)
 
     def _snapshot(self) -> Any:
         h = self.core.handle
@@ -450,23 +671,35 @@ class LockstepRuntime:
         if nudge is not None:
             self._last_decision, self._last_decision_t = nudge, t
 
+    def _operator_step(self) -> None:
+        u = self.operator.act(self.operator_observation())
+        self.core.set_operator_wrench(u)
+
     # -- head and logs ---------------------------------------------------------------------------------
     def _head_step(self) -> None:
-        if self.plant._camera_id < 0:
+        hq = self._head_qadr
+        if hq is None or self._cam_xpos is None:
             return
-        q = self.plant.head_joint_positions()
-        t = self.time
-        cam = self.plant.head_camera_position()
-        d = self.tool_point() - cam
-        yaw = math.atan2(d[1], d[0])
-        pitch = math.atan2(d[2], math.hypot(d[0], d[1]))  # positive looks up
+        qp = self._qpos
+        q = (float(qp[hq[0]]), float(qp[hq[1]]))
+        cam = self._cam_xpos
+        p, R, o = self._site_xpos, self._site_xmat, self.tool_offset
+        dx = p[0] + o * R[2] - cam[0]
+        dy = p[1] + o * R[5] - cam[1]
+        dz = p[2] + o * R[8] - cam[2]
+        yaw = math.atan2(dy, dx)
+        pitch = math.atan2(dz, math.hypot(dx, dy))  # positive looks up
         self.head.set_reference(yaw, pitch)
-        cmd = self.head.update(q, t)
+        cmd = self.head.update(q, self.time)
         self._head_cmd = cmd
-        self.plant.set_head_torque(np.array(cmd.torque))
         self._hmd = (yaw, pitch)
+        self.plant.set_head_torque(np.array(cmd.torque))
+        if self.fast_logs:
+            self.recorder.set_head(cmd.qdot, cmd.q_ref, cmd.q_goal, cmd.torque, cmd.stiffness, self._hmd, cmd.reference_held)
 
     def _log_rows(self) -> None:
+        """The sensor-log rows of this tick from Python (the reference path; the compiled loop
+        captures the same rows when ``fast_logs`` is on)."""
         t = self.time
         c = self.core
         gs = self.supervisor.state.code
@@ -488,63 +721,101 @@ class LockstepRuntime:
                1 if c.ctl[1] > 0.5 else 0, *self.assist.as_vector()]
         self.logs.haptic.write_values(t, hap)
 
+    def _drain_logs(self) -> None:
+        """Hand the rows the loop captured to the writers (one formatted block per log)."""
+        rec = self.recorder
+        if not self.fast_logs or rec.rows == 0:
+            return
+        if rec.lost:
+            raise RuntimeError(f"sensor-log buffer overflow: {rec.lost} rows lost (drain interval vs capacity)")
+        arm, hap, head = rec.take()
+        dt = self.dt
+        t = arm[:, 0] * dt  # the same float products as tick * dt
+        self.logs.arm.write_rows(t, arm[:, 1:])
+        self.logs.haptic.write_rows(t, hap[:, 1:])
+        ok = head[:, 0] >= 0.0
+        if ok.any():
+            self.logs.head.write_rows(head[ok, 0] * dt, head[ok, 1:])
+
     def _video_frame(self) -> None:
         if self.time + 1e-12 >= self._next_frame:
             self._frames.append(self.plant.render_head_camera(self.config.video_width, self.config.video_height))
             self._next_frame += 1.0 / self.config.video_fps
 
     # -- the loop ------------------------------------------------------------------------------------------
-    def run(self) -> dict[str, Any]:
+    def begin(self) -> None:
+        """Write the trial's start mark (called by :meth:`run`)."""
         spec = self.spec
-        n_total = int(round(spec.duration / self.dt))
-        chunk = min(self.div_log, self.div_state, self.div_operator, self.div_head)
         if self.logs:
             self.logs.recommender.trial(0.0, "start", task=spec.task, recommender=spec.recommender_name,
                                         operator=spec.operator if isinstance(spec.operator, str) else type(spec.operator).__name__,
                                         seed=spec.seed, duration=spec.duration)
-        wall0 = _time.perf_counter()
-        done_reason = "duration"
-        while self.tick < n_total:
+        self._started = True
+
+    def advance(self, until_tick: int) -> str | None:
+        """Run the schedule up to tick ``until_tick`` (or the end of the trial); returns the
+        end reason if the trial ended, else None."""
+        spec = self.spec
+        fast = self.fast_logs
+        slow_logs = self.logs is not None and not fast
+        head = self._head_qadr is not None and self._cam_xpos is not None
+        divs = [self.div_state, self.div_coord, self.div_decide, self.div_operator]
+        if head:
+            divs.append(self.div_head)
+        if slow_logs or spec.video:
+            divs.append(self.div_log)
+        if fast:
+            divs.append(self.div_drain)
+        step = 0
+        for dv in divs:
+            step = math.gcd(step, dv)
+        div_state, div_head, div_coord, div_decide, div_op = self.div_state, self.div_head, self.div_coord, self.div_decide, self.div_operator
+        div_log, div_drain = self.div_log, self.div_drain
+        core = self.core
+        stop_when_done = spec.stop_when_done
+        while self.tick < until_tick:
             k = self.tick
-            if k % self.div_state == 0:
+            if k % div_state == 0:
                 self._state_step()
-            if k % self.div_head == 0:
+            if head and k % div_head == 0:
                 self._head_step()
-            if k % self.div_coord == 0:
+            if k % div_coord == 0:
                 self._coordinate()
-            if k % self.div_decide == 0:
+            if k % div_decide == 0:
                 self._decide()
-            if k % self.div_operator == 0 and self.core.mode == MODE_ENGAGED:
-                u = self.operator.act(self.operator_observation())
-                self.core.set_operator_wrench(u)
-            elif self.core.mode != MODE_ENGAGED:
-                self.core.set_operator_wrench(np.zeros(6))
-            if k % self.div_log == 0:
-                if self.logs:
+            if k % div_op == 0 and core.mode == MODE_ENGAGED:
+                self._operator_step()
+            if fast and k % div_drain == 0:
+                self._drain_logs()
+            if k % div_log == 0:
+                if slow_logs:
                     self._log_rows()
                 if spec.video:
                     self._video_frame()
-            steps = min(chunk - (k % chunk), n_total - k)
-            self.core.advance(steps)
+            steps = min(step - (k % step), until_tick - k)
+            core.advance(steps)
             self.tick += steps
-            u = self.core.op[:3]
-            un = float(np.linalg.norm(u))
-            self.effort += un * steps * self.dt
-            self.effort_sq += un * un * steps * self.dt
-            f = float(np.linalg.norm(self.core.wext[:3]))
-            if self.core.mode == MODE_ENGAGED and f > self.max_contact:
-                self.max_contact = f
-            if spec.stop_when_done and self._finished():
-                done_reason = "success"
-                break
-            if spec.stop_when_done and getattr(self.operator, "done", False) and spec.target_override is not None:
-                done_reason = "operator done"
-                break
+            if stop_when_done:
+                if self._finished() and (not self.config.home_after_trial or self.homed_at is not None
+                                         or (self._home_requested and self.supervisor.state is self._GlobalState.standby)):
+                    return "success"
+                if getattr(self.operator, "done", False) and spec.target_override is not None:
+                    return "operator done"
+        return None
+
+    def run(self) -> dict[str, Any]:
+        n_total = int(round(self.spec.duration / self.dt))
+        self.begin()
+        wall0 = _time.perf_counter()
+        reason = self.advance(n_total) or "duration"
         self.wall_time = _time.perf_counter() - wall0
-        return self._finish(done_reason)
+        return self._finish(reason)
 
     def _finish(self, reason: str) -> dict[str, Any]:
         t = self.time
+        self._drain_logs()
+        acc = self.recorder.acc
+        self.effort, self.effort_sq, self.max_contact = float(acc[A_EFFORT]), float(acc[A_EFFORT_SQ]), float(acc[A_MAX_CONTACT])
         snap = self._snapshot()
         success = self.success_at is not None
         if self._last_decision is not None:
@@ -562,6 +833,8 @@ class LockstepRuntime:
             "success": success,
             "completion_time": None if not success or self.engaged_at is None else self.success_at - self.engaged_at,
             "engaged_at": self.engaged_at,
+            "homed_at": self.homed_at,
+            "placed": sorted(self.placed) if self.pick_and_place else ([self.peg] if success else []),
             "max_contact_force": self.max_contact,
             "max_peg_contact_force": self.max_peg_contact,
             "operator_effort": self.effort,
@@ -574,6 +847,7 @@ class LockstepRuntime:
             "torque_saturated_ticks": int(cnt[3]),
             "singular_ticks": int(cnt[1]),
             "haptic_clamped_ticks": int(cnt[5]),
+            "clutch_events": int(cnt[6]),
             "fused_loop": self.core.fused,
             "final_global_state": self.supervisor.state.value,
         }

@@ -54,7 +54,8 @@ from .haptic import (
     map_to_robot,
 )
 
-__all__ = ["TeleopCore", "teleop_tick", "teleop_run", "fused_available", "MODE_HOLD", "MODE_HANDSHAKE", "MODE_ENGAGED", "MODE_PAUSE"]
+__all__ = ["TeleopCore", "LoopRecorder", "teleop_tick", "teleop_run", "record_rows", "accumulate_tick", "fused_available",
+           "MODE_HOLD", "MODE_HANDSHAKE", "MODE_ENGAGED", "MODE_PAUSE", "ARM_ROW", "HAPTIC_ROW", "HEAD_ROW"]
 
 MODE_HOLD, MODE_HANDSHAKE, MODE_ENGAGED, MODE_PAUSE = 0, 1, 2, 3
 
@@ -74,6 +75,17 @@ R_COUPLING, R_CONTACT, R_GUIDANCE, R_INSERTION, R_RAW, R_TOTAL, R_WALL = range(7
 K_TICKS, K_SINGULAR, K_RATE, K_SATURATED, K_HRATE, K_HCLAMP, K_CLUTCH_EVENTS = range(7)
 # feedback line entries: TCP p (3) | q (4) | external wrench (6)
 N_FB = 13
+# recorder (LoopRecorder.ints): ticks per row, tick of row 0, rows held, capacity, rows lost to a
+# full buffer, state codes written into the rows (global, avatar, haptic), grasped flag, head
+# command valid
+(RI_DIV, RI_ORIGIN, RI_ROWS, RI_CAP, RI_LOST, RI_GLOBAL, RI_AVATAR, RI_HAPTIC, RI_GRASPED, RI_HEAD_VALID) = range(10)
+N_RI = 10
+# values per sensor-log row after t (plant/logs.py ARM_SCHEMA, HAPTIC_SCHEMA, HEAD_SCHEMA)
+ARM_ROW, HAPTIC_ROW, HEAD_ROW = 58, 51, 17
+# head command (LoopRecorder.head_cmd): qdot (2) | q_ref (2) | q_goal (2) | torque (2) | stiffness (2) | hmd (2) | held
+N_HEAD_CMD = 13
+# accumulators (LoopRecorder.acc): int |u_op| dt [N s], int |u_op|^2 dt [N^2 s], max |F_ext| engaged [N]
+A_EFFORT, A_EFFORT_SQ, A_MAX_CONTACT = range(3)
 
 
 @njit
@@ -249,6 +261,88 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
     counters[K_TICKS] += 1
 
 
+@njit
+def record_rows(qpos, qvel, qadr, vadr, ctl, tau, tau_ext, ee, wext, ref, handle, hap, counters,
+                ints, arm_rows, hap_rows, head_rows, head_cmd, head_qadr, finger_qadr):  # pragma: no cover - compiled
+    """Append the arm, haptic and head sensor-log rows (plant/logs.py schemas, in column order;
+    column 0 = the tick index since ``ints[RI_ORIGIN]``) if this tick is a log tick. Call
+    before the tick's ``mj_step1`` (the row holds the state the tick starts from)."""
+    div = ints[RI_DIV]
+    if div <= 0:
+        return  # accumulators only
+    k = counters[K_TICKS] - ints[RI_ORIGIN]
+    if k < 0 or k % div != 0:
+        return
+    r = ints[RI_ROWS]
+    if r >= ints[RI_CAP]:
+        ints[RI_LOST] += 1
+        return
+    gs = float(ints[RI_GLOBAL])
+    a = arm_rows[r]
+    a[0] = float(k)
+    a[1] = gs
+    a[2] = float(ints[RI_AVATAR])
+    for i in range(7):
+        a[3 + i] = qpos[qadr[i]]
+        a[10 + i] = qvel[vadr[i]]
+        a[17 + i] = tau[i]
+        a[24 + i] = tau_ext[i]
+    for i in range(13):
+        a[31 + i] = ee[i]
+    for i in range(6):
+        a[44 + i] = wext[i]
+    for i in range(7):
+        a[50 + i] = ref[i]
+    a[57] = qpos[finger_qadr[0]] + qpos[finger_qadr[1]]
+    a[58] = float(ints[RI_GRASPED])
+    h = hap_rows[r]
+    h[0] = float(k)
+    h[1] = gs
+    h[2] = float(ints[RI_HAPTIC])
+    for i in range(3):
+        h[3 + i] = handle[D_P + i]
+    for i in range(4):
+        h[6 + i] = handle[D_Q + i]
+    for i in range(3):
+        h[10 + i] = handle[D_V + i]
+        h[13 + i] = handle[D_W + i]
+    j = 16
+    for row in (R_TOTAL, R_COUPLING, R_CONTACT, R_GUIDANCE, R_INSERTION):
+        for i in range(6):
+            h[j] = hap[row, i]
+            j += 1
+    h[46] = 0.0  # grip: the virtual device has no gripper axis
+    h[47] = 1.0 if ctl[C_CLUTCH] > 0.5 else 0.0
+    h[48] = ctl[C_SG]
+    h[49] = ctl[C_SWS]
+    h[50] = ctl[C_SHAP]
+    h[51] = ctl[C_GINS]
+    if ints[RI_HEAD_VALID] != 0 and head_qadr.shape[0] == 2:
+        hd = head_rows[r]
+        hd[0] = float(k)
+        hd[1] = gs
+        hd[2] = float(ints[RI_AVATAR])
+        hd[3] = qpos[head_qadr[0]]
+        hd[4] = qpos[head_qadr[1]]
+        for i in range(N_HEAD_CMD):
+            hd[5 + i] = head_cmd[i]
+    else:
+        head_rows[r, 0] = -1.0  # no head row at this tick
+    ints[RI_ROWS] = r + 1
+
+
+@njit
+def accumulate_tick(ctl, op, wext, dt, acc):  # pragma: no cover - compiled
+    """After a tick: operator effort integrals and the largest engaged contact force."""
+    un2 = op[0] * op[0] + op[1] * op[1] + op[2] * op[2]
+    acc[A_EFFORT] += np.sqrt(un2) * dt
+    acc[A_EFFORT_SQ] += un2 * dt
+    if int(ctl[C_MODE]) == 2:
+        f = np.sqrt(wext[0] * wext[0] + wext[1] * wext[1] + wext[2] * wext[2])
+        if f > acc[A_MAX_CONTACT]:
+            acc[A_MAX_CONTACT] = f
+
+
 # --------------------------------------------------------------------------------------------
 # fused stepping through libmujoco
 # --------------------------------------------------------------------------------------------
@@ -300,8 +394,27 @@ if _LIB is not None and COMPILED:
                         tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw,
                         wext, tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L)
             _mj_step2(mp, dp)
+
+    @_numba.njit(nogil=True)  # not cached (as above)
+    def _teleop_run_rec(mp, dp, n, qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
+                        subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site, arm_gains, q0, k_null, d_null,
+                        tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw, wext,
+                        tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L,
+                        ints, arm_rows, hap_rows, head_rows, head_cmd, head_qadr, finger_qadr, acc):  # pragma: no cover
+        dt = ctl[C_DT]
+        for _ in range(n):
+            record_rows(qpos, qvel, qadr, vadr, ctl, tau, tau_ext, ee, wext, ref, handle, hap, counters,
+                        ints, arm_rows, hap_rows, head_rows, head_cmd, head_qadr, finger_qadr)
+            _mj_step1(mp, dp)
+            teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
+                        subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site, arm_gains, q0, k_null, d_null,
+                        tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw,
+                        wext, tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L)
+            _mj_step2(mp, dp)
+            accumulate_tick(ctl, op, wext, dt, acc)
 else:  # pragma: no cover
     _teleop_run = None
+    _teleop_run_rec = None
 
 
 def teleop_run(*args: Any) -> None:
@@ -314,6 +427,70 @@ def teleop_run(*args: Any) -> None:
 # --------------------------------------------------------------------------------------------
 # the loop state
 # --------------------------------------------------------------------------------------------
+
+
+class LoopRecorder:
+    """Sensor-log rows captured inside the control loop (no Python per row).
+
+    Every ``div`` ticks (counted from the tick the recorder was attached at; ``div = 0``: no
+    rows, accumulators only) the loop appends
+    one row per device to ``arm``/``haptic``/``head`` (float64, column 0 = tick index, then the
+    values of :data:`~teleonudge.plant.logs.ARM_SCHEMA` etc. in column order, state codes and
+    flags as whole numbers) and keeps the operator-effort and contact-force accumulators in
+    ``acc``. The caller writes the state codes and the grasped flag into ``ints`` and the latest
+    head command into ``head_cmd`` when they change, and drains the rows (:meth:`take`) before
+    ``capacity`` fill up; rows that would not fit are counted in ``lost`` (never silently
+    overwritten)."""
+
+    def __init__(self, div: int, capacity: int, head_qadr: np.ndarray, finger_qadr: np.ndarray) -> None:
+        if div < 0 or capacity < 1:
+            raise ParameterError(f"recorder div = {div} must be >= 0 and capacity = {capacity} >= 1")
+        self.ints = np.zeros(N_RI, dtype=np.int64)
+        self.ints[RI_DIV] = div
+        self.ints[RI_CAP] = capacity
+        self.arm = np.zeros((capacity, 1 + ARM_ROW))
+        self.haptic = np.zeros((capacity, 1 + HAPTIC_ROW))
+        self.head = np.zeros((capacity, 1 + HEAD_ROW))
+        self.head_cmd = np.zeros(N_HEAD_CMD)
+        self.head_qadr = np.ascontiguousarray(head_qadr, dtype=np.int64)
+        self.finger_qadr = np.ascontiguousarray(finger_qadr, dtype=np.int64)
+        if self.finger_qadr.shape != (2,):
+            raise ParameterError("finger_qadr must hold the two finger joints' qpos addresses")
+        self.acc = np.zeros(3)
+
+    @property
+    def rows(self) -> int:
+        return int(self.ints[RI_ROWS])
+
+    @property
+    def lost(self) -> int:
+        return int(self.ints[RI_LOST])
+
+    def set_codes(self, global_code: int, avatar_code: int, haptic_code: int) -> None:
+        self.ints[RI_GLOBAL], self.ints[RI_AVATAR], self.ints[RI_HAPTIC] = global_code, avatar_code, haptic_code
+
+    def set_grasped(self, grasped: bool) -> None:
+        self.ints[RI_GRASPED] = 1 if grasped else 0
+
+    def set_head(self, qdot: Any, q_ref: Any, q_goal: Any, torque: Any, stiffness: Any, hmd: Any, held: bool) -> None:
+        """The head command in force (pairs ``(pan, tilt)``; ``hmd`` = (yaw, pitch))."""
+        h = self.head_cmd
+        h[0], h[1] = qdot
+        h[2], h[3] = q_ref
+        h[4], h[5] = q_goal
+        h[6], h[7] = torque
+        h[8], h[9] = stiffness
+        h[10], h[11] = hmd
+        h[12] = 1.0 if held else 0.0
+        self.ints[RI_HEAD_VALID] = 1
+
+    def take(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(arm, haptic, head) rows held so far (copies; head rows with tick -1 are absent
+        head samples) and empty the buffer."""
+        n = int(self.ints[RI_ROWS])
+        out = (self.arm[:n].copy(), self.haptic[:n].copy(), self.head[:n].copy())
+        self.ints[RI_ROWS] = 0
+        return out
 
 
 class TeleopCore:
@@ -369,6 +546,10 @@ class TeleopCore:
         self.grav = np.zeros(7)
         self.L = np.zeros((6, 6))
         self._views = plant.loop_views()
+        self.recorder: LoopRecorder | None = None
+        # without a recorder the loop still runs the recording driver (accumulators only), so a
+        # process compiles one fused function (compiling costs seconds and cannot be cached)
+        self._idle_recorder: LoopRecorder | None = None
 
     # -- setup ------------------------------------------------------------------------------
     def hold_current_pose(self) -> None:
@@ -459,17 +640,44 @@ class TeleopCore:
                 self.wext, self.tare, self.ref, self.cmd, self.handle, self.hap, self.cmd_line, self.fb_line,
                 self.fb_delayed, self.counters, self.J, self.grav, self.L)
 
+    def attach_recorder(self, recorder: LoopRecorder | None) -> None:
+        """Capture sensor-log rows inside the loop from now on (None: stop); row 0 is the
+        current tick."""
+        if recorder is not None:
+            recorder.ints[RI_ORIGIN] = self.counters[K_TICKS]
+        self.recorder = recorder
+
+    def _rec_args(self, r: LoopRecorder) -> tuple:
+        return (r.ints, r.arm, r.haptic, r.head, r.head_cmd, r.head_qadr, r.finger_qadr)
+
     def advance(self, n: int) -> None:
-        """``n`` control ticks of loop + physics."""
+        """``n`` control ticks of loop + physics (and the recorder's rows, if attached)."""
         if n <= 0:
             return
+        rec = self.recorder
         if self.fused:
+            if rec is None:
+                rec = self._idle_recorder
+                if rec is None:
+                    rec = self._idle_recorder = LoopRecorder(0, 1, np.zeros(0, np.int64), np.zeros(2, np.int64))
             v = self._views
-            _teleop_run(v.model_address, v.data_address, int(n), *self._args())
+            _teleop_run_rec(v.model_address, v.data_address, int(n), *self._args(), *self._rec_args(rec), rec.acc)
         else:
             args = self._args()
             step1, step2 = self.plant.step1, self.plant.step2
-            for _ in range(n):
-                step1()
-                teleop_tick(*args)
-                step2()
+            if rec is None:
+                for _ in range(n):
+                    step1()
+                    teleop_tick(*args)
+                    step2()
+            else:
+                v = self._views
+                rargs = (v.qpos, v.qvel, v.qadr, v.vadr, self.ctl, self.tau, self.tau_ext, self.ee, self.wext, self.ref,
+                         self.handle, self.hap, self.counters, *self._rec_args(rec))
+                dt = float(self.ctl[C_DT])
+                for _ in range(n):
+                    record_rows(*rargs)
+                    step1()
+                    teleop_tick(*args)
+                    step2()
+                    accumulate_tick(self.ctl, self.op, self.wext, dt, rec.acc)

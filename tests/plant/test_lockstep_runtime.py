@@ -104,8 +104,8 @@ import os, sys
 from teleonudge.plant.runtime import LockstepRuntime, TrialSpec
 progress = os.open(sys.argv[2], os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
 class Rt(LockstepRuntime):
-    def _log_rows(self):
-        super()._log_rows()
+    def _drain_logs(self):  # rows up to now handed to the writers (the fast path's hand-over)
+        super()._drain_logs()
         os.pwrite(progress, ("%.6f\n" % self.time).encode().ljust(20), 0)  # unbuffered: survives the kill
 Rt(TrialSpec(operator="scripted", duration=120.0, seed=2, out=sys.argv[1], stop_when_done=False)).run()
 """

@@ -55,6 +55,18 @@ def supervisor_path(records: list[dict]) -> list[str]:
     return [r["to"] for r in records if r["kind"] == "transition" and r["machine"] == "supervisor" and r["from"] != r["to"]]
 
 
+def explain(out: Path) -> str:
+    """The supervisor's transitions with reasons and every device's notes (assertion messages)."""
+    lines = [f"{r['t']:.2f} {r['from']}->{r['to']}: {r['reason']}" for r in read_recommender_log(out / "recommender.jsonl")
+             if r["kind"] == "transition" and r["machine"] == "supervisor" and r["from"] != r["to"]]
+    for name in ("avatar", "haptic", "operator"):
+        p = out / f"{name}_events.jsonl"
+        if p.is_file():
+            lines += [f"{name} {r['t']:.2f} {r.get('text', r.get('reason'))} {r.get('reason', '') if 'text' in r else ''}"
+                      for r in read_recommender_log(p) if r["kind"] in ("note", "transition")][-25:]
+    return "\n".join(lines)
+
+
 def is_subsequence(wanted: list[str], seq: list[str]) -> bool:
     it = iter(seq)
     return all(any(s == w for s in it) for w in wanted)
@@ -66,7 +78,7 @@ def check_run(out: Path, summary: dict, duration: float) -> dict:
     assert all(c == 0 for c in summary["exit_codes"].values()), summary["exit_codes"]
     recs = read_recommender_log(out / "recommender.jsonl")
     path = supervisor_path(recs)
-    assert is_subsequence(["handshake", "awaiting_engagement", "engaged", "home", "awaiting_engagement", "stop"], path), path
+    assert is_subsequence(["handshake", "awaiting_engagement", "engaged", "home", "awaiting_engagement", "stop"], path), explain(out)
     trials = [r for r in recs if r["kind"] == "trial"]
     assert [t["event"] for t in trials][:2] == ["start", "end"]
     end = trials[1]
@@ -184,7 +196,7 @@ def test_peer_killed_mid_trial_holds_and_the_trial_recovers(tmp_path):
     assert drop, path
     # after the dropout the console re-ran the handshake, re-engaged and finished the trial
     after = path[path.index("standby", path.index("engaged")):]
-    assert is_subsequence(["handshake", "awaiting_engagement", "engaged", "home", "awaiting_engagement", "stop"], after), path
+    assert is_subsequence(["handshake", "awaiting_engagement", "engaged", "home", "awaiting_engagement", "stop"], after), explain(out)
     a = summary["avatar"]
     watchdog_holds = [h for h in a["holds"] if "watchdog" in h["reason"]]
     assert watchdog_holds, a["holds"]

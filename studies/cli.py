@@ -23,6 +23,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "teleonudge.bandit.cli",
     "teleonudge.plant.cli",
     "teleonudge.plant.live_cli",
+    "teleonudge.studies.commands",
 )
 
 

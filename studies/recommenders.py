@@ -88,10 +88,13 @@ def leader_available(name: str = "stackelberg") -> str | None:
 
 
 def make_recommender(name: str, rng: np.random.Generator, *, prior: str | None = None,
-                     context: RecommenderContext | None = None, settings: RecommenderSettings | None = None) -> Any:
+                     context: RecommenderContext | None = None, settings: RecommenderSettings | None = None,
+                     base: Any = None) -> Any:
     """The recommender called ``name`` (None for "none"), seeded by ``rng``. ``prior`` (or
     ``settings.bandit_prior``) initialises the bandit; ``context`` tells a Stackelberg leader its
-    follower model (passed on to the leader's factory as far as its signature accepts)."""
+    follower model (passed on to the leader's factory as far as its signature accepts); ``base``
+    (an AssistParams) is the parameter set the recommender falls back to (default: assist.toml
+    [base]) — it should be the trial's fixed set, so that a fallback does not flip parameters."""
     if name not in RECOMMENDERS:
         raise ParameterError(f"recommender = {name!r} is not one of {list(RECOMMENDERS)}")
     settings = settings or RecommenderSettings()
@@ -103,8 +106,8 @@ def make_recommender(name: str, rng: np.random.Generator, *, prior: str | None =
 
         config = BanditConfig.load(settings.bandit_config)
         if name == "heuristic":
-            return HeuristicPolicy(config, rng)
-        return BanditRecommender(config, rng, prior=prior or settings.bandit_prior or None)
+            return HeuristicPolicy(config, rng, base=base)
+        return BanditRecommender(config, rng, base=base, prior=prior or settings.bandit_prior or None)
     factory, why = _leader_factory()
     if factory is None:
         raise ConfigError(f"recommender {name!r}: {why}")
@@ -116,6 +119,8 @@ def make_recommender(name: str, rng: np.random.Generator, *, prior: str | None =
                        operator_params=context.operator_params, decision_period=context.decision_period)
     if settings.leader_config:
         offered["config"] = settings.leader_config
+    if base is not None:
+        offered["base"] = base
     params = inspect.signature(factory).parameters
     if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
         return factory(**offered)

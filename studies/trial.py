@@ -59,7 +59,8 @@ from .protocol import TrialSpec
 from .recommenders import RecommenderContext, RecommenderSettings, make_recommender
 from .world import ModelLevelConfig, TaskWorld, reanchor_matrix, task_world
 
-__all__ = ["TrialJob", "StudyContext", "SimulatedParticipant", "run_model_trial", "scaled_observation_params"]
+__all__ = ["TrialJob", "StudyContext", "SimulatedParticipant", "run_model_trial", "prepare_trial", "gain_key",
+           "scaled_observation_params"]
 
 _TOP_DOWN_QUAT = np.array([0.0, 1.0, 0.0, 0.0])  # TCP pointing down (top_down_rotation(0)) as w, x, y, z
 _INFO = frozenset(INFO_CUES)
@@ -180,6 +181,27 @@ class SimulatedParticipant:
     def goal(self) -> np.ndarray:
         return self.truth.target_for(self.phase, self.targets)
 
+    def satisfice(self, tool: np.ndarray, t: float, factor: float) -> bool:
+        """Accept the current phase if the tool is within ``factor`` x its tolerance of the
+        phase reference (the follower's GroundTruthPhases rule with a looser tolerance)."""
+        tr = self.truth
+        spec = tr.phases.phases[tr.index]
+        err = float(np.linalg.norm((tool - tr.reference(spec.name, self.targets))[:3]))
+        if err > factor * spec.tolerance:
+            return False
+        if tr.index + 1 < len(tr.phases.phases):
+            tr.index += 1
+            tr.entered_at[tr.index] = t
+        elif tr.completed_at is None:
+            tr.completed_at = t
+        return True
+
+    def recalibrate(self) -> bool:
+        """Take the actual parameters as perceived (True if they differed)."""
+        changed = self.perceived != self.actual
+        self.perceived = self.actual
+        return changed
+
     # -- what the participant takes in -----------------------------------------------------------
     def perceive_parameters(self, actual: AssistParams) -> None:
         if actual != self.actual:
@@ -242,6 +264,23 @@ def _fixed_parameters(mode: FeedbackMode, traits: ParticipantTraits) -> AssistPa
     return base
 
 
+def prepare_trial(job: TrialJob, context: StudyContext = StudyContext()) -> str:
+    """Derive (or load) and cache the follower gains ``job`` needs; returns the cache key's file."""
+    modes = context.modes()
+    mode = modes[job.spec.mode]
+    world = task_world(job.spec.task, context.model_level, job.spec.peg)
+    params = mode_teleop_params(mode, world.params, modes.rendering)
+    cache.gains_for(params, job.spec.task, _gain_grid(context.model_level))
+    return params.fingerprint()
+
+
+def gain_key(job: TrialJob, context: StudyContext = StudyContext()) -> tuple[str, str]:
+    """(task, fingerprint of the trial's teleoperation model): trials with equal keys share gains."""
+    modes = context.modes()
+    world = task_world(job.spec.task, context.model_level, job.spec.peg)
+    return job.spec.task, mode_teleop_params(modes[job.spec.mode], world.params, modes.rendering).fingerprint()
+
+
 def run_model_trial(job: TrialJob, context: StudyContext = StudyContext()) -> dict[str, Any]:
     """Run ``job`` at model level, write its logs into ``job.out`` and return its summary."""
     return _ModelTrial(job, context).run()
@@ -282,7 +321,8 @@ class _ModelTrial:
         if self.mode.uses_recommender:
             rctx = RecommenderContext(task=spec.task, follower_params=params, observation_params=obs_nominal,
                                       gains=self.gains, operator_params=OperatorParams(), decision_period=period)
-            inner = make_recommender(job.recommender, rng_recommender, context=rctx, settings=context.recommenders)
+            inner = make_recommender(job.recommender, rng_recommender, context=rctx, settings=context.recommenders,
+                                     base=self.fixed)
         self.gate = ModeGate(self.mode, inner, self.fixed, modes.helper, self.catalogue, period)
         out = Path(job.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -312,6 +352,9 @@ class _ModelTrial:
         self.counts = {"inadmissible_attempts": 0, "suggestions_followed": 0, "warnings_heeded": 0, "decisions": 0}
         self._state: Any = None
         self._seq_planner: Any = None
+        self._progress_at = 0.0
+        self._stalls = 0
+        self._now = 0.0
 
     def _divider(self, rate: float, name: str) -> int:
         n = 1.0 / (rate * self.dt)
@@ -370,6 +413,7 @@ class _ModelTrial:
         wd = self.world_def
         targets = {"pick": wd.to_model(wd.pick_w(part)), "place": wd.to_model(wd.place_w(part))}
         self.participant.start(targets, part, why)
+        self._progress_at, self._stalls = self._now, 0
 
     def _event(self, t: float, event: TaskEvent, **fields: Any) -> None:
         self.events.append(event)
@@ -381,8 +425,19 @@ class _ModelTrial:
         wd = self.world_def
         if self.success_at is not None and wd.task_name != "insertion":
             return  # assembled: the participant waits for the end of the trial
-        before = p.truth.index
+        before = (p.truth.index, p.truth.completed_at)
         p.truth.update(self.tool_m, p.targets, t)
+        if (p.truth.index, p.truth.completed_at) != before:
+            self._progress_at, self._stalls = t, 0
+        elif t - self._progress_at >= self.cfg.stall_time:
+            self._progress_at = t
+            self._stalls += 1
+            if self._stalls == 1 and p.recalibrate():
+                self.logs.recommender.note(t, "participant", event="recalibrated", phase=p.phase)
+            elif p.satisfice(self.tool_m, t, self.cfg.stall_tolerance_factor):
+                self.logs.recommender.note(t, "participant", event="satisficed", phase=p.phase)
+                self._stalls = 0
+        before = before[0]
         if wd.task_name == "insertion":
             if self.success_at is None:
                 cc = self.coordinator.config
@@ -586,9 +641,14 @@ class _ModelTrial:
         try:
             while k <= limit_steps:
                 t = k * self.dt
+                # decide before distributing at the same tick: a nudge lasting one decision
+                # period is then replaced without a gap (with the opposite order the base set
+                # would be in force for one distribution period at every decision)
+                if k % self.div_decide == 0 and k > 0:
+                    self._decide(t)
                 if k % self.div_coord == 0:
                     self._coordinate(t)
-                if k % self.div_decide == 0:
+                if k == 0:
                     self._decide(t)
                 if k % dec == 0:
                     self._log_rows(t)
@@ -609,7 +669,8 @@ class _ModelTrial:
                 if not np.all(np.isfinite(x)):
                     raise ParameterError(f"trial {spec.trial_id}: the model state became non-finite at t = {t:.3f} s")
                 k += 1
-                self._task_step(k * self.dt)
+                self._now = k * self.dt
+                self._task_step(self._now)
             t_end = k * self.dt
             success = self.success_at is not None
             if not success:
@@ -630,5 +691,6 @@ class _ModelTrial:
                                         completion_time=summary["completion_time"])
         finally:
             self.logs.close()
-        (Path(self.job.out) / "summary.json").write_text(json.dumps(summary, sort_keys=True, indent=1) + "\n")
+        stable = {k: v for k, v in summary.items() if k != "wall_time"}  # the logs do not depend on the machine
+        (Path(self.job.out) / "summary.json").write_text(json.dumps(stable, sort_keys=True, indent=1) + "\n")
         return summary

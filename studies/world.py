@@ -61,6 +61,8 @@ class ModelLevelConfig:
     handle_radius: float = 0.08  # handle travel from the centre to the device limit [m] (margin feature)
     glance_period: float = 1.0  # [s] standard indicators are (re)noticed with P = attention this often
     speed_warning_slowdown: float = 0.5  # a heeded speed warning scales the operator's gain by this
+    stall_time: float = 3.0  # [s] without phase progress the participant re-checks (see trial.py)
+    stall_tolerance_factor: float = 3.0  # ... and then accepts a phase within this many tolerances
 
     def __post_init__(self) -> None:
         require_positive("success_hold", self.success_hold)
@@ -72,6 +74,9 @@ class ModelLevelConfig:
                 raise ParameterError(f"{name} must not be empty")
         require_positive("handle_radius", self.handle_radius)
         require_positive("glance_period", self.glance_period)
+        require_positive("stall_time", self.stall_time)
+        if self.stall_tolerance_factor < 1.0:
+            raise ParameterError(f"stall_tolerance_factor = {self.stall_tolerance_factor} must be >= 1")
         if not 0.0 < self.speed_warning_slowdown <= 1.0:
             raise ParameterError(f"speed_warning_slowdown = {self.speed_warning_slowdown} must be in (0, 1]")
 

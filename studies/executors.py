@@ -1,0 +1,324 @@
+"""Executors: run a study's trials locally (a process pool) or on a Ray cluster, resumably.
+
+A *work unit* is a list of :class:`~teleonudge.studies.trial.TrialJob` run together by one
+worker (one trial for the exact engine; many for a batched engine). The worker runs each trial
+into a scratch directory, packs the trial's log directory into bytes and returns
+``(summary, packed logs)``; the driver unpacks them under the study's ``logs/`` and then writes
+the trial's result file ``results/<arm>/<trial_id>.json`` atomically (temporary file, then
+``os.replace``). A result file exists only for a trial whose logs are complete, so after a crash
+:func:`pending` re-runs exactly the trials without one (their partial log directories are
+removed first). Trials are deterministic functions of their job (seeds, participant,
+recommender), so the order, the executor and interruptions change nothing in the results; the
+local and the Ray executor share this driver-side code and therefore write identical files.
+
+Progress goes to stderr as one line per finished unit (done/total, rate, ETA).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+import shutil
+import sys
+import tarfile
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
+from typing import Any
+
+from teleonudge.models.config import ConfigError, ParameterError
+
+__all__ = [
+    "WorkUnit",
+    "result_path",
+    "log_dir",
+    "pending",
+    "run_unit",
+    "store",
+    "Progress",
+    "LocalExecutor",
+    "RayExecutor",
+    "make_executor",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class WorkUnit:
+    """Trials one worker runs together; ``engine`` names the runner ("exact" or "batched"), or
+    "prepare" (derive and cache what the trials need, run nothing)."""
+
+    jobs: tuple[Any, ...]
+    engine: str = "exact"
+
+    @property
+    def size(self) -> int:
+        return len(self.jobs)
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+def result_path(root: str | Path, job: Any) -> Path:
+    return Path(root) / "results" / _safe(job.arm or job.recommender) / f"{_safe(job.spec.trial_id)}.json"
+
+
+def log_dir(root: str | Path, job: Any) -> Path:
+    return Path(root) / "logs" / _safe(job.arm or job.recommender) / _safe(job.spec.participant) / _safe(job.spec.trial_id)
+
+
+def pending(root: str | Path, jobs: Iterable[Any]) -> list[Any]:
+    """The jobs without a result file (finished trials are never re-run)."""
+    return [j for j in jobs if not result_path(root, j).is_file()]
+
+
+def _pack(directory: Path) -> bytes:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz", compresslevel=1) as tar:
+        for p in sorted(directory.iterdir()):
+            info = tar.gettarinfo(str(p), arcname=p.name)
+            info.mtime = 0  # packed bytes do not depend on when the trial ran
+            with p.open("rb") as fh:
+                tar.addfile(info, fh)
+    return buf.getvalue()
+
+
+def _unpack(data: bytes, directory: Path) -> None:
+    with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as tar:
+        for member in tar.getmembers():
+            if not member.isfile() or "/" in member.name or member.name.startswith("."):
+                raise ConfigError(f"packed trial logs hold an unexpected entry {member.name!r}")
+        tar.extractall(directory, filter="data")
+
+
+def run_unit(unit: WorkUnit, context: Any) -> list[tuple[dict[str, Any], bytes]]:
+    """Worker side: run every trial of ``unit`` in a scratch directory; return (summary, packed
+    logs) per trial, in order."""
+    from .trial import run_model_trial
+
+    out: list[tuple[dict[str, Any], bytes]] = []
+    if unit.engine == "prepare":
+        from .trial import prepare_trial
+
+        for job in unit.jobs:
+            prepare_trial(job, context)
+        return out
+    with tempfile.TemporaryDirectory(prefix="teleonudge-trial-") as scratch:
+        if unit.engine == "batched":
+            from .batch import run_batch
+
+            dirs = [Path(scratch) / f"t{i}" for i in range(unit.size)]
+            jobs = [dataclasses.replace(j, out=str(d)) for j, d in zip(unit.jobs, dirs)]
+            summaries = run_batch(jobs, context)
+            for s, d in zip(summaries, dirs):
+                out.append((s, _pack(d)))
+            return out
+        if unit.engine != "exact":
+            raise ParameterError(f"engine = {unit.engine!r} must be 'exact' or 'batched'")
+        for i, job in enumerate(unit.jobs):
+            d = Path(scratch) / f"t{i}"
+            s = run_model_trial(dataclasses.replace(job, out=str(d)), context)
+            out.append((s, _pack(d)))
+    return out
+
+
+def store(root: str | Path, job: Any, summary: dict[str, Any], packed: bytes) -> Path:
+    """Driver side: unpack a trial's logs into the study and write its result file atomically."""
+    final = log_dir(root, job)
+    partial = final.with_name(final.name + ".partial")
+    for d in (partial, final):
+        if d.exists():
+            shutil.rmtree(d)
+    partial.mkdir(parents=True)
+    _unpack(packed, partial)
+    os.replace(partial, final)
+    res = result_path(root, job)
+    res.parent.mkdir(parents=True, exist_ok=True)
+    body = dict(summary)
+    body["log_dir"] = str(final.relative_to(Path(root)))
+    fd, tmp = tempfile.mkstemp(dir=res.parent, prefix=res.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(body, fh, sort_keys=True, indent=1)
+        fh.write("\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, res)
+    return res
+
+
+class Progress:
+    """A plain progress line on stderr (no extra dependency)."""
+
+    def __init__(self, total: int, label: str = "trials", enabled: bool = True, stream: Any = None) -> None:
+        self.total, self.label, self.enabled = total, label, enabled
+        self.done = 0
+        self.stream = stream or sys.stderr
+        self.t0 = time.perf_counter()
+
+    def update(self, n: int = 1) -> None:
+        self.done += n
+        if not self.enabled:
+            return
+        el = time.perf_counter() - self.t0
+        rate = self.done / el if el > 0 else 0.0
+        eta = (self.total - self.done) / rate if rate > 0 else float("inf")
+        pct = 100.0 * self.done / self.total if self.total else 100.0
+        self.stream.write(f"\r[teleonudge] {self.done}/{self.total} {self.label} ({pct:5.1f}%) "
+                          f"{rate:6.2f}/s  elapsed {el:6.0f} s  eta {eta:6.0f} s")
+        if self.done >= self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def _units(jobs: Sequence[Any], engine: str, batch_size: int) -> list[WorkUnit]:
+    if engine == "exact":
+        return [WorkUnit((j,), "exact") for j in jobs]
+    units: list[WorkUnit] = []
+    groups: dict[tuple, list[Any]] = {}
+    for j in jobs:
+        groups.setdefault((j.spec.task, j.spec.peg, j.spec.mode, j.recommender), []).append(j)
+    for key in sorted(groups):
+        g = groups[key]
+        for i in range(0, len(g), batch_size):
+            units.append(WorkUnit(tuple(g[i:i + batch_size]), engine))
+    return units
+
+
+def _unit_worker(unit: WorkUnit, context: Any) -> list[tuple[dict[str, Any], bytes]]:
+    return run_unit(unit, context)
+
+
+class LocalExecutor:
+    """A process pool of ``workers`` processes (default: the CPU count); ``workers = 0`` runs
+    in this process (for debugging and tests)."""
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None, progress: bool = True) -> None:
+        n = (os.cpu_count() or 1) if workers is None else workers
+        if isinstance(n, bool) or n < 0:
+            raise ParameterError(f"workers must be >= 0, got {workers!r}")
+        self.workers = n
+        self.progress = progress
+
+    def map_units(self, units: Sequence[WorkUnit], context: Any, on_result: Callable[[WorkUnit, list], None],
+                  progress: Progress) -> None:
+        if self.workers == 0:
+            for u in units:
+                on_result(u, run_unit(u, context))
+                progress.update(u.size)
+            return
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")  # no inherited CasADi/BLAS state; the same start as on any OS
+        with ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx) as pool:
+            futures = {pool.submit(_unit_worker, u, context): u for u in units}
+            try:
+                while futures:
+                    finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+                    for f in finished:
+                        u = futures.pop(f)
+                        on_result(u, f.result())
+                        progress.update(u.size)
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
+
+    def run(self, root: str | Path, jobs: Sequence[Any], context: Any, engine: str = "exact", batch_size: int = 64,
+            label: str = "trials") -> dict[str, dict[str, Any]]:
+        return _drive(self, root, jobs, context, engine, batch_size, label)
+
+
+class RayExecutor:
+    """Ray tasks on a cluster (``address`` of a running cluster, or a local one started with
+    ``workers`` CPUs). Needs the ``dist`` extra (``pip install teleonudge[dist]``)."""
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, workers: int | None = None, progress: bool = True) -> None:
+        try:
+            import ray  # noqa: F401
+        except ImportError as exc:
+            raise ConfigError("the Ray executor needs ray: pip install 'teleonudge[dist]'") from exc
+        self.address = address
+        self.workers = workers
+        self.progress = progress
+
+    def _init(self) -> Any:
+        import ray
+
+        if not ray.is_initialized():
+            kwargs: dict[str, Any] = {"ignore_reinit_error": True, "log_to_driver": False,
+                                      "include_dashboard": False, "configure_logging": False}
+            if self.address:
+                kwargs["address"] = self.address
+            elif self.workers:
+                kwargs["num_cpus"] = self.workers
+            ray.init(**kwargs)
+        return ray
+
+    def map_units(self, units: Sequence[WorkUnit], context: Any, on_result: Callable[[WorkUnit, list], None],
+                  progress: Progress) -> None:
+        ray = self._init()
+        remote = ray.remote(num_cpus=1)(_unit_worker)
+        ctx_ref = ray.put(context)
+        refs = {remote.remote(u, ctx_ref): u for u in units}
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1)
+            for r in ready:
+                u = refs.pop(r)
+                on_result(u, ray.get(r))
+                progress.update(u.size)
+
+    def run(self, root: str | Path, jobs: Sequence[Any], context: Any, engine: str = "exact", batch_size: int = 64,
+            label: str = "trials") -> dict[str, dict[str, Any]]:
+        return _drive(self, root, jobs, context, engine, batch_size, label)
+
+    def shutdown(self) -> None:
+        import ray
+
+        if ray.is_initialized():
+            ray.shutdown()
+
+
+def _drive(executor: Any, root: str | Path, jobs: Sequence[Any], context: Any, engine: str, batch_size: int,
+           label: str) -> dict[str, dict[str, Any]]:
+    """Run the pending jobs through ``executor`` and return every job's summary (finished
+    earlier or now), keyed by ``job.key``."""
+    root = Path(root)
+    keys = [j.key for j in jobs]
+    if len(set(keys)) != len(keys):
+        raise ParameterError("study jobs must have distinct (arm, trial id) keys")
+    todo = pending(root, jobs)
+    for j in todo:  # partial logs of an interrupted run
+        for d in (log_dir(root, j), log_dir(root, j).with_name(log_dir(root, j).name + ".partial")):
+            if d.exists():
+                shutil.rmtree(d)
+    units = _units(todo, engine, batch_size)
+    progress = Progress(len(todo), label, enabled=executor.progress and bool(todo))
+
+    def on_result(unit: WorkUnit, results: list) -> None:
+        for job, (summary, packed) in zip(unit.jobs, results):
+            store(root, job, summary, packed)
+
+    if units:
+        executor.map_units(units, context, on_result, progress)
+    out = {}
+    for j in jobs:
+        p = result_path(root, j)
+        out[j.key] = json.loads(p.read_text())
+    return out
+
+
+def make_executor(name: str, workers: int | None = None, address: str | None = None, progress: bool = True) -> Any:
+    """``local`` or ``ray``."""
+    if name == "local":
+        return LocalExecutor(workers, progress)
+    if name == "ray":
+        return RayExecutor(address, workers, progress)
+    raise ParameterError(f"executor = {name!r} must be 'local' or 'ray'")

@@ -441,6 +441,16 @@ class RateStats:
                 self.late += 1
         self._last = now_ns
 
+    def reset(self) -> None:
+        """Forget everything recorded so far (e.g. to measure one phase of a run)."""
+        self._n = 0
+        self._last = None
+        self.late = self.missed = self.errors = 0
+
+    def gap(self) -> None:
+        """The next :meth:`record` starts a new run (no period across the gap)."""
+        self._last = None
+
     def periods(self) -> np.ndarray:
         """The recorded periods [ns], oldest first."""
         n = min(self._n, self._ring.size)

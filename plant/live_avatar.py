@@ -380,25 +380,28 @@ class SetpointJournal:
         self.seq = np.zeros(capacity, dtype=np.int64)
         self.age = np.zeros(capacity)
         self.latency = np.zeros(capacity)
+        self.engaged = np.zeros(capacity, dtype=bool)
         self.n = 0
         self.violations = 0
         self.stale_rejected = 0  # newer setpoints refused because their sample was too old
         self.max_age = 0.0
         self._last = (0, 0)
 
-    def add(self, session: int, seq: int, age: float, latency: float) -> None:
+    def add(self, session: int, seq: int, age: float, latency: float, engaged: bool = False) -> None:
         if (session, seq) <= self._last:
             self.violations += 1
         self._last = (session, seq)
         i = self.n % self.capacity
-        self.seq[i], self.age[i], self.latency[i] = seq, age, latency
+        self.seq[i], self.age[i], self.latency[i], self.engaged[i] = seq, age, latency, engaged
         self.n += 1
         if age > self.max_age:
             self.max_age = age
 
-    def latencies(self) -> np.ndarray:
+    def latencies(self, engaged_only: bool = False) -> np.ndarray:
+        """Handle-to-command latencies [s] (of the setpoints applied while engaged)."""
         n = min(self.n, self.capacity)
-        return self.latency[:n].copy()
+        lat = self.latency[:n]
+        return (lat[self.engaged[:n]] if engaged_only else lat).copy()
 
     def summary(self) -> dict[str, Any]:
         lat = self.latencies() * 1e6
@@ -407,6 +410,10 @@ class SetpointJournal:
         if lat.size:
             out.update(latency_p50_us=float(np.percentile(lat, 50)), latency_p99_us=float(np.percentile(lat, 99)),
                        latency_max_us=float(lat.max()))
+        eng = self.latencies(engaged_only=True) * 1e6
+        if eng.size:
+            out.update(engaged_applied=int(eng.size), engaged_latency_p50_us=float(np.percentile(eng, 50)),
+                       engaged_latency_p99_us=float(np.percentile(eng, 99)))
         return out
 
 
@@ -493,6 +500,9 @@ class AvatarDevice(LiveDevice):
         self._tick = 0
         self._settle: tuple[float, float] | None = None  # (fire time, hold time) awaiting settle
         self.journal = SetpointJournal()
+        from .live import RateStats
+
+        self.engaged_periods = RateStats(s.rates.control_rate_hz)  # control periods while engaged (benchmark)
         self.holds: list[dict[str, Any]] = []
         # data thread
         self._data_div_head = max(1, int(round(s.rates.data_rate_hz / s.head_rate_hz)))
@@ -720,7 +730,7 @@ class AvatarDevice(LiveDevice):
                 b.handle[:] = sp
                 b.ctl[A_CLUTCH] = 1.0 if clutch else 0.0
                 self._have_sp = True
-                self.journal.add(sp_id[0], sp_id[1], now - sp_rx, wall - sp_stamp)
+                self.journal.add(sp_id[0], sp_id[1], now - sp_rx, wall - sp_stamp, mode == MODE_ENGAGED)
         if anchor:
             self._watchdog_latched = False
             b.ctl[A_ANCHOR] = 1.0
@@ -734,6 +744,10 @@ class AvatarDevice(LiveDevice):
                         self._hold_event = hold_event = ("teleop watchdog: no fresh haptic setpoint", fired)
             if self._watchdog_latched:
                 mode = MODE_HOLD
+        if self._mode_engaged_req(mode):
+            self.engaged_periods.record(time.perf_counter_ns())
+        else:
+            self.engaged_periods.gap()
         b.ctl[A_HAVE_SP] = 1.0 if self._have_sp else 0.0
         b.ctl[A_MODE] = mode
         for _ in range(due):
@@ -751,6 +765,10 @@ class AvatarDevice(LiveDevice):
                 self._settle = None
         with self._fb_lock:
             self._fb[:] = b.state
+
+    @staticmethod
+    def _mode_engaged_req(mode: int) -> bool:
+        return mode == MODE_ENGAGED
 
     def _record_hold(self, event: tuple[str, float], now: float, b: ArmBuffers) -> None:
         reason, fired = event
@@ -778,6 +796,7 @@ class AvatarDevice(LiveDevice):
         out = super().stats()
         b = self.ctrl.b
         out.update(journal=self.journal.summary(), holds=self.holds, clipped_publications=self._clipped,
+                   engaged_control_periods=self.engaged_periods.summary(),
                    control_ticks=int(b.counters[K_TICKS]), singular_ticks=int(b.counters[K_SINGULAR]),
                    rate_limited_ticks=int(b.counters[K_RATE]), saturated_ticks=int(b.counters[K_SATURATED]))
         return out

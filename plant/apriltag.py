@@ -606,53 +606,55 @@ def planar_pose_candidates(points_plane: np.ndarray, uv: np.ndarray) -> list[np.
     return out
 
 
-def _reprojection(T: np.ndarray, X: np.ndarray, uv: np.ndarray, fx: float, fy: float) -> tuple[np.ndarray, np.ndarray]:
-    P = X @ T[:3, :3].T + T[:3, 3]
-    z = P[:, 2]
-    r = np.empty(2 * len(X))
-    r[0::2] = fx * (P[:, 0] / z - uv[:, 0])
-    r[1::2] = fy * (P[:, 1] / z - uv[:, 1])
-    return r, P
+def _reprojection(R: np.ndarray, t: np.ndarray, X: np.ndarray, uv: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel-scaled residuals (2n,) of points X seen at normalised uv, and the points in the camera."""
+    P = X @ R.T + t
+    return ((P[:, :2] / P[:, 2:3] - uv) * f).ravel(), P
 
 
 def refine_pose(T: np.ndarray, X: np.ndarray, uv: np.ndarray, fx: float, fy: float, iterations: int = 30) -> tuple[np.ndarray, float]:
     """Levenberg-Marquardt on the reprojection error of points ``X`` (n, 3) in the object frame
     against undistorted normalised observations ``uv`` (n, 2), residuals scaled to pixels by
-    ``fx, fy``; right perturbation ``T <- T exp(xi)``. Returns (T, RMS error [px] per point)."""
-    r, P = _reprojection(T, X, uv, fx, fy)
+    ``fx, fy``. Steps ``(v, w)`` act on the right, ``R <- R exp(w)``, ``t <- t + R v`` (the same
+    first-order model as ``T exp(xi)``). Returns (T, RMS error [px] per point)."""
+    R, t = T[:3, :3].copy(), T[:3, 3].copy()
+    f = np.array([fx, fy])
+    n = len(X)
+    r, P = _reprojection(R, t, X, uv, f)
     if (P[:, 2] <= 0).any():
         return T, math.inf
     cost = float(r @ r)
     lam = 1e-3
-    n = len(X)
-    skew = np.zeros((n, 3, 3))  # [X_i]x
-    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -X[:, 2], X[:, 1], -X[:, 0]
-    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = X[:, 2], -X[:, 1], X[:, 0]
     for _ in range(iterations):
-        R = T[:3, :3]
-        z = P[:, 2]
-        dproj = np.zeros((n, 2, 3))  # d(pixel residual)/dP
-        dproj[:, 0, 0], dproj[:, 0, 2] = fx / z, -fx * P[:, 0] / z**2
-        dproj[:, 1, 1], dproj[:, 1, 2] = fy / z, -fy * P[:, 1] / z**2
-        dR = dproj @ R  # d P / d v = R
-        J = np.concatenate([dR, -dR @ skew], axis=2).reshape(2 * n, 6)  # d P / d w = -R [X]x
+        iz = 1.0 / P[:, 2]
+        DR = np.empty((n, 2, 3))  # d(pixel residual)/dP @ R = d residual / d v
+        DR[:, 0, :] = fx * (R[0][None, :] * iz[:, None] - (P[:, 0] * iz * iz)[:, None] * R[2][None, :])
+        DR[:, 1, :] = fy * (R[1][None, :] * iz[:, None] - (P[:, 1] * iz * iz)[:, None] * R[2][None, :])
+        # d residual / d w = -a^T [X]x = (X x a)^T for each row a of DR
+        x0, x1, x2 = X[:, 0:1], X[:, 1:2], X[:, 2:3]  # (n, 1) against DR rows (n, 2)
+        a0, a1, a2 = DR[:, :, 0], DR[:, :, 1], DR[:, :, 2]
+        Jw = np.stack([x1 * a2 - x2 * a1, x2 * a0 - x0 * a2, x0 * a1 - x1 * a0], axis=2)
+        J = np.concatenate([DR, Jw], axis=2).reshape(2 * n, 6)
         JtJ, g = J.T @ J, J.T @ r
         improved = False
         cost_before = cost
+        step = np.zeros(6)
         for _ in range(10):
             step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -g)
-            T_new = T @ G.exp_se3(step)
-            r_new, P_new = _reprojection(T_new, X, uv, fx, fy)
+            if np.abs(step).max() < 1e-7:  # [m, rad]: converged (0.1 um / 0.1 urad)
+                break
+            R_new, t_new = R @ G.exp_so3(step[3:]), t + R @ step[:3]
+            r_new, P_new = _reprojection(R_new, t_new, X, uv, f)
             c_new = float(r_new @ r_new)
             if (P_new[:, 2] > 0).all() and c_new <= cost:
-                T, r, P, cost = T_new, r_new, P_new, c_new
+                R, t, r, P, cost = R_new, t_new, r_new, P_new, c_new
                 lam = max(lam / 10.0, 1e-9)
                 improved = True
                 break
             lam *= 10.0
-        if not improved or np.linalg.norm(step) < 1e-12 or cost_before - cost <= 1e-10 * cost_before:
+        if not improved or np.abs(step).max() < 1e-7 or cost_before - cost <= 1e-6 * cost_before:
             break
-    return T, math.sqrt(cost / len(X))
+    return G.transform(R, t), math.sqrt(cost / n)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -721,18 +723,21 @@ def refine_tag_corners(
     min_contrast: float = 20.0,
     iterations: int = 2,
     step: float = 0.05,
+    spacing: float = 0.5,
 ) -> np.ndarray | None:
     """Sub-pixel corners of a tag's black square from the image edges (4, 2) [px], or None.
 
-    Each side's edge is located at points along it (the middle 76 %, every 0.5 px, at most 200)
-    by the integral edge estimator: across the edge, over +-half a cell (black border inside,
-    white quiet zone outside), ``e = h - integral of (I - I_black) / (I_white - I_black)``,
-    which is unbiased for a symmetric blur narrower than half a cell; a line is fitted to the
-    edge points (total least squares) and adjacent lines are intersected. The library's corners are the start; ``border_cells``
-    cells span the black square. None when a side has less than ``min_contrast`` grey levels
-    between black and white or the window leaves the image (then keep the library's corners).
+    Each side's edge is located at points along it (the middle 76 %, every ``spacing`` px, at
+    most 200) by the integral edge estimator: across the edge, over +-half a cell in steps of
+    about ``step`` px (black border inside, white quiet zone outside),
+    ``e = h - integral of (I - I_black) / (I_white - I_black)``, which is unbiased for a
+    symmetric blur narrower than half a cell; a line is fitted to the edge points (total least
+    squares) and adjacent lines are intersected. The library's corners are the start;
+    ``border_cells`` cells span the black square. None when a side has less than
+    ``min_contrast`` grey levels between black and white or the window leaves the image (then
+    keep the library's corners). The four sides are processed together (one sampling call).
     """
-    img = np.asarray(gray, dtype=float)
+    img = np.asarray(gray)  # sampled with float weights: no float copy of the whole image
     H, W = img.shape
     c = np.asarray(corners, dtype=float).copy()
     if c.shape != (4, 2) or not np.isfinite(c).all():
@@ -740,45 +745,45 @@ def refine_tag_corners(
     for _ in range(iterations):
         if c[:, 0].min() < 1.0 or c[:, 1].min() < 1.0 or c[:, 0].max() > W - 1.0 or c[:, 1].max() > H - 1.0:
             return None  # (also bounds the work: every side is shorter than the image diagonal)
-        centre = c.mean(axis=0)
-        lines = []
-        for i in range(4):
-            p, q = c[i], c[(i + 1) % 4]
-            L = float(np.linalg.norm(q - p))
-            if L < 4.0:
-                return None
-            d = (q - p) / L
-            n = np.array([d[1], -d[0]])
-            if n @ (0.5 * (p + q) - centre) < 0.0:
-                n = -n  # outward normal
-            h = 0.5 * L / border_cells
-            s = np.arange(0.12, 0.88, max(0.5 / L, 0.76 / 200))  # every 0.5 px, at most 200 points
-            base = p[None, :] + s[:, None] * (q - p)[None, :]
-            r = np.arange(-h, h + 1e-9, max(step, 2.0 * h / 200))  # at most ~200 steps across
-            X = base[:, None, 0] + r[None, :] * n[0]
-            Y = base[:, None, 1] + r[None, :] * n[1]
-            if X.min() < 1.0 or Y.min() < 1.0 or X.max() > W - 1.0 or Y.max() > H - 1.0:
-                return None
-            prof = _bilinear(img, X, Y)
-            black, white = float(np.median(prof[:, 0])), float(np.median(prof[:, -1]))
-            if white - black < min_contrast:
-                return None
-            f = (prof - black) / (white - black)
-            area = ((f[:, 1:] + f[:, :-1]) * 0.5 * np.diff(r)[None, :]).sum(axis=1)
-            edge = base + (r[-1] - area)[:, None] * n[None, :]
-            m = edge.mean(axis=0)
-            e0 = edge - m
-            cxx, cyy, cxy = float(e0[:, 0] @ e0[:, 0]), float(e0[:, 1] @ e0[:, 1]), float(e0[:, 0] @ e0[:, 1])
-            angle = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)  # principal axis of the 2x2 scatter
-            normal = np.array([math.sin(angle), -math.cos(angle)])
-            lines.append((normal, float(normal @ m)))
+        p, q = c, np.roll(c, -1, axis=0)  # side i runs from corner i to corner i + 1
+        L = np.linalg.norm(q - p, axis=1)  # (4,)
+        if L.min() < 4.0:
+            return None
+        d = (q - p) / L[:, None]
+        n = np.column_stack([d[:, 1], -d[:, 0]])
+        outward = np.einsum("ij,ij->i", n, 0.5 * (p + q) - c.mean(axis=0)) >= 0.0
+        n[~outward] *= -1.0
+        h = 0.5 * L / border_cells  # (4,) half a cell
+        ns = int(min(200, max(4, math.ceil(0.76 * L.max() / spacing))))
+        nr = int(min(200, max(8, math.ceil(2.0 * h.max() / step) + 1)))
+        sv = np.linspace(0.12, 0.88, ns)
+        base = p[:, None, :] + sv[None, :, None] * (q - p)[:, None, :]  # (4, ns, 2)
+        r = np.linspace(-1.0, 1.0, nr)[None, :] * h[:, None]  # (4, nr)
+        X = base[:, :, None, 0] + r[:, None, :] * n[:, None, None, 0]  # (4, ns, nr)
+        Y = base[:, :, None, 1] + r[:, None, :] * n[:, None, None, 1]
+        if X.min() < 1.0 or Y.min() < 1.0 or X.max() > W - 1.0 or Y.max() > H - 1.0:
+            return None
+        prof = _bilinear(img, X, Y)
+        black = np.median(prof[:, :, 0], axis=1)[:, None, None]  # (4, 1, 1)
+        white = np.median(prof[:, :, -1], axis=1)[:, None, None]
+        if (white - black).min() < min_contrast:
+            return None
+        f = (prof - black) / (white - black)
+        dr = (r[:, 1] - r[:, 0])[:, None]  # (4, 1)
+        area = 0.5 * (f[:, :, 1:] + f[:, :, :-1]).sum(axis=2) * dr  # (4, ns)
+        edge = base + (h[:, None] - area)[:, :, None] * n[:, None, :]  # (4, ns, 2)
+        m = edge.mean(axis=1)  # (4, 2)
+        e0 = edge - m[:, None, :]
+        cxx, cyy, cxy = (e0[:, :, 0] ** 2).sum(1), (e0[:, :, 1] ** 2).sum(1), (e0[:, :, 0] * e0[:, :, 1]).sum(1)
+        angle = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)  # principal axis of each side's scatter
+        normals = np.column_stack([np.sin(angle), -np.cos(angle)])
+        offsets = np.einsum("ij,ij->i", normals, m)
         new = []
-        for i in range(4):
-            (n1, d1), (n2, d2) = lines[(i - 1) % 4], lines[i]
-            A = np.array([n1, n2])
+        for i in range(4):  # corner i joins side i - 1 and side i
+            A = np.array([normals[i - 1], normals[i]])
             if abs(np.linalg.det(A)) < 1e-9:
                 return None
-            new.append(np.linalg.solve(A, np.array([d1, d2])))
+            new.append(np.linalg.solve(A, np.array([offsets[i - 1], offsets[i]])))
         c = np.array(new)
     return c
 

@@ -65,10 +65,18 @@ class LivePerception(Protocol):
     def data_age(self, t: float) -> float: ...
 
 
+def held_peg_transform(task: Any) -> np.ndarray:
+    """T_tcp_peg of the insertion task's active peg in the gripper (as the scene builds it)."""
+    peg = task.active_peg
+    T_tcp = task.start_tcp_pose(peg)
+    T_peg = G.transform(G.rpy_to_matrix([0.0, 0.0, task.receptacle.yaw]), T_tcp[:3, 3] - [0.0, 0.0, task.grasp_height(peg)])
+    return G.transform_inverse(T_tcp) @ T_peg
+
+
 class SimulatedLivePerception:
     """The simulated detector + tracker (noise, drop-outs, field of view, low-pass, freshness)
     on the receptacle (fixed, from the task model) and the active peg (carried by the reported
-    TCP pose with its grasp transform while grasped; not seen otherwise)."""
+    TCP pose with its grasp transform while grasped; not seen otherwise). Thread-safe."""
 
     def __init__(self, task: Any, rng: np.random.Generator) -> None:
         from teleonudge.models.robot import RobotConfig
@@ -77,26 +85,28 @@ class SimulatedLivePerception:
 
         self.task = task
         self.detector, self.tracker = default_perception(RobotConfig.default(), rng)
-        peg = task.active_peg
-        T_tcp = task.start_tcp_pose(peg)
-        T_peg = G.transform(G.rpy_to_matrix([0.0, 0.0, task.receptacle.yaw]), T_tcp[:3, 3] - [0.0, 0.0, task.grasp_height(peg)])
-        self.peg = peg
-        self.T_tcp_peg = G.transform_inverse(T_tcp) @ T_peg
+        self.peg = task.active_peg
+        self.T_tcp_peg = held_peg_transform(task)
         self._fixed = {"receptacle": task.receptacle.T_W_receptacle}
+        self.rate_hz = float(RobotConfig.default().perception_camera.frame_rate)
+        self._lock = threading.Lock()
 
     def update(self, t: float, ee_pose: np.ndarray | None, grasped: bool) -> None:
-        if not self.detector.frame_due(t):
-            return
-        poses = dict(self._fixed)
-        if ee_pose is not None and grasped:
-            poses[self.peg] = ee_pose @ self.T_tcp_peg
-        self.tracker.update(self.detector.detect(poses, t), t)
+        with self._lock:
+            if not self.detector.frame_due(t):
+                return
+            poses = dict(self._fixed)
+            if ee_pose is not None and grasped:
+                poses[self.peg] = ee_pose @ self.T_tcp_peg
+            self.tracker.update(self.detector.detect(poses, t), t)
 
     def object_poses(self, t: float) -> dict[str, np.ndarray]:
-        return self.tracker.fresh_poses(t)
+        with self._lock:
+            return self.tracker.fresh_poses(t)
 
     def data_age(self, t: float) -> float:
-        ages = [self.tracker.get(k).age(t) for k in self.tracker.known]
+        with self._lock:
+            ages = [self.tracker.get(k).age(t) for k in self.tracker.known]
         return min(ages) if ages else math.inf
 
 
@@ -109,28 +119,103 @@ class CameraSource(Protocol):
 
 class AprilTagLivePerception:
     """Camera images -> :class:`~teleonudge.plant.apriltag.AprilTagPerception` (tags, camera
-    calibration from the reference tags, the same tracker) — the hardware perception."""
+    calibration from the reference tags, the same tracker) — the hardware perception. A camera
+    with ``place_held(T_W_peg)`` (:class:`RenderedTagCamera`) is told where the held peg is
+    before each frame. Thread-safe: images are processed outside the lock."""
 
-    def __init__(self, camera: CameraSource, perception: Any) -> None:
+    def __init__(self, camera: CameraSource, perception: Any, task: Any = None, rate_hz: float = 15.0) -> None:
         self.camera = camera
         self.perception = perception
         self.frames = 0
+        self.rate_hz = float(rate_hz)
+        self.T_tcp_peg = held_peg_transform(task) if task is not None else None
+        self._lock = threading.Lock()
+        self.results: list[Any] = []
 
     def update(self, t: float, ee_pose: np.ndarray | None, grasped: bool) -> None:
+        place = getattr(self.camera, "place_held", None)
+        if place is not None and ee_pose is not None and grasped and self.T_tcp_peg is not None:
+            place(ee_pose @ self.T_tcp_peg)
         got = self.camera.grab()
         if got is None:
             return
         image, stamp = got
-        self.perception.update(image, stamp)
-        self.frames += 1
+        with self._lock:  # readers (distribution, decision) take their poses outside the central lock
+            self.results.append(self.perception.update(image, stamp))
+            del self.results[:-5]
+            self.frames += 1
 
     def object_poses(self, t: float) -> dict[str, np.ndarray]:
-        return self.perception.tracker.fresh_poses(t)
+        with self._lock:
+            return self.perception.tracker.fresh_poses(t)
 
     def data_age(self, t: float) -> float:
-        tr = self.perception.tracker
-        ages = [tr.get(k).age(t) for k in tr.known]
+        with self._lock:
+            tr = self.perception.tracker
+            ages = [tr.get(k).age(t) for k in tr.known]
         return min(ages) if ages else math.inf
+
+
+class RenderedTagCamera:
+    """A simulated camera for the AprilTag pipeline: a kinematic (never stepped) replica of the
+    insertion scene with tag cards (:meth:`~teleonudge.plant.apriltag.AprilTagConfig.decals`),
+    the held peg placed where the avatar reports it, rendered offscreen from the perception
+    camera at ``frame_rate`` (log clock). For the live plant without a real camera; a camera
+    driver implements :class:`CameraSource` the same way."""
+
+    def __init__(self, task: Any, config: Any, clock: LogClock, width: int = 640, height: int = 360,
+                 frame_rate: float | None = None) -> None:
+        import mujoco
+
+        from . import scenes
+        from .apriltag import PerceptionRenderer
+
+        self._mj = mujoco
+        self.scene = scenes.build_insertion_scene(task, with_robot=False, tags=config.decals())
+        self.renderer = PerceptionRenderer(self.scene, width, height)
+        self.intrinsics = self.renderer.intrinsics
+        m = self.scene.model
+        j = int(m.body(task.active_peg).jntadr[0])
+        self._qadr = int(m.jnt_qposadr[j])
+        rate = frame_rate if frame_rate is not None else self.scene.robot.perception_camera.frame_rate
+        self.period = 1.0 / float(rate)
+        self.clock = clock
+        self._next = -math.inf
+        self._lock = threading.Lock()
+        mujoco.mj_forward(m, self.scene.data)
+
+    def place_held(self, T_W_peg: np.ndarray) -> None:
+        with self._lock:
+            q = self.scene.data.qpos
+            q[self._qadr:self._qadr + 3] = T_W_peg[:3, 3]
+            q[self._qadr + 3:self._qadr + 7] = G.matrix_to_quat(T_W_peg[:3, :3])
+
+    def grab(self) -> tuple[np.ndarray, float] | None:
+        t = self.clock.t()
+        if t < self._next:
+            return None
+        self._next = t + self.period
+        with self._lock:
+            self._mj.mj_kinematics(self.scene.model, self.scene.data)
+            image = self.renderer.render()
+        return image, t
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def make_perception(kind: str, task: Any, clock: LogClock, seed: int) -> Any:
+    """The central controller's perception module: ``simulated`` (stand-in detector) or
+    ``apriltag`` (the AprilTag pipeline on a :class:`RenderedTagCamera`; needs the hardware
+    extra and an offscreen GL, MUJOCO_GL=egl or osmesa)."""
+    if kind == "simulated":
+        return SimulatedLivePerception(task, np.random.default_rng([seed, 11]))
+    from .apriltag import AprilTagConfig, AprilTagDetector, AprilTagPerception
+
+    config = AprilTagConfig.load()
+    camera = RenderedTagCamera(task, config, clock)
+    perception = AprilTagPerception(config, camera.intrinsics, detector=AprilTagDetector(config, camera.intrinsics))
+    return AprilTagLivePerception(camera, perception, task, rate_hz=1.0 / camera.period)
 
 
 _DEVICE_ENDPOINT = {Device.operator: "operator", Device.avatar: "avatar", Device.haptic: "haptic"}
@@ -175,8 +260,8 @@ class CentralController:
             self.log = RecommenderLogWriter(self.out / "recommender.jsonl", overwrite=overwrite)
         self.nudge = NudgeManager(recommender, self.nudge_config, base=self.base, log=self.log)
         self.recommender_name = recommender_name
-        self.perception = perception if perception is not None else SimulatedLivePerception(
-            self.task, np.random.default_rng([self.settings.seed, 11]))
+        self.perception = perception if perception is not None else make_perception(
+            self.settings.perception, self.task, clock, self.settings.seed)
         self.peg = self.task.active_peg
         self.tool_offset = float(self.task.grasp_height(self.peg))
         # supervisor inputs
@@ -344,13 +429,18 @@ class CentralController:
             self.log.note(self._t(), text, **fields)
 
     # -- distribution thread (f_dist) ------------------------------------------------------------------------
+    def perception_tick(self, now: float, due: int) -> None:
+        """The perception thread (camera rate): images or simulated detections -> tracker."""
+        T, _, _, grasped = self._avatar()
+        self.perception.update(self._t(), T, grasped)
+
     def distribution_tick(self, now: float, due: int) -> None:
         T, twist, wext, grasped = self._avatar()
+        poses = self.perception.object_poses(self._t())  # outside the lock: a camera frame may be in progress
+        data_age = self.perception.data_age(self._t())
         with self.lock:
             t = self._t()
             state = self.supervisor.state
-            self.perception.update(t, T, grasped)
-            poses = self.perception.object_poses(t)
             placed: tuple[str, ...] = ()
             depth = -10.0
             dist = 100.0
@@ -393,7 +483,7 @@ class CentralController:
                 "trial_done": bool(self.trial_done),
                 "decisions": int(self.nudge.decisions),
                 "fallbacks": int(self.nudge.fallbacks),
-                "data_age": float(min(self.perception.data_age(t), 1e7)),
+                "data_age": float(min(data_age, 1e7)),
             }
             self._status = status
             relay = (self._relay_clutch, self._relay_id)
@@ -448,7 +538,7 @@ class CentralController:
             return "approach"
         return "align" if above > 0.0 else "insert"
 
-    def _snapshot(self, t: float) -> Any:
+    def _snapshot(self, t: float, poses: dict[str, np.ndarray] | None = None) -> Any:
         T, twist, wext, _ = self._avatar()
         if T is None:
             return None
@@ -463,13 +553,16 @@ class CentralController:
         margin = float(aux.payload["workspace_margin"]) if aux is not None else 1.0
         return self.coordinator.snapshot(
             t, phase=self._phase(self.tool_point(T)), ee_pose=T, ee_twist=twist, handle_position=hp, handle_twist=ht,
-            handle_wrench=hw, handle_margin=margin, contact_wrench=wext, object_poses=self.perception.object_poses(t),
+            handle_wrench=hw, handle_margin=margin, contact_wrench=wext,
+            object_poses=self.perception.object_poses(t) if poses is None else poses,
             active=tuple(self.nudge.active), assist=self.assist, global_state=self.supervisor.state.value)
 
     def decision_tick(self, now: float, due: int) -> None:
+        poses = self.perception.object_poses(self._t())
+        data_age = self.perception.data_age(self._t())
         with self.lock:
             t = self._t()
-            snap = self._snapshot(t)
+            snap = self._snapshot(t, poses)
             if snap is None:
                 return
             if self._last_decision is not None and self.trial_active:
@@ -477,7 +570,7 @@ class CentralController:
                 self.events = []
             if self.log is not None and self.nudge.recommender is not None and not self.nudge.gated(snap):
                 self.log.input(t, snap)
-            n = self.nudge.decide(snap, self.perception.data_age(t))
+            n = self.nudge.decide(snap, data_age)
             if n is not None:
                 self._last_decision, self._last_decision_t = n, t
 
@@ -492,6 +585,8 @@ class CentralController:
             PeriodicLoop("central-distribution", self.nudge_config.distribution_rate_hz, self.distribution_tick, self.stop_event),
             PeriodicLoop("central-decision", self.nudge_config.decision_rate_hz, self.decision_tick, self.stop_event,
                          normal_scheduling=True),
+            PeriodicLoop("central-perception", float(getattr(self.perception, "rate_hz", 15.0)), self.perception_tick,
+                         self.stop_event, normal_scheduling=True),
         ]
         for th in self.threads:
             th.start()
@@ -527,6 +622,9 @@ class CentralController:
                 self.log.note(t, "central controller stopped", comms=self.endpoint.counters(),
                               threads={th.name: th.stats.summary() for th in self.threads})
                 self.log.close()
+        cam = getattr(self.perception, "camera", None)
+        if cam is not None and hasattr(cam, "close"):
+            cam.close()
         if self.out is not None:
             (self.out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True, default=str) + "\n")
         self.endpoint.close()

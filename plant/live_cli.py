@@ -114,6 +114,7 @@ def build_process(name: str, config: Any, *, out: str | None, clock: Any, overwr
 
 def run_process(name: str, config_path: str | None, out: str | None, epoch: float | None, overwrite: bool = False,
                 log_level: str = "INFO") -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering (AprilTag camera, head video) before mujoco loads
     from teleonudge.plant.live import LiveConfig, LogClock, configure_interpreter, install_signal_handlers
 
     _setup_logging(name, out, log_level)

@@ -170,10 +170,16 @@ class RenderedTagCamera:
         from . import scenes
         from .apriltag import PerceptionRenderer
 
+        from .apriltag import CameraIntrinsics
+
         self._mj = mujoco
         self.scene = scenes.build_insertion_scene(task, with_robot=False, tags=config.decals())
-        self.renderer = PerceptionRenderer(self.scene, width, height)
-        self.intrinsics = self.renderer.intrinsics
+        # the OpenGL context belongs to the thread that makes it: the renderer is created by the
+        # first grab(), in the thread that renders (the central's perception thread)
+        self._size = (width, height)
+        self._renderer_cls = PerceptionRenderer
+        self.renderer: Any = None
+        self.intrinsics = CameraIntrinsics.from_camera(self.scene.robot.perception_camera, width, height)
         m = self.scene.model
         j = int(m.body(task.active_peg).jntadr[0])
         self._qadr = int(m.jnt_qposadr[j])
@@ -196,12 +202,19 @@ class RenderedTagCamera:
             return None
         self._next = t + self.period
         with self._lock:
+            if self.renderer is None:
+                self.renderer = self._renderer_cls(self.scene, *self._size)
+                self._owner = threading.get_ident()
             self._mj.mj_kinematics(self.scene.model, self.scene.data)
             image = self.renderer.render()
         return image, t
 
     def close(self) -> None:
-        self.renderer.close()
+        """Release the renderer; its GL context can only be released by the thread that made
+        it (from any other thread it is left to the process exit)."""
+        if self.renderer is not None and getattr(self, "_owner", None) == threading.get_ident():
+            self.renderer.close()
+        self.renderer = None
 
 
 def make_perception(kind: str, task: Any, clock: LogClock, seed: int) -> Any:

@@ -123,6 +123,9 @@ class TaskCoordinator:
         #: where the parts started (the planner's pick positions; picks before a detection)
         self.layout = layout if layout is not None else getattr(task, "nominal_layout", lambda: None)()
         self._holes: dict[str, np.ndarray] | None = None
+        self._target_cache: dict[tuple[str, str | None], tuple[np.ndarray, np.ndarray]] = {}
+        self._place_cache: dict[str, np.ndarray] = {}
+        self._down = G.matrix_to_quat(top_down_rotation(0.0))  # pick-and-place TCP orientation
         if self.kind == "insertion":
             self._grasp_offset = task.grasp_height(task.active_peg)
         elif self.kind == "training":
@@ -150,30 +153,37 @@ class TaskCoordinator:
 
     def place_tool_position(self, part: str) -> np.ndarray:
         """TCP position [m] in {W} with ``part`` at its place pose."""
-        if self.kind == "training":
-            return np.array(self._slots[part], dtype=float)
-        return self.task.place_position(part)
+        hit = self._place_cache.get(part)
+        if hit is None:  # the assembled pose is fixed
+            hit = self._place_cache[part] = (np.array(self._slots[part], dtype=float) if self.kind == "training"
+                                             else np.asarray(self.task.place_position(part), dtype=float))
+        return hit.copy()
 
     def target_pose_of(self, part: str, grasped: str | None) -> tuple[np.ndarray, np.ndarray]:
         """(TCP pose (7,), tool point (3,)) of a part as the current target."""
         t = self.task
         if self.kind == "insertion":
-            peg = grasped or t.active_peg
-            mouth = t.hole_axis_pose(part)[:3, 3]
-            tip = mouth - [0.0, 0.0, t.receptacle.hole_depth]
-            tcp = tip + [0.0, 0.0, t.grasp_height(peg)]
-            R = top_down_rotation(t.receptacle.yaw)
-            return G.matrix_to_pose7(G.transform(R, tcp)), mouth
+            key = (part, grasped)
+            hit = self._target_cache.get(key)
+            if hit is None:  # static fixture: one computation per (hole, peg)
+                peg = grasped or t.active_peg
+                mouth = self._insertion_targets()[part]
+                tip = mouth - [0.0, 0.0, t.receptacle.hole_depth]
+                tcp = tip + [0.0, 0.0, t.grasp_height(peg)]
+                R = top_down_rotation(t.receptacle.yaw)
+                hit = self._target_cache[key] = (G.matrix_to_pose7(G.transform(R, tcp)), mouth)
+            return hit[0].copy(), hit[1].copy()
         if grasped == part:
             p = self.place_tool_position(part)
         else:
             p = self.pick_tool_position(part, self._poses.get(part))
-        return G.matrix_to_pose7(G.transform(top_down_rotation(0.0), p)), p
+        q = self._down
+        return np.concatenate([p, q]), p
 
     def insertion_depth(self, tool_point: np.ndarray, part: str) -> tuple[float, float]:
         """(depth below the hole mouth [m], distance from the hole axis [m]) of the tool point."""
-        mouth = self.task.hole_axis_pose(part)[:3, 3]
-        return float(mouth[2] - tool_point[2]), float(np.hypot(*(tool_point[:2] - mouth[:2])))
+        mouth = self._insertion_targets()[part]
+        return float(mouth[2] - tool_point[2]), math.hypot(float(tool_point[0] - mouth[0]), float(tool_point[1] - mouth[1]))
 
     # -- the update ----------------------------------------------------------------------------
     def update(self, t: float, tool_position: np.ndarray, tool_velocity: np.ndarray,

@@ -259,28 +259,48 @@ class FollowerDriver:
         self._grasp = self.GRASP_PHASE if self.GRASP_PHASE in names else None
         self._place = names[-1]
         self._tol = {p.name: p.tolerance for p in phases.phases}
+        k = min(self.model.n, 3)
+        self._offset = {p.name: np.array([float(v) for v in (*p.reference_offset, 0.0, 0.0, 0.0)[:k]]) for p in phases.phases}
         self._map_key: Any = None
+        self._map_R: Any = None
         self._M = np.eye(3)
+        self._assist_key: Any = None
+        self._assist_vec = np.zeros(4)
         self._phi_cache: dict[frozenset[Cue], np.ndarray] = {}
-        self._y = np.zeros(self.obs_model.ny)
         b = self.blocks
-        self._b_hp, self._b_rv, self._b_cf = b["handle_position"], b["robot_visual"], b["contact_force"]
-        self._b_d, self._b_al, self._b_fw, self._b_tw = b["distance"], b["alignment_linear"], b["force_warning"], b["torque_warning"]
         self._P = self.R_BH.T @ self.R_BH  # contact_force row: R_BH^T R_BH f_h (the model's axes)
+        self._rows = tuple(b[n].start for n in ("handle_position", "robot_visual", "contact_force", "distance",
+                                                  "alignment_linear", "force_warning", "torque_warning"))
+        widths = {n: b[n].stop - b[n].start for n in b}
+        if sum(widths.values()) != self.obs_model.ny or [widths[n] for n in ("handle_position", "robot_visual", "contact_force",
+                                                                              "distance", "alignment_linear", "force_warning",
+                                                                              "torque_warning")] != [3, 3, 3, 1, 2, 1, 1]:
+            raise ParameterError(f"observation rows {widths} are not the 3-DoF layout this driver builds")
 
     def _frame(self, obs: OperatorObservation) -> np.ndarray:
         """R_BH R_WH^T (cached per R_WH)."""
-        key = obs.R_WH.tobytes()
-        if key != self._map_key:
-            self._M = self.R_BH @ obs.R_WH.T
-            self._map_key = key
+        R = obs.R_WH
+        if R is not self._map_R:
+            key = R.tobytes()
+            if key != self._map_key:
+                self._M = self.R_BH @ R.T
+                self._map_key = key
+            self._map_R = R
         return self._M
 
     def to_model(self, obs: OperatorObservation, p: np.ndarray) -> np.ndarray:
         return self._frame(obs) @ (p - obs.tool_origin) + self.p_BH
 
     def theta(self, obs: OperatorObservation, target_m: np.ndarray) -> np.ndarray:
-        return self.model.theta(obs.assist, target_m)
+        """theta = (assist parameters, target) as :meth:`TeleopModel.theta` builds it."""
+        a = obs.assist
+        if a is not self._assist_key:
+            self._assist_vec = self.model.theta(a, np.zeros(self.model.n))[:4].copy()
+            self._assist_key = a
+        th = np.empty(4 + self.model.n)
+        th[:4] = self._assist_vec
+        th[4:] = target_m
+        return th
 
     def _phi(self, cues: frozenset[Cue]) -> np.ndarray:
         phi = self._phi_cache.get(cues)
@@ -317,28 +337,48 @@ class FollowerDriver:
 
     def observation_vector(self, obs: OperatorObservation, target_m: np.ndarray) -> np.ndarray:
         """y (ny,) without noise, rows as in the module docstring."""
-        y = self._y.copy()
-        y[self._b_hp] = obs.handle_position - obs.handle_origin
-        rel = self.to_model(obs, obs.tool_seen) - target_m
-        y[self._b_rv] = rel
+        rel = (self.to_model(obs, obs.tool_seen) - target_m).tolist()
         f_h = obs.R_WH.T @ obs.contact_wrench[:3]
-        y[self._b_cf] = self._P @ f_h
-        y[self._b_d] = math.sqrt(float(rel @ rel) + self.eps**2)
-        y[self._b_al] = rel[:2]
-        y[self._b_fw] = math.sqrt(float(f_h @ f_h) + 1e-6)
-        y[self._b_tw] = self.lever * math.sqrt(float(f_h[0] * f_h[0] + f_h[1] * f_h[1]) + 1e-6)
-        return y
+        f_m = (self._P @ f_h).tolist()
+        f0, f1, f2 = f_h.tolist()
+        hp = (obs.handle_position - obs.handle_origin).tolist()
+        r0, r1, r2 = rel
+        y = [0.0] * self.obs_model.ny
+        b = self._rows
+        for i in range(3):
+            y[b[0] + i] = hp[i]
+            y[b[1] + i] = rel[i]
+            y[b[2] + i] = f_m[i]
+        y[b[3]] = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2 + self.eps**2)
+        y[b[4]], y[b[4] + 1] = r0, r1
+        y[b[5]] = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2 + 1e-6)
+        y[b[6]] = self.lever * math.sqrt(f0 * f0 + f1 * f1 + 1e-6)
+        return np.array(y)
 
-    def _reached(self, phase: str, robot_m: np.ndarray, targets: Any) -> bool:
-        ref = self.truth.reference(phase, targets)
-        k = min(self.model.n, 3)
-        return float(np.linalg.norm((robot_m - ref)[:k])) <= self._tol[phase]
+    def _reached(self, phase: str, robot_m: np.ndarray, targets: Any, margin: float = 1.0) -> bool:
+        """Whether the robot is within ``margin`` times the phase's tolerance of its reference
+        (the ground truth's rule, in plain floats)."""
+        tgt = targets[self.phases[phase].target] if isinstance(targets, dict) else targets
+        off = self._offset[phase]
+        e2 = 0.0
+        for i in range(off.shape[0]):
+            e = float(robot_m[i]) - float(tgt[i]) - float(off[i])
+            e2 += e * e
+        tol = self._tol[phase] * margin
+        return e2 <= tol * tol
+
+    def _truth_update(self, robot_m: np.ndarray, targets: Any, t: float) -> str:
+        """:meth:`GroundTruthPhases.update`, called only near the phase's reference (it decides)."""
+        truth = self.truth
+        if truth.done or not self._reached(truth.current, robot_m, targets, 1.0 + 1e-6):
+            return truth.current
+        return truth.update(robot_m, targets, t)
 
     def _advance_phase(self, obs: OperatorObservation, robot_m: np.ndarray, targets: Any) -> str:
         """Ground-truth phase progress with the gripper in the loop (pick and place)."""
         truth = self.truth
         if obs.targets is None:
-            return truth.update(robot_m, targets, obs.t)
+            return self._truth_update(robot_m, targets, obs.t)
         if obs.part != self.part:  # the coordinator moved on to the next part: start over
             self.truth = truth = self._truth_cls(self.phases, self.model)
             self.part, self.part_done = obs.part, False
@@ -352,7 +392,7 @@ class FollowerDriver:
                 self.grip_closed = False  # release; wait at the place pose for the next part
                 self.part_done = True
             return cur
-        return truth.update(robot_m, targets, obs.t)
+        return self._truth_update(robot_m, targets, obs.t)
 
     def act(self, obs: OperatorObservation) -> np.ndarray:
         if self.follower is None:

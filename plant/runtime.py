@@ -331,6 +331,11 @@ class LockstepRuntime:
         self._head_qadr = (int(hq[0]), int(hq[1])) if len(hq) == 2 else None
         self._cam_xpos = d.cam_xpos[self.plant._camera_id] if self.plant._camera_id >= 0 else None
         self._gripper_act = self.scene.gripper_act
+        # head torque straight into the actuator controls (HeadController clips them to the drive
+        # limits and raises on NaN input, so MujocoPlant.set_head_torque's checks would be redundant)
+        self._ctrl = d.ctrl
+        ha = self.plant._head_act
+        self._head_act = (int(ha[0]), int(ha[1])) if len(ha) == 2 else None
         self._grip_open = float(self.robot.gripper.max_width)
         self._m = m
         # bookkeeping
@@ -562,7 +567,7 @@ class LockstepRuntime:
         want = bool(getattr(self.operator, "grip_closed", self.grip_closed))
         if want != self.grip_closed:
             self.grip_closed = want
-            self.plant.data.ctrl[self._gripper_act] = 0.0 if want else self._grip_open
+            self.plant.set_gripper(0.0 if want else self._grip_open)
             if self.logs:
                 self.logs.recommender.note(self.time, "gripper closed" if want else "gripper opened")
         held = None
@@ -693,7 +698,10 @@ class LockstepRuntime:
         cmd = self.head.update(q, self.time)
         self._head_cmd = cmd
         self._hmd = (yaw, pitch)
-        self.plant.set_head_torque(np.array(cmd.torque))
+        tau = cmd.torque
+        ctrl, act = self._ctrl, self._head_act
+        ctrl[act[0]] = tau[0]
+        ctrl[act[1]] = tau[1]
         if self.fast_logs:
             self.recorder.set_head(cmd.qdot, cmd.q_ref, cmd.q_goal, cmd.torque, cmd.stiffness, self._hmd, cmd.reference_held)
 

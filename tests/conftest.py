@@ -7,13 +7,22 @@ a full ``pytest -m slow`` runs them all.
 
 from __future__ import annotations
 
+import ctypes.util
 import datetime
 import os
 import random
-
-import pytest
 import sys
 from pathlib import Path
+
+import pytest
+
+# Offscreen rendering for the camera/video tests: pick a headless GL backend that exists before
+# mujoco is first imported (MUJOCO_GL is read at import); an explicit setting wins.
+if "MUJOCO_GL" not in os.environ:
+    for backend, lib in (("egl", "EGL"), ("osmesa", "OSMesa")):
+        if ctypes.util.find_library(lib):
+            os.environ["MUJOCO_GL"] = backend
+            break
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

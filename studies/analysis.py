@@ -104,6 +104,8 @@ def cells_table(df: Any, workload: str) -> Any:
 
 def verdict(metric: str, low: float, high: float, n: int) -> str:
     """Plain-language reading of a 95% interval of (mode - reference)."""
+    if n == 0:
+        return "not measured"
     if n < 2 or not (np.isfinite(low) and np.isfinite(high)):
         return "too few paired participants for an interval"
     lower_better = LOWER_IS_BETTER.get(metric, True)

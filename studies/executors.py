@@ -117,8 +117,17 @@ def run_unit(unit: WorkUnit, context: Any) -> list[tuple[dict[str, Any], bytes]]
             for s, d in zip(summaries, dirs):
                 out.append((s, _pack(d)))
             return out
+        if unit.engine == "plant":
+            from .plant_level import run_plant_trial
+
+            ctx, duration = context
+            for i, job in enumerate(unit.jobs):
+                d = Path(scratch) / f"t{i}"
+                s = run_plant_trial(dataclasses.replace(job, out=str(d)), ctx, duration)
+                out.append((s, _pack(d)))
+            return out
         if unit.engine != "exact":
-            raise ParameterError(f"engine = {unit.engine!r} must be 'exact' or 'batched'")
+            raise ParameterError(f"engine = {unit.engine!r} must be 'exact', 'batched' or 'plant'")
         for i, job in enumerate(unit.jobs):
             d = Path(scratch) / f"t{i}"
             s = run_model_trial(dataclasses.replace(job, out=str(d)), context)
@@ -175,8 +184,8 @@ class Progress:
 
 
 def _units(jobs: Sequence[Any], engine: str, batch_size: int) -> list[WorkUnit]:
-    if engine == "exact":
-        return [WorkUnit((j,), "exact") for j in jobs]
+    if engine in ("exact", "plant"):
+        return [WorkUnit((j,), engine) for j in jobs]
     units: list[WorkUnit] = []
     groups: dict[tuple, list[Any]] = {}
     for j in jobs:

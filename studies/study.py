@@ -228,7 +228,7 @@ def run_study(config: StudyConfig, root: str | Path, executor: Any, analyze: boo
     if config.plant.trials and max_trials is None:
         from .plant_level import run_plant_sample
 
-        out["plant"] = run_plant_sample(config, people, root)
+        out["plant"] = run_plant_sample(config, people, root, executor)
     if analyze and max_trials is None:
         from .analysis import analyze_study
 

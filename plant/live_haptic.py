@@ -28,7 +28,6 @@ It pushes the handle only while the device is engaged (as in the lockstep runtim
 from __future__ import annotations
 
 import math
-import threading
 import time
 from pathlib import Path
 from typing import Any, Protocol

@@ -74,8 +74,8 @@ def is_subsequence(wanted: list[str], seq: list[str]) -> bool:
 
 def check_run(out: Path, summary: dict, duration: float) -> dict:
     """What every complete run must show; returns the parsed pieces."""
-    assert summary["reason"] == "operator console finished", summary["reason"]
-    assert all(c == 0 for c in summary["exit_codes"].values()), summary["exit_codes"]
+    assert summary["reason"] == "operator console finished", (summary["reason"], explain(out))
+    assert all(c == 0 for c in summary["exit_codes"].values()), (summary["exit_codes"], explain(out))
     recs = read_recommender_log(out / "recommender.jsonl")
     path = supervisor_path(recs)
     assert is_subsequence(["handshake", "awaiting_engagement", "engaged", "home", "awaiting_engagement", "stop"], path), explain(out)

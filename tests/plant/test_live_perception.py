@@ -8,24 +8,11 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported
-
 import numpy as np
 import pytest
 
-from teleonudge.models import geometry as G
 from teleonudge.models.tasks import InsertionTask
-from teleonudge.plant.live import LogClock
-from teleonudge.plant.live_central import SimulatedLivePerception, held_peg_transform, make_perception
-
-
-class StepClock(LogClock):
-    def __init__(self) -> None:
-        super().__init__()
-        self.now = 0.0
-
-    def t(self) -> float:
-        return self.now
+from teleonudge.plant.live_central import SimulatedLivePerception, held_peg_transform
 
 
 def test_simulated_perception_sees_the_held_peg_where_the_tcp_carries_it():
@@ -48,39 +35,53 @@ def test_simulated_perception_sees_the_held_peg_where_the_tcp_carries_it():
     assert per.data_age(59 / 15.0) < 0.2  # the receptacle is still fresh
 
 
-@pytest.fixture(scope="module")
-def apriltag_ready():
+APRILTAG_CHECK = """
+import json, numpy as np
+from teleonudge.models.tasks import InsertionTask
+from teleonudge.plant.live import LogClock
+from teleonudge.plant.live_central import held_peg_transform, make_perception
+
+class StepClock(LogClock):
+    now = 0.0
+    def t(self):
+        return self.now
+
+task = InsertionTask.from_config()
+clock = StepClock()
+per = make_perception("apriltag", task, clock, 0)
+T_tcp = task.start_tcp_pose(task.active_peg)
+T_tcp[:3, 3] += [0.02, 0.01, -0.02]
+for k in range(6):
+    clock.now = k * 0.1
+    per.update(clock.now, T_tcp, True)
+poses = per.object_poses(clock.now)
+truth = T_tcp @ held_peg_transform(task)
+peg = poses[task.active_peg]
+per.camera.close()
+print(json.dumps({"frames": per.frames, "calibrated": per.perception.calibrated,
+                  "err_mm": 1e3 * float(np.linalg.norm(peg[:3] - truth[:3, 3])),
+                  "deg": float(np.degrees(G.quat_angle(peg[3:], G.matrix_to_quat(truth[:3, :3])))),
+                  "pegs": sorted(n for n in poses if n.startswith("peg_"))}))
+"""
+
+
+def test_apriltag_perception_on_rendered_frames_tracks_the_held_peg():
+    """In a fresh interpreter (the offscreen GL must be chosen before mujoco is first imported,
+    which other test modules may already have done here)."""
+    import json
+    import subprocess
+    import sys
+
     pytest.importorskip("pupil_apriltags", reason="needs the hardware extra (pupil-apriltags)")
-    import mujoco
-
-    try:
-        mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 16, 16).close()
-    except Exception as exc:  # noqa: BLE001
-        pytest.skip(f"no offscreen OpenGL (MUJOCO_GL=egl or osmesa): {exc}")
-
-
-def test_apriltag_perception_on_rendered_frames_tracks_the_held_peg(apriltag_ready):
-    task = InsertionTask.from_config()
-    clock = StepClock()
-    per = make_perception("apriltag", task, clock, 0)
-    try:
-        T_tcp = task.start_tcp_pose(task.active_peg)
-        T_tcp[:3, 3] += [0.02, 0.01, -0.02]
-        for k in range(6):
-            clock.now = k * 0.1
-            per.update(clock.now, T_tcp, True)
-        assert per.frames >= 5
-        assert per.perception.calibrated  # T_WC from the reference tags
-        poses = per.object_poses(clock.now)
-        truth = T_tcp @ held_peg_transform(task)
-        peg = poses[task.active_peg]
-        err_mm = 1e3 * np.linalg.norm(peg[:3] - truth[:3, 3])
-        ang = np.degrees(G.quat_angle(peg[3:], G.matrix_to_quat(truth[:3, :3])))
-        print(f"held peg from rendered 640x360 frames: {err_mm:.2f} mm, {ang:.2f} deg")
-        # 640x360 frames (half the thesis camera): within 3 mm and 2 deg of where it was placed
-        # (the apriltag tests bound the pipeline at 1.5 mm at 1280x720)
-        assert err_mm < 3.0 and ang < 2.0
-        # the pegs in the rack are seen too
-        assert len([n for n in poses if n.startswith("peg_")]) == 3
-    finally:
-        per.camera.close()
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    proc = subprocess.run([sys.executable, "-c", APRILTAG_CHECK], capture_output=True, text=True, env=env, timeout=300)
+    if proc.returncode != 0 and ("OpenGL" in proc.stderr or "EGL" in proc.stderr or "mjr_makeContext" in proc.stderr):
+        pytest.skip(f"no offscreen OpenGL (MUJOCO_GL=egl or osmesa): {proc.stderr[-300:]}")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    print(f"held peg from rendered 640x360 frames: {r['err_mm']:.2f} mm, {r['deg']:.2f} deg")
+    assert r["frames"] >= 5 and r["calibrated"]  # T_WC from the reference tags
+    # 640x360 frames (half the thesis camera): within 3 mm and 2 deg of where it was placed (the
+    # apriltag tests bound the pipeline at 1.5 mm at 1280x720)
+    assert r["err_mm"] < 3.0 and r["deg"] < 2.0
+    assert r["pegs"] == ["peg_large", "peg_medium", "peg_small"]  # the rack's pegs are seen too

@@ -5,7 +5,17 @@ processes and the central controller as separate OS processes that talk MsgPack 
 This module holds what every live process shares; the processes themselves are in
 :mod:`~teleonudge.plant.live_avatar`, :mod:`~teleonudge.plant.live_haptic`,
 :mod:`~teleonudge.plant.live_central` and :mod:`~teleonudge.plant.live_console`, the launcher
-(``teleonudge live``) in :mod:`~teleonudge.plant.live_launch`.
+(``teleonudge live``, ``teleonudge device NAME``) in :mod:`~teleonudge.plant.live_cli`, the
+hardware backends in :mod:`~teleonudge.plant.hardware_franka` and
+:mod:`~teleonudge.plant.hardware_sigma`. Configuration: ``configs/plant/live.toml`` (and the
+lab example ``lab.toml``); the topology and the shared HMAC key are the comms layer's
+(``configs/plant/comms.toml``; ``python -m teleonudge.plant.comms keygen PATH``).
+
+**Scheduling.** On a shared or loaded machine a process that is not scheduled for 100 ms
+looks dead to its peers (the watchdogs are 100 ms). ``live.process_priority`` runs every
+thread of a live process with SCHED_RR (threads inherit it), except the CPU-heavy ones that
+are not latency-critical (the simulated operator, the recommender, perception), which drop
+back to normal scheduling so they cannot hold a core for whole round-robin quanta.
 
 **Three threads per device (3.1.1).** :class:`LiveDevice` runs a *state* thread at 100 Hz
 (the device's :class:`~teleonudge.plant.state_machines.DeviceStateMachine`, local safety,

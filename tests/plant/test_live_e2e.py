@@ -216,3 +216,33 @@ def summary_epoch(out: Path) -> float:
 
 
 _ = os
+
+
+def test_ctrl_c_stops_the_whole_set_safely_and_flushes_the_logs(tmp_path, teleonudge_cmd):
+    """``teleonudge live`` in its own process group, interrupted like a terminal's Ctrl-C (SIGINT
+    to the whole group) while engaged: every process exits 0, the central controller
+    broadcasts stop and ends the trial ("shutdown"), every log parses to its last line."""
+    cfg = live_config(tmp_path, "[central]\ntrial_duration = 600.0\n[operator]\nstatus_interval_s = 5.0\n")
+    out = tmp_path / "run"
+    proc = subprocess.Popen([*teleonudge_cmd, "live", "--config", str(cfg), "--out", str(out), "--timeout", "300"],
+                            start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert _wait_for(out / "recommender.jsonl", '"to":"engaged"', 120.0), "never engaged"
+        time.sleep(2.0)
+        os.killpg(proc.pid, signal.SIGINT)  # what the terminal does on Ctrl-C
+        text, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 0, text[-3000:]
+    assert "interrupted" in text
+    summary = json.loads((out / "live_summary.json").read_text())
+    assert all(c == 0 for c in summary["exit_codes"].values()), summary["exit_codes"]
+    recs = read_recommender_log(out / "recommender.jsonl")
+    end = [r for r in recs if r["kind"] == "trial" and r["event"] == "end"]
+    assert end and end[0]["end_reason"] == "shutdown"
+    assert supervisor_path(recs)[-1] == "stop"
+    for name, schema in (("arm", ARM_SCHEMA), ("head", HEAD_SCHEMA), ("haptic", HAPTIC_SCHEMA)):
+        df = read_sensor_log(out / f"{name}.csv", schema)
+        assert not df.attrs["torn_tail"] and len(df) > 100  # closed cleanly: no partial last line
+    assert summary["avatar"]["final_state"] in ("standby", "stop", "idle")

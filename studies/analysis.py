@@ -209,6 +209,8 @@ def _mode_table(cells: Any, task: str, arm: str, order: Sequence[str], labels: d
 def analyze(logdir: str | Path, out: str | Path, study: dict | None = None, config: MetricsConfig | None = None) -> dict[str, Any]:
     """Analyse every trial under ``logdir`` into ``out`` (metrics.csv, cells.csv, effects.csv,
     arms.csv, figures/, report.md); returns the paths and the headline numbers."""
+    if not Path(logdir).is_dir():
+        raise FileNotFoundError(f"log directory not found: {str(logdir)!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     figdir = out / "figures"
@@ -313,7 +315,10 @@ def _report(df: Any, data: Any, cells: Any, effects: Any, armcmp: Any, corr: dic
           "it did not measure. Differences are paired over participants (mode minus reference, or arm B minus arm A) "
           "with 95% Student-t intervals and Cohen's d_z; a difference is called better or worse only when its interval "
           "excludes zero.", ""]
-    if not is_tlx:
+    if is_tlx:
+        L += ["**Workload.** NASA-TLX ratings were found next to the logs; workload is the raw NASA-TLX total (the mean "
+              "of the six items, 0-100; 6.1.3), joined to the trials by operator id and running trial index.", ""]
+    else:
         L += [f"**Workload.** No NASA-TLX file was found, so workload is the *{WORKLOAD_PROXY_LABEL}*: a model quantity "
               "computed from the simulated participant's effort, belief uncertainty, cue load and time use. It is not a "
               "NASA-TLX score and is not comparable with the thesis's TLX values.", ""]

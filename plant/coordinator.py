@@ -194,7 +194,11 @@ class TaskCoordinator:
         prev_target, prev_placed = st.target, st.placed
         placed = set(st.placed) | set(placed_events)
         if self.kind != "insertion":
-            placed |= self._placed_from_perception(object_poses, grasped)
+            # perception is the truth for what it sees: a part seen at its place is placed, one
+            # seen elsewhere (knocked out, carried away) is not; unseen parts keep their status
+            seen_placed = self._placed_from_perception(object_poses, grasped)
+            seen = {n for n in object_poses if n in self.task.parts}
+            placed = (placed - (seen - seen_placed) - ({grasped} if grasped else set())) | seen_placed
         st.placed = frozenset(placed)
         st.grasped = grasped
         remaining = [p for p in self.task.parts if p not in placed]
@@ -251,6 +255,12 @@ class TaskCoordinator:
         st.placed_changed = st.placed != prev_placed
         st.t = t
         return st
+
+    def planner(self) -> Any:
+        """The sequence planner of a pick-and-place task (over the trial's layout)."""
+        if self.kind == "insertion":
+            raise ParameterError("the insertion task has no sequence planner (one peg at a time)")
+        return self._get_planner()
 
     def _get_planner(self) -> Any:
         if self._planner is None:

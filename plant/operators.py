@@ -51,7 +51,8 @@ import numpy as np
 from teleonudge.models.config import ParameterError, require_positive
 from teleonudge.models.vocabulary import AssistParams, Cue
 
-__all__ = ["OperatorObservation", "Operator", "ScriptedOperator", "FollowerDriver", "operator_model_params", "plant_phases"]
+__all__ = ["OperatorObservation", "Operator", "ScriptedOperator", "FollowerDriver", "ClutchHabit", "operator_model_params",
+           "plant_phases"]
 
 
 class OperatorObservation(NamedTuple):
@@ -72,6 +73,7 @@ class OperatorObservation(NamedTuple):
     targets: dict[str, np.ndarray] | None = None  # pick-and-place: {"pick": (3,), "place": (3,)} tool points in {W}
     part: str | None = None  # the part the targets belong to (the coordinator's active target)
     grasped: bool = False  # a part is held in the gripper (both fingers on it)
+    handle_margin: float = 1.0  # [-] 1 at the device centre, 0 at its workspace limit
 
 
 class Operator(Protocol):
@@ -175,11 +177,13 @@ def plant_phases(phases: Any, lift_height: float, transport_height: float) -> An
     it straight up before moving sideways (shafts stand in holders), and arriving above the
     place high enough to clear what is already assembled (a gear goes over its shaft's top).
     Returns a :class:`~teleonudge.follower.lqg.TaskPhases` ``approach.. -> grasp -> lift ->
-    transport -> place``: ``grasp`` is the last phase at the pick pose (zero offset; else a copy
-    of the last pick phase with zero offset), ``lift`` a copy of the first phase at
+    transport -> place -> retreat``: ``grasp`` is the last phase at the pick pose (zero offset;
+    else a copy of the last pick phase with zero offset), ``lift`` a copy of the first phase at
     ``lift_height`` [m] above the pick, ``transport`` the phase above the place with its height
-    raised to at least ``transport_height`` [m] (else a copy of ``lift`` above the place), and
-    ``place`` the phase at the place pose. Weights and tolerances are copied, never invented."""
+    raised to at least ``transport_height`` [m] (else a copy of ``lift`` above the place),
+    ``place`` the phase at the place pose and ``retreat`` ``lift_height`` straight up from it
+    (after the release: the open fingers must not drag the part along). Weights and tolerances
+    are copied, never invented."""
     from teleonudge.follower.lqg import TaskPhases
 
     specs = list(phases.phases)
@@ -208,7 +212,8 @@ def plant_phases(phases: Any, lift_height: float, transport_height: float) -> An
         off = list(above.reference_offset) + [0.0] * (3 - len(above.reference_offset))
         off[2] = max(off[2], float(transport_height))
         transport = rep(above, reference_offset=tuple(off))
-    out = [*approach, grasp, lift, transport, place]
+    retreat = rep(lift, name="retreat", target="place")
+    out = [*approach, grasp, lift, transport, place, retreat]
     seen: set[str] = set()
     for i, p in enumerate(out):  # unique names (a config phase may already be called "lift")
         name = p.name
@@ -219,14 +224,48 @@ def plant_phases(phases: Any, lift_height: float, transport_height: float) -> An
     return TaskPhases(task=phases.task, phases=tuple(out), uncertainty=phases.uncertainty)
 
 
+@dataclasses.dataclass(frozen=True)
+class ClutchHabit:
+    """How the simulated operator uses the clutch (the follower model has none): press it when
+    the handle is within ``press_margin`` of the device's workspace limit while the phase's
+    reference is still farther than ``min_error`` [m] away; with the clutch held, pull the
+    handle back to the device centre (a PD hand: ``stiffness`` [N/m], damping from
+    ``damping_ratio`` and the handle mass); release within ``release_radius`` [m] of the
+    centre and below ``release_speed`` [m/s]. ``enabled = false``: never clutch."""
+
+    enabled: bool = True
+    press_margin: float = 0.15  # [-] (1 - r/R, 1 - |z|/H)
+    min_error: float = 0.02  # [m]
+    stiffness: float = 150.0  # [N/m]
+    damping_ratio: float = 1.0  # [-]
+    release_radius: float = 0.01  # [m]
+    release_speed: float = 0.02  # [m/s]
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ParameterError(f"clutch.enabled must be true or false, got {self.enabled!r}")
+        if not 0.0 < self.press_margin < 1.0:
+            raise ParameterError(f"clutch.press_margin = {self.press_margin} must be in (0, 1)")
+        for name in ("min_error", "stiffness", "damping_ratio", "release_radius", "release_speed"):
+            require_positive(f"clutch.{name}", getattr(self, name))
+
+
 class FollowerDriver:
-    """The follower operator (module docstring) behind the :class:`Operator` protocol."""
+    """The follower operator (module docstring) behind the :class:`Operator` protocol.
+
+    **Clutch** (:class:`ClutchHabit`): long pick-and-place moves exceed the sigma.7's workspace
+    at the configured scaling, so the driver clutches — holds the clutch
+    (:attr:`clutch_pressed`), re-centres the handle, releases — and, once the mapping is
+    re-anchored, starts a fresh belief at the resting state (the phase progress is kept): the
+    follower model itself knows no clutch."""
 
     #: the gripper is closed once the grasp phase's reference is reached, opened at the place's
-    GRASP_PHASE, PLACE_PHASE = "grasp", "place"
+    GRASP_PHASE, PLACE_PHASE, RETREAT_PHASE = "grasp", "place", "retreat"
+    #: [s] a released part that is still the coordinator's target is picked again after this
+    RETRY_AFTER = 1.0
 
     def __init__(self, params: Any, phases: Any, gains: Any, operator_params: Any, rng: np.random.Generator,
-                 observation_params: Any = None) -> None:
+                 observation_params: Any = None, clutch: ClutchHabit | None = None, handle_mass: float = 0.5) -> None:
         from teleonudge.follower.operator import GroundTruthPhases
         from teleonudge.models.observation import ObservationModel
         from teleonudge.models.teleop import TeleopModel
@@ -253,11 +292,22 @@ class FollowerDriver:
         self.last_force = np.zeros(3)
         #: pick-and-place: the gripper command (True = squeeze)
         self.grip_closed = False
+        #: the clutch button (ClutchHabit)
+        self.clutch_pressed = False
+        self.clutch = clutch or ClutchHabit(enabled=False)
+        require_positive("handle_mass", handle_mass)
+        self._clutch_damping = 2.0 * self.clutch.damping_ratio * math.sqrt(self.clutch.stiffness * handle_mass)  # [N s/m]
+        self._rebelieve = False
+        self.clutch_cycles = 0
+        self._released_at: float | None = None
+        self.retries = 0
         self.part: str | None = None
         self.part_done = False
         names = phases.names
         self._grasp = self.GRASP_PHASE if self.GRASP_PHASE in names else None
-        self._place = names[-1]
+        self._retreat = names[-1] if names[-1] == self.RETREAT_PHASE else None
+        self._place = names[-2] if self._retreat else names[-1]
+        self._retreat_targets: dict[str, np.ndarray] | None = None
         self._tol = {p.name: p.tolerance for p in phases.phases}
         k = min(self.model.n, 3)
         self._offset = {p.name: np.array([float(v) for v in (*p.reference_offset, 0.0, 0.0, 0.0)[:k]]) for p in phases.phases}
@@ -325,7 +375,11 @@ class FollowerDriver:
                                          self._phi(frozenset(obs.cues)))
         self.part = obs.part
         self.part_done = False
+        self._released_at = None
+        self._retreat_targets = None
         self.grip_closed = bool(obs.grasped)
+        self.clutch_pressed = False
+        self._rebelieve = False
 
     @property
     def done(self) -> bool:
@@ -374,32 +428,92 @@ class FollowerDriver:
             return truth.current
         return truth.update(robot_m, targets, t)
 
-    def _advance_phase(self, obs: OperatorObservation, robot_m: np.ndarray, targets: Any) -> str:
-        """Ground-truth phase progress with the gripper in the loop (pick and place)."""
+    def _advance_phase(self, obs: OperatorObservation, robot_m: np.ndarray, targets: Any) -> tuple[str, Any]:
+        """Ground-truth phase progress with the gripper in the loop (pick and place); returns
+        the phase in force and the targets its reference refers to."""
         truth = self.truth
         if obs.targets is None:
-            return self._truth_update(robot_m, targets, obs.t)
+            return self._truth_update(robot_m, targets, obs.t), targets
+        cur = truth.current
+        if cur == self._retreat and self._retreat_targets is not None:
+            # after the release: straight up from where the part was put down, whatever comes next
+            held = self._retreat_targets
+            if not self._reached(cur, robot_m, held):
+                return cur, held
+            self._retreat_targets = None
+            self.part_done = True
         if obs.part != self.part:  # the coordinator moved on to the next part: start over
             self.truth = truth = self._truth_cls(self.phases, self.model)
-            self.part, self.part_done = obs.part, False
+            self.part, self.part_done, self._released_at = obs.part, False, None
+        elif self.part_done and not obs.grasped:
+            if self._released_at is None:
+                self._released_at = obs.t
+            elif obs.t - self._released_at >= self.RETRY_AFTER:
+                # released, yet still the target (not placed: fell, missed the seat): pick it again
+                self.truth = truth = self._truth_cls(self.phases, self.model)
+                self.part_done, self._released_at = False, None
+                self.retries += 1
         cur = truth.current
         if cur == self._grasp and not obs.grasped:
             if self._reached(cur, robot_m, targets):
                 self.grip_closed = True  # squeeze; stay until both fingers hold the part
-            return cur
+            return cur, targets
         if cur == self._place:
             if self._reached(cur, robot_m, targets) and obs.grasped:
-                self.grip_closed = False  # release; wait at the place pose for the next part
-                self.part_done = True
-            return cur
-        return self._truth_update(robot_m, targets, obs.t)
+                self.grip_closed = False  # release, then retreat
+                self._retreat_targets = dict(targets)
+                truth.update(robot_m, targets, obs.t)
+                return truth.current, self._retreat_targets
+            return cur, targets
+        if cur == self._retreat:  # retreat reached (or nothing held): wait for the next part
+            self.part_done = True
+            return cur, self._retreat_targets or targets
+        return self._truth_update(robot_m, targets, obs.t), targets
+
+    def _restart_belief(self, obs: OperatorObservation, targets: Any) -> None:
+        """A fresh belief at the resting state after a clutch re-anchoring (phases kept)."""
+        from teleonudge.follower.operator import FollowerOperator
+
+        goal = self.truth.target_for(self.truth.current, targets)
+        th = self.theta(obs, goal)
+        x0 = self.model.rest_state(th, obs.handle_position - obs.handle_origin)
+        self.follower = FollowerOperator(self.model, self.obs_model, self.gains, self.operator_params, self.rng, x0, th,
+                                         self._phi(frozenset(obs.cues)))
+
+    def _clutch_step(self, obs: OperatorObservation, robot_m: np.ndarray, targets: Any, phase: str) -> np.ndarray | None:
+        """The clutch habit: the hand's force while clutching, else None (the follower acts)."""
+        c = self.clutch
+        if not c.enabled:
+            return None
+        if self.clutch_pressed:
+            h = obs.handle_position
+            v = obs.handle_velocity
+            if float(h @ h) <= c.release_radius**2 and float(v @ v) <= c.release_speed**2:
+                self.clutch_pressed = False  # released: the runtime re-anchors the mapping
+                self._rebelieve = True
+                return np.zeros(6)
+            out = np.zeros(6)
+            out[:3] = -c.stiffness * h - self._clutch_damping * v
+            return out
+        if obs.handle_margin < c.press_margin and not self._reached(phase, robot_m, targets, c.min_error / self._tol[phase]):
+            self.clutch_pressed = True
+            self.clutch_cycles += 1
+            return np.zeros(6)
+        return None
 
     def act(self, obs: OperatorObservation) -> np.ndarray:
         if self.follower is None:
             self.reset(obs)
         targets = self._targets_m(obs)
         robot_m = self.to_model(obs, obs.tool_true)
-        phase = self._advance_phase(obs, robot_m, targets)
+        if self._rebelieve:
+            self._rebelieve = False
+            self._restart_belief(obs, targets)
+        phase, targets = self._advance_phase(obs, robot_m, targets)
+        hand = self._clutch_step(obs, robot_m, targets, phase)
+        if hand is not None:
+            self.last_force = hand[:3].copy()
+            return hand
         goal = self.truth.target_for(phase, targets)
         th = self.theta(obs, goal)
         phi = self._phi(frozenset(obs.cues))

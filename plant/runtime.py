@@ -69,7 +69,7 @@ from .coordinator import CoordinatorConfig, TaskCoordinator
 from .device import D_P, D_Q, D_V, D_W, DeviceConfig
 from .haptic import HapticConfig, HapticGains
 from .nudge import NudgeConfig, NudgeManager
-from .operators import FollowerDriver, OperatorObservation, ScriptedOperator, ScriptedPath, operator_model_params, plant_phases
+from .operators import ClutchHabit, FollowerDriver, OperatorObservation, ScriptedOperator, ScriptedPath, operator_model_params, plant_phases
 from .teleop import (
     A_EFFORT,
     A_EFFORT_SQ,
@@ -156,6 +156,8 @@ class FollowerSetup:
     workspace_grid: tuple[float, ...] = (1.0, 1.5, 2.0)
     lift_height: float = 0.05  # [m] straight up from the pick pose after the grasp
     transport_height: float = 0.10  # [m] above the place pose before placing (clears the shafts)
+    clutch: ClutchHabit = ClutchHabit()  # how the simulated operator clutches ...
+    clutch_tasks: tuple[str, ...] = ("gearbox", "training")  # ... in these tasks (long moves)
 
     def __post_init__(self) -> None:
         require_positive("follower.dt", self.dt)
@@ -364,8 +366,9 @@ class LockstepRuntime:
         self._pending_commands: list[str] = []
         self._home_requested = False
         self._was_home = False
-        self._resume_pending = False
+        self._resuming = False
         self._clutch_seen = 0
+        self._event_clutch = False
         self._tool0: np.ndarray | None = None
         self.wall_time = 0.0
         self._started = False
@@ -401,7 +404,8 @@ class LockstepRuntime:
         grid = [self.base.replace(guidance_scale=g, workspace_scale=w) for g in setup.guidance_grid for w in setup.workspace_grid]
         gains = derive_gains(params, phases, grid)
         return FollowerDriver(params, phases, gains, OperatorParams.from_config() if _packaged("follower/operator") else OperatorParams(),
-                              rng, ObservationParams.from_config())
+                              rng, ObservationParams.from_config(),
+                              clutch=setup.clutch if self.spec.task in setup.clutch_tasks else None, handle_mass=dc.mass)
 
     # -- observations ------------------------------------------------------------------------------
     def tool_point(self) -> np.ndarray:
@@ -440,7 +444,13 @@ class LockstepRuntime:
             handle_origin=self.core.mapping[0:3].copy(), tool_seen=self._tool_seen(), tool_true=self.tool_point(),
             tool_origin=self._tool_origin(), target=None if target is None else np.asarray(target, dtype=float),
             contact_wrench=self.core.fb_delayed[7:13].copy(), R_WH=self.R_WH, assist=self.assist, cues=self.cues,
-            targets=targets, part=st.target if self.pick_and_place else self.peg, grasped=self.grasped is not None)
+            targets=targets, part=st.target if self.pick_and_place else self.peg, grasped=self.grasped is not None,
+            handle_margin=self._handle_margin())
+
+    def _handle_margin(self) -> float:
+        """1 at the device centre, 0 at its workspace limit (radius or height)."""
+        h, dc = self.core.handle, self.device_config
+        return min(1.0 - math.hypot(h[0], h[1]) / dc.workspace_radius, 1.0 - abs(h[2]) / dc.workspace_half_height)
 
     @property
     def time(self) -> float:
@@ -474,7 +484,8 @@ class LockstepRuntime:
             name = self.scripted[self.events_done][1]
             self.events_done += 1
             if name in ("clutch_on", "clutch_off"):
-                self.core.set_clutch(name == "clutch_on")
+                self._event_clutch = name == "clutch_on"
+                self.core.set_clutch(self._event_clutch)
                 if self.logs:
                     self.logs.recommender.note(self.time, f"clutch {'pressed' if name == 'clutch_on' else 'released'}")
             else:
@@ -517,13 +528,17 @@ class LockstepRuntime:
                 for r in m.pop_records():
                     rec.transition(r)
         self.recorder.set_codes(new.code, av.state.code, ha.state.code)
+        if new is GS.engaged and g is GS.pause:
+            self._resuming = True
         mode = self._mode_of.get(new, MODE_HOLD)
         if mode == MODE_ENGAGED and not (av.state.value == "engaged" and ha.state.value == "engaged"):
-            # operator authority only once the avatar and the haptic device have engaged locally
-            mode = MODE_HANDSHAKE
+            # operator authority only once the avatar and the haptic device have engaged locally;
+            # until then everything holds where it is
+            mode = MODE_HOLD
         prev_mode = self.core.mode
         if mode == MODE_ENGAGED and prev_mode != MODE_ENGAGED:
-            self._engage(resume=prev_mode == MODE_PAUSE)
+            self._engage(resume=self._resuming)
+            self._resuming = False
         if mode == MODE_HANDSHAKE:
             self.core.set_command(self._home_p, self._home_q)
         if mode != prev_mode:
@@ -650,8 +665,7 @@ class LockstepRuntime:
     def _snapshot(self) -> Any:
         h = self.core.handle
         tw = np.concatenate([h[D_V:D_V + 3], h[D_W:D_W + 3]])
-        r = float(np.hypot(h[0], h[1]))
-        margin = min(1.0 - r / self.device_config.workspace_radius, 1.0 - abs(h[2]) / self.device_config.workspace_half_height)
+        margin = self._handle_margin()
         return self.coordinator.snapshot(
             self.time, phase=self._phase(), ee_pose=self.plant.ee_pose(), ee_twist=self.core.ee[7:13].copy(),
             handle_position=h[D_P:D_P + 3].copy(), handle_twist=tw, handle_wrench=self.core.op.copy(),
@@ -677,8 +691,12 @@ class LockstepRuntime:
             self._last_decision, self._last_decision_t = nudge, t
 
     def _operator_step(self) -> None:
-        u = self.operator.act(self.operator_observation())
+        op = self.operator
+        u = op.act(self.operator_observation())
         self.core.set_operator_wrench(u)
+        pressed = self._event_clutch or bool(getattr(op, "clutch_pressed", False))
+        if pressed != (self.core.ctl[1] > 0.5):
+            self.core.set_clutch(pressed)
 
     # -- head and logs ---------------------------------------------------------------------------------
     def _head_step(self) -> None:

@@ -17,7 +17,9 @@ with :func:`teleop_tick`, one compiled function per control tick that calls the 
 
 Modes (``ctl[C_MODE]``): 0 = hold (the arm holds its reference, nothing rendered), 1 = handshake
 (the device centres its handle; the arm's reference moves to the command set by the caller),
-2 = engaged (teleoperation), 3 = pause (hold, handle free).
+2 = engaged (teleoperation), 3 = pause (hold, handle free). The clutch (``ctl[C_CLUTCH]``,
+engaged only) freezes the command and decouples the handle (nothing rendered); releasing it
+re-anchors the mapping at the handle's pose and the last command, so the robot does not jump.
 """
 
 from __future__ import annotations
@@ -153,7 +155,8 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
     old = (idx + 1) % n_line
     for i in range(N_FB):
         fb_delayed[i] = fb_line[old, i]
-    # haptic rendering (engaged only)
+    # haptic rendering (engaged and not clutched: with the clutch pressed the handle is decoupled
+    # from the robot, so the operator can re-centre it; the total falls to zero rate-limited)
     p_h = handle[D_P:D_P + 3]
     v_h = handle[D_V:D_V + 3]
     q_h = handle[D_Q:D_Q + 4]
@@ -165,7 +168,7 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
     R_r0 = np.empty((3, 3))
     matrix_from_quat(mapping[M_QR0:M_QR0 + 4], R_r0)
     s_ws = ctl[C_SWS]
-    if mode == 2:
+    if mode == 2 and ctl[C_CLUTCH] <= 0.5:
         R_d = np.empty((3, 3))
         matrix_from_quat(fb_delayed[3:7], R_d)
         p_v = np.empty(3)

@@ -67,6 +67,33 @@ class RecommenderContext:
     gains: Any = None  # GainSet for follower_params
     operator_params: Any = None  # OperatorParams of the leader's follower model
     decision_period: float = 0.5  # [s]
+    base_position: tuple[float, float, float] = (0.0, 0.0, 0.0)  # p_WB of the model frame in {W} [m]
+    tool_offset: float = 0.0  # TCP height above the model's tool point [m] (snapshots carry the TCP)
+    target_offset: float = 0.0  # model target above the snapshot's target TCP pose [m]
+
+
+class ModelFrameLeader:
+    """A Stackelberg leader fed snapshots in the model's tool-point convention: snapshots carry
+    the TCP (``ee_position``) and the coordinator's target TCP pose, the model moves a tool point
+    (the peg tip in the insertion task) towards a phase target (the hole mouth); the adapter
+    shifts both along z of {W} before the leader maps {W} to its model frame."""
+
+    def __init__(self, leader: Any, tool_offset: float, target_offset: float) -> None:
+        self.leader = leader
+        self.tool_offset = float(tool_offset)
+        self.target_offset = float(target_offset)
+        self.source = getattr(leader, "source", "stackelberg")
+
+    def decide(self, snapshot: Any) -> Any:
+        ee = np.asarray(snapshot.ee_position, dtype=float) - [0.0, 0.0, self.tool_offset]
+        tp = snapshot.target_pose
+        if tp is not None:
+            tp = np.array(tp, dtype=float)
+            tp[2] += self.target_offset
+        return self.leader.decide(dataclasses.replace(snapshot, ee_position=ee, target_pose=tp))
+
+    def observe(self, outcome: Any) -> None:
+        self.leader.observe(outcome)
 
 
 def _leader_factory() -> tuple[Any, str | None]:
@@ -109,6 +136,8 @@ def make_recommender(name: str, rng: np.random.Generator, *, prior: str | None =
             return HeuristicPolicy(config, rng, base=base)
         return BanditRecommender(config, rng, base=base, prior=prior or settings.bandit_prior or None)
     factory, why = _leader_factory()
+    if factory is None and context is not None and context.gains is not None:
+        return _build_leader(name, context, settings, base)
     if factory is None:
         raise ConfigError(f"recommender {name!r}: {why}")
     kind = "bilevel" if name == "stackelberg_bilevel" else "discrete"
@@ -128,3 +157,22 @@ def make_recommender(name: str, rng: np.random.Generator, *, prior: str | None =
     if kind == "bilevel" and "kind" not in params:
         raise ConfigError("teleonudge.leader.recommender.make_recommender does not accept kind='bilevel'")
     return factory(**accepted)
+
+
+def _build_leader(name: str, context: RecommenderContext, settings: RecommenderSettings, base: Any) -> Any:
+    """The leader room's StackelbergLeader (or BilevelLeader) on the context's follower model,
+    with the snapshot frame of the trial (``[leader.snapshot]`` base position)."""
+    try:
+        from teleonudge.leader.config import LeaderConfig
+        from teleonudge.leader.stackelberg import StackelbergLeader
+    except ImportError as exc:
+        raise ConfigError(f"recommender {name!r}: the Stackelberg leader cannot be imported: {exc}") from exc
+    cfg = LeaderConfig.from_config(settings.leader_config) if settings.leader_config else LeaderConfig.default()
+    cfg = dataclasses.replace(cfg, snapshot=dataclasses.replace(cfg.snapshot, base_position=tuple(context.base_position)))
+    leader = StackelbergLeader(context.follower_params, context.gains, cfg, operator=context.operator_params,
+                               observation=context.observation_params, base=base)
+    if name == "stackelberg_bilevel":
+        from teleonudge.leader.bilevel import BilevelLeader
+
+        leader = BilevelLeader(leader)
+    return ModelFrameLeader(leader, context.tool_offset, context.target_offset)

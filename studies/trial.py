@@ -319,8 +319,14 @@ class _ModelTrial:
         period = 1.0 / self.nudge_config.decision_rate_hz
         inner = None
         if self.mode.uses_recommender:
+            wd = self.world_def
+            target_offset = 0.0
+            if spec.task == "insertion":  # the coordinator's target TCP pose is at full depth; phases refer to the mouth
+                target_offset = float(wd.task.receptacle.hole_depth) - wd.tool_offset
             rctx = RecommenderContext(task=spec.task, follower_params=params, observation_params=obs_nominal,
-                                      gains=self.gains, operator_params=OperatorParams(), decision_period=period)
+                                      gains=self.gains, operator_params=OperatorParams(), decision_period=period,
+                                      base_position=tuple(float(v) for v in wd.tool0_w - wd.p_bh),
+                                      tool_offset=wd.tool_offset, target_offset=target_offset)
             inner = make_recommender(job.recommender, rng_recommender, context=rctx, settings=context.recommenders,
                                      base=self.fixed)
         self.gate = ModeGate(self.mode, inner, self.fixed, modes.helper, self.catalogue, period)

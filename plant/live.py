@@ -519,6 +519,7 @@ class PeriodicLoop(threading.Thread):
         self.stats = RateStats(rate_hz, capacity)
         self.realtime = False
         self.normal_scheduling = normal_scheduling
+        self.cpu_s = 0.0  # CPU time of this thread [s] (at exit)
 
     def run(self) -> None:
         if self.normal_scheduling:
@@ -560,6 +561,7 @@ class PeriodicLoop(threading.Thread):
             delay = next_t - clock()
             if delay > 0:
                 time.sleep(delay)
+        self.cpu_s = time.thread_time()
 
 
 # --------------------------------------------------------------------------------------------
@@ -694,7 +696,9 @@ class LiveDevice:
             "at_home": bool(self.at_home()),
             "central_seq_seen": int(self.central_seq_seen),
         }
-        self.endpoint.publish(Message("device_status", self.device_type, state, time.time(), payload))
+        # to the central controller only: the link resends every type at its rate (800 Hz on the
+        # teleoperation endpoints), and the devices do not read each other's status
+        self.endpoint.publish(Message("device_status", self.device_type, state, time.time(), payload), to=["central"])
 
     def device_inputs(self, requested: GlobalState | None, peer_connected: bool) -> DeviceInputs:
         return DeviceInputs(requested=requested, peer_connected=peer_connected, fault=self.fault, estop=self.estop,
@@ -777,6 +781,7 @@ class LiveDevice:
             "device": self.name,
             "final_state": self.machine.state.value,
             "threads": {th.name: th.stats.summary() for th in self.threads},
+            "thread_cpu_s": {th.name: th.cpu_s for th in self.threads},
             "realtime": {th.name: th.realtime for th in self.threads},
             "comms": self.endpoint.counters(),
             "rejected_central_states": self.rejected_central_states,

@@ -130,6 +130,10 @@ def run_process(name: str, config_path: str | None, out: str | None, epoch: floa
         stats = proc.stop()
         if out is not None:
             (Path(out) / f"{name}_stats.json").write_text(json.dumps(stats, indent=2, sort_keys=True, default=str) + "\n")
+        # stopped and flushed: a second Ctrl-C (the terminal's and the launcher's) must not
+        # kill the interpreter while it finalises
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
     return 0
 
 

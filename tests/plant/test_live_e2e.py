@@ -245,4 +245,5 @@ def test_ctrl_c_stops_the_whole_set_safely_and_flushes_the_logs(tmp_path, teleon
     for name, schema in (("arm", ARM_SCHEMA), ("head", HEAD_SCHEMA), ("haptic", HAPTIC_SCHEMA)):
         df = read_sensor_log(out / f"{name}.csv", schema)
         assert not df.attrs["torn_tail"] and len(df) > 100  # closed cleanly: no partial last line
-    assert summary["avatar"]["final_state"] in ("standby", "stop", "idle")
+    notes = [r["text"] for r in read_recommender_log(out / "avatar_events.jsonl") if r["kind"] == "note"]
+    assert notes[-1] == "device stopped"  # the avatar went through its safe-hold shutdown

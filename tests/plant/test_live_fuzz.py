@@ -63,7 +63,7 @@ def _accepted_frames(name: str, config: LiveConfig, state: comms.ReceiverState, 
         seq = 0
         for msg_type in SENDS[peer.name]:
             for _ in range(3):
-                seq += 1
+                seq += 2  # gaps: unseen numbers inside the replay window make "late" packets possible
                 msg = random_message(msg_type, rng, timestamp=wall, device_type=TYPES[peer.name], schemas=SCHEMAS)
                 frame = Frame(peer.name, 1000 + DEVICE_NAMES.index(peer.name), seq, wall, msg)
                 data = encode(frame, KEY, schemas=SCHEMAS, max_packet_bytes=state.policy.max_packet_bytes)
@@ -110,7 +110,8 @@ def test_every_live_receiver_refuses_hostile_packets(topology, name):
     counts = _fuzz_receiver(name, config, 5000)
     assert sum(counts.values()) == 5000
     # the families reach deep: authentication, schema and replay checks all fired
-    for reason in ("bad_mac", "unauthenticated", "schema_violation", "wrong_type", "replay", "truncated", "oversized"):
+    for reason in ("bad_mac", "unauthenticated", "schema_violation", "wrong_type", "replay", "out_of_order", "truncated",
+                   "oversized", "malformed", "unknown_peer", "clock_skew"):
         assert counts[reason] > 0, (reason, counts)
 
 

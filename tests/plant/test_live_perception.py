@@ -37,6 +37,7 @@ def test_simulated_perception_sees_the_held_peg_where_the_tcp_carries_it():
 
 APRILTAG_CHECK = """
 import json, numpy as np
+from teleonudge.models import geometry as G
 from teleonudge.models.tasks import InsertionTask
 from teleonudge.plant.live import LogClock
 from teleonudge.plant.live_central import held_peg_transform, make_perception

@@ -18,11 +18,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = psub.add_parser(
         "run",
         help="run one trial headless and write its logs",
-        description="Run one lockstep trial: MuJoCo insertion scene, impedance + haptic control, virtual "
+        description="Run one lockstep trial: MuJoCo task scene, impedance + haptic control, virtual "
         "sigma.7, a simulated operator, the nudge manager hosting a recommender; writes arm/head/haptic "
         "sensor logs, the JSONL recommender log and summary.json into --out, prints the summary.",
     )
-    r.add_argument("--task", default="insertion", choices=("insertion",), help="task scene (insertion)")
+    r.add_argument("--task", default="insertion", choices=("insertion", "gearbox", "training"),
+                   help="task scene: insertion (peg in hand), gearbox or training (pick and place; follower operator)")
     r.add_argument("--recommender", default="none", choices=("none", "bandit", "heuristic", "stackelberg"))
     r.add_argument("--operator", default="follower", choices=("follower", "scripted"))
     r.add_argument("--duration", type=float, default=60.0, help="longest trial duration [s] (simulated)")
@@ -30,6 +31,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--out", required=True, help="log directory (created)")
     r.add_argument("--overwrite", action="store_true", help="replace logs in --out")
     r.add_argument("--video", action="store_true", help="also render the head camera offscreen (MUJOCO_GL=egl)")
+    r.add_argument("--event", action="append", default=[], metavar="T:NAME",
+                   help="scripted action at simulated time T [s]: pause, resume, home, stop, reset, clutch_on, "
+                   "clutch_off, ... (repeatable)")
+    r.add_argument("--layout-seed", action="store_true", help="gearbox/training: random part layout from --seed")
     r.add_argument("--config", default=None, help="TOML with [runtime]/[nudge]/... sections overriding the packaged ones")
     r.add_argument("--prior", default=None, help="bandit prior file (teleonudge bandit prior)")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -42,11 +47,23 @@ def _run(args: argparse.Namespace) -> int:
     from teleonudge.plant.runtime import TrialSpec, run_trial
     from teleonudge.studies.recommenders import make_recommender
 
+    from teleonudge.models.config import ParameterError
+
+    events = []
+    for item in args.event:
+        t, sep, name = item.partition(":")
+        try:
+            events.append((float(t), name))
+        except ValueError as exc:
+            raise ParameterError(f"--event {item!r} must be T:NAME with T in seconds") from exc
+        if not sep:
+            raise ParameterError(f"--event {item!r} must be T:NAME with T in seconds")
     rng = np.random.default_rng([args.seed, 1])  # the recommender's own stream
     rec = make_recommender(args.recommender, rng, prior=args.prior)
     summary = run_trial(TrialSpec(task=args.task, recommender=rec, recommender_name=args.recommender, operator=args.operator,
                                   duration=args.duration, seed=args.seed, out=args.out, video=args.video,
-                                  overwrite=args.overwrite, config_path=args.config))
+                                  overwrite=args.overwrite, config_path=args.config, events=tuple(events),
+                                  layout_seed=args.layout_seed))
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     else:

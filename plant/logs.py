@@ -57,6 +57,8 @@ from teleonudge.models.config import (
     require_positive,
 )
 
+from . import _logfmt
+
 __all__ = [
     "LogConfig",
     "LogError",
@@ -414,6 +416,8 @@ class SensorLogWriter:
         digits = self.config.float_digits
         fields = ["%d" if c in schema.integer_columns else f"%.{digits}g" for c in self._columns]
         self._format = ";".join(["%r", *fields]) + "\n"
+        self._is_int = np.array([c in schema.integer_columns for c in self._columns], dtype=np.bool_)
+        self._compiled_format = _logfmt.COMPILED and digits <= _logfmt.MAX_PRECISION
         self._out.write_now(";".join(schema.columns) + "\n")
 
     @property
@@ -499,12 +503,16 @@ class SensorLogWriter:
                 r, c = np.argwhere(bad)[0]
                 name = self._columns[self._int_idx[c]]
                 raise LogError(f"{self._who}: integer column {name} = {iv[r, c]!r} must be a finite whole number")
-        flat = np.empty((n, 1 + v.shape[1]))
-        flat[:, 0] = tt
-        flat[:, 1:] = v
-        # one % over the whole block: '%d' of a whole float prints as the integer, '%r' of t is
-        # repr(float(t)) and '%.Ng' is the same C formatting as per row -> identical bytes
-        text = (self._format * n) % tuple(flat.ravel().tolist())
+        if self._compiled_format:
+            # compiled %.Ng (plant/_logfmt.py: byte for byte Python's %, near-ties handed back to it)
+            text = _logfmt.format_rows(tt, v, self._is_int, self.config.float_digits, self._format)
+        else:
+            flat = np.empty((n, 1 + v.shape[1]))
+            flat[:, 0] = tt
+            flat[:, 1:] = v
+            # one % over the whole block: '%d' of a whole float prints as the integer, '%r' of t
+            # is repr(float(t)) and '%.Ng' is the same C formatting as per row -> identical bytes
+            text = (self._format * n) % tuple(flat.ravel().tolist())
         self._out.add_block(float(tt[0]), float(tt[-1]), text, n)
 
     def flush(self) -> None:

@@ -53,6 +53,16 @@ def test_follower_inserts_over_seeds(tmp_path, seed):
     _insertion(tmp_path, "none", seed)
 
 
+def test_follower_inserts_the_peg_with_the_stackelberg_leader(tmp_path):
+    from teleonudge.studies.recommenders import leader_available
+
+    why = leader_available("stackelberg")
+    if why is not None:
+        pytest.skip(f"Stackelberg leader not built yet: {why}")
+    out = _insertion(tmp_path, "stackelberg")
+    assert out["decisions"] > 0
+
+
 def test_stackelberg_reports_when_unavailable():
     from teleonudge.models.config import ConfigError
     from teleonudge.studies.recommenders import make_recommender

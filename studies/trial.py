@@ -397,7 +397,7 @@ class _ModelTrial:
             wd = self.world_def
             parts = wd.parts
             self._seq_planner = SequencePlanner(parts, {p: wd.pick_w(p) for p in parts}, {p: wd.place_w(p) for p in parts},
-                                                wd.task.predecessors())
+                                                wd.predecessors())
         return self._seq_planner
 
     # -- the participant's task -------------------------------------------------------------------------

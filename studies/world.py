@@ -42,7 +42,7 @@ from teleonudge.models.params import ContactHole, EnvironmentParams, TeleopParam
 from teleonudge.models.tasks import load_task
 from teleonudge.models.teleop import TeleopModel
 
-__all__ = ["ModelLevelConfig", "TaskWorld", "TrainingTaskView", "task_world", "reanchor_matrix"]
+__all__ = ["ModelLevelConfig", "TaskWorld", "task_world", "reanchor_matrix"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,7 +95,7 @@ class TaskWorld:
     the world (with its contact environment), and the frame offset."""
 
     task_name: str
-    task: Any  # GearboxTask | InsertionTask (active_peg set) | TrainingTaskView
+    task: Any  # GearboxTask | InsertionTask (active_peg set) | TrainingTask
     params: TeleopParams  # world model (before the mode's rendering changes)
     tool0_w: np.ndarray  # (3,) tool point at the start in {W}
     p_bh: np.ndarray  # (3,) model-frame position commanded by the handle origin
@@ -117,10 +117,21 @@ class TaskWorld:
         return tuple(self.task.parts)
 
     def pick_w(self, part: str) -> np.ndarray:
+        """TCP position that grasps ``part`` at its nominal pose (as the plant's coordinator)."""
+        if self.task_name == "training":
+            c = self.task.cube(part)
+            return np.array([c.position[0], c.position[1], c.edge / 2])
         return np.asarray(self.task.pick_position(part, self.task.nominal_layout()), dtype=float)
 
     def place_w(self, part: str) -> np.ndarray:
+        if self.task_name == "training":
+            return np.asarray(self.task.place_positions()[part], dtype=float)
         return np.asarray(self.task.place_position(part), dtype=float)
+
+    def predecessors(self) -> dict[str, frozenset[str]]:
+        if self.task_name == "gearbox":
+            return self.task.predecessors()
+        return {p: frozenset() for p in self.parts}
 
     def part_frame_w(self, part: str, where: str, tcp: np.ndarray | None = None) -> np.ndarray:
         """Pose (7,) of a part's frame in {W}: at its pick pose, placed, or held at ``tcp``."""
@@ -146,7 +157,7 @@ class TaskWorld:
         """Planner inputs (JSON-ready) for the trial start mark: parts, TCP pick/place in {W},
         predecessors and the start TCP position."""
         parts = self.parts
-        preds = self.task.predecessors()
+        preds = self.predecessors()
         return {
             "parts": list(parts),
             "pick": {p: self.pick_w(p).tolist() for p in parts},
@@ -158,42 +169,6 @@ class TaskWorld:
     # -- insertion geometry -----------------------------------------------------------------
     def mouth_w(self, peg: str | None = None) -> np.ndarray:
         return np.asarray(self.task.hole_axis_pose(peg or self.task.active_peg)[:3, 3], dtype=float)
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainingTaskView:
-    """The training task (thesis 5.1.1) seen as a pick-and-place task without precedence: the
-    queries the task coordinator and the planner ask of a task model (pick and place TCP
-    positions, place poses, the layout) for the cubes of a
-    :class:`~teleonudge.models.tasks.TrainingTask`."""
-
-    training: Any
-    name: str = "training"
-
-    @property
-    def parts(self) -> tuple[str, ...]:
-        return tuple(self.training.parts)
-
-    def cube(self, name: str) -> Any:
-        return self.training.cube(name)
-
-    def nominal_layout(self) -> Any:
-        return self.training.nominal_layout()
-
-    def pick_position(self, name: str, layout: Any = None) -> np.ndarray:
-        c = self.training.cube(name)
-        return np.array([c.position[0], c.position[1], c.edge / 2])
-
-    def place_position(self, name: str) -> np.ndarray:
-        return np.asarray(self.training.place_positions()[name], dtype=float)
-
-    def place_pose(self, name: str) -> np.ndarray:
-        T = np.eye(4)
-        T[:3, 3] = self.place_position(name) - [0.0, 0.0, self.training.cube(name).edge / 2]
-        return T
-
-    def predecessors(self) -> dict[str, frozenset[str]]:
-        return {p: frozenset() for p in self.parts}
 
 
 def task_world(task_name: str, config: ModelLevelConfig, peg: str = "") -> TaskWorld:
@@ -219,8 +194,6 @@ def task_world(task_name: str, config: ModelLevelConfig, peg: str = "") -> TaskW
         offset = float(task.grasp_height(task.active_peg))
     elif task_name in ("gearbox", "training"):
         tool0 = np.asarray(config.gearbox_start if task_name == "gearbox" else config.training_start, dtype=float)
-        if task_name == "training":
-            task = TrainingTaskView(task)
         params = dataclasses.replace(base, environment=EnvironmentParams())
         offset = 0.0
     else:

@@ -1,0 +1,186 @@
+"""Benchmark: simulated trial-seconds per wall second of the studies' trial runners, and the Ray
+executor's speed-up.
+
+- ``model_level_rtf``: model-level trials (insertion and gearbox, modes without a recommender
+  and ``full`` with the bandit; a bounded-rational and a model-matched participant) in one
+  process (= one core): simulated trial time / wall time, with logs. The batched engine when
+  it is available (``--engine batched``), else the exact engine (one FollowerOperator per
+  trial). Peer, in the same run: the follower room's plain closed loop
+  (``teleonudge.follower.simulate.simulate_follower``, no task coordination, no recommender,
+  no logs) on the same insertion.
+- ``plant_level_rtf``: plant-level insertion trials (lockstep MuJoCo runtime with the
+  participant on the plant's follower driver), simulated / wall.
+- ``ray_speedup_2``: the same small study through the Ray executor with 2 workers vs 1 worker
+  (Ray started before timing).
+
+    python benchmarks/study.py [--quick] [--engine exact|batched]
+
+The last line is one JSON object with the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+
+def _versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("teleonudge", "numpy", "casadi", "mujoco", "ray"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def model_level(engine: str, quick: bool, scratch: Path) -> dict:
+    from teleonudge.studies.executors import LocalExecutor
+    from teleonudge.studies.participants import draw_participants, model_matched
+    from teleonudge.studies.protocol import TrialSpec
+    from teleonudge.studies.trial import StudyContext, TrialJob, prepare_trial
+
+    people = (model_matched("M"), draw_participants(1, np.random.default_rng(11), mismatch=1.0)[0])
+    specs = []
+    seeds = range(2 if quick else 4)
+    for s in seeds:
+        for mode, rec in (("base", "none"), ("manual", "none"), ("full", "bandit")):
+            specs.append((TrialSpec("B", 1, "insertion", mode, 180.0, 1000 + s, peg="peg_medium"), rec))
+            specs.append((TrialSpec("B", 2, "gearbox", mode, 300.0, 2000 + s, repetition=1), rec))
+    jobs = [TrialJob(spec, p, rec, "", arm=f"{rec}-{p.participant_id}-{spec.seed}")
+            for spec, rec in specs for p in people]
+    ctx = StudyContext()
+    for j in jobs:  # gains derived before timing (cached on disk)
+        prepare_trial(j, ctx)
+    root = scratch / "model"
+    ex = LocalExecutor(workers=0, progress=False)
+    t0 = time.perf_counter()
+    res = ex.run(root, jobs, ctx, engine=engine, batch_size=len(jobs))
+    wall = time.perf_counter() - t0
+    sim = sum(r["simulated_time"] for r in res.values())
+    return {"trials": len(jobs), "simulated_s": sim, "wall_s": wall, "rtf": sim / wall}
+
+
+def follower_peer(quick: bool) -> dict:
+    from teleonudge.follower.lqg import TaskPhases
+    from teleonudge.follower.operator import OperatorParams
+    from teleonudge.follower.simulate import simulate_follower
+    from teleonudge.studies import cache
+    from teleonudge.studies.trial import _gain_grid
+    from teleonudge.studies.world import ModelLevelConfig, task_world
+
+    cfg = ModelLevelConfig.load()
+    w = task_world("insertion", cfg, "peg_medium")
+    gains = cache.gains_for(w.params, "insertion", _gain_grid(cfg))
+    phases = TaskPhases.from_config("insertion")
+    target = w.to_model(w.mouth_w())
+    sim = wall = 0.0
+    for s in range(2 if quick else 4):
+        t0 = time.perf_counter()
+        tr = simulate_follower(w.params, phases, gains, OperatorParams(), target, np.random.default_rng(s), 30.0)
+        wall += time.perf_counter() - t0
+        sim += len(tr.t) * w.params.dt
+    return {"simulated_s": sim, "wall_s": wall, "rtf": sim / wall}
+
+
+def plant_level(quick: bool, scratch: Path) -> dict:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from teleonudge.studies.participants import model_matched
+    from teleonudge.studies.plant_level import run_plant_trial
+    from teleonudge.studies.protocol import TrialSpec
+    from teleonudge.studies.trial import StudyContext, TrialJob
+
+    sim = wall = 0.0
+    n = 1 if quick else 2
+    for s in range(n):
+        spec = TrialSpec("P", 1, "insertion", "base", 180.0, 300 + s, peg="peg_medium")
+        out = scratch / f"plant{s}"
+        r = run_plant_trial(TrialJob(spec, model_matched("P"), "none", str(out)), StudyContext(), 10.0 if quick else 20.0)
+        sim += r["simulated_time"]
+        wall += r["wall_time"]
+    return {"trials": n, "simulated_s": sim, "wall_s": wall, "rtf": sim / wall}
+
+
+def ray_speedup(quick: bool, scratch: Path) -> dict:
+    import ray
+
+    from teleonudge.studies.executors import RayExecutor
+    from teleonudge.studies.participants import draw_participants
+    from teleonudge.studies.protocol import TrialSpec
+    from teleonudge.studies.trial import StudyContext, TrialJob, prepare_trial
+
+    people = draw_participants(4 if quick else 6, np.random.default_rng(3), mismatch=0.5)
+    jobs = [TrialJob(TrialSpec(p.participant_id, 1, "insertion", "base", 180.0, 500 + i, peg="peg_medium"), p, "none", "",
+                     arm="none") for i, p in enumerate(people)]
+    ctx = StudyContext()
+    prepare_trial(jobs[0], ctx)
+    times = {}
+    for workers in (1, 2):
+        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        ex = RayExecutor(progress=False)
+        warm = scratch / f"ray_warm{workers}"
+        ex.run(warm, jobs[:workers], ctx)  # workers started and their caches filled
+        t0 = time.perf_counter()
+        ex.run(scratch / f"ray{workers}", jobs, ctx)
+        times[workers] = time.perf_counter() - t0
+        ray.shutdown()
+    return {"trials": len(jobs), "wall_1": times[1], "wall_2": times[2], "speedup": times[1] / times[2]}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--engine", choices=("exact", "batched"), default=None,
+                        help="model-level engine (default: batched if available, else exact)")
+    args = parser.parse_args(argv)
+    engine = args.engine
+    if engine is None:
+        try:
+            import teleonudge.studies.batch  # noqa: F401
+
+            engine = "batched"
+        except ImportError:
+            engine = "exact"
+    scratch = Path(tempfile.mkdtemp(prefix="teleonudge-bench-study-"))
+    try:
+        ml = model_level(engine, args.quick, scratch)
+        print(f"model level ({engine}): {ml['trials']} trials, {ml['simulated_s']:.1f} s simulated in {ml['wall_s']:.1f} s "
+              f"-> {ml['rtf']:.1f} trial-s per wall-s (one core)", file=sys.stderr)
+        peer = follower_peer(args.quick)
+        print(f"peer simulate_follower: {peer['simulated_s']:.1f} s simulated in {peer['wall_s']:.1f} s -> {peer['rtf']:.1f}",
+              file=sys.stderr)
+        pl = plant_level(args.quick, scratch)
+        print(f"plant level: {pl['simulated_s']:.1f} s simulated in {pl['wall_s']:.1f} s -> {pl['rtf']:.2f}", file=sys.stderr)
+        try:
+            rs = ray_speedup(args.quick, scratch)
+            print(f"ray: {rs['trials']} trials, 1 worker {rs['wall_1']:.1f} s, 2 workers {rs['wall_2']:.1f} s -> "
+                  f"x{rs['speedup']:.2f}", file=sys.stderr)
+            speed = rs["speedup"]
+        except ImportError:
+            print("ray not installed (pip install 'teleonudge[dist]'): ray_speedup_2 not measured", file=sys.stderr)
+            speed = None
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    out = {"benchmark": "study",
+           "figures": {"model_level_rtf": round(ml["rtf"], 2), "plant_level_rtf": round(pl["rtf"], 3),
+                       "ray_speedup_2": None if speed is None else round(speed, 3),
+                       "model_level_engine": engine, "peer_follower_rtf": round(peer["rtf"], 2)},
+           "peer": "teleonudge.follower.simulate.simulate_follower (plain closed loop, same insertion, same process)",
+           "versions": _versions()}
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()

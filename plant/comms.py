@@ -1709,6 +1709,8 @@ class _Outgoing:
     message: Message
     destinations: tuple[tuple[str, int], ...]
     published_at: float
+    min_interval: float = 0.0  # [s] at most one frame of this type per interval (0: every tick)
+    last_sent: float = -math.inf
 
 
 class _RateLimitedLog:
@@ -1844,11 +1846,13 @@ class Endpoint:
     def now(self) -> float:
         return self._clock()
 
-    def publish(self, message: Message, to: Iterable[str] | None = None) -> Message:
+    def publish(self, message: Message, to: Iterable[str] | None = None, *, max_rate_hz: float | None = None) -> Message:
         """Validate ``message`` (raises :class:`SchemaError`) and make it the latest of its type;
         the send thread sends it every tick to ``to`` (default: all peers) until it is replaced,
         unpublished, or older than ``link.publish_timeout_s`` (a hung publisher then falls silent
-        and its peers' watchdogs fire, rather than repeating stale data)."""
+        and its peers' watchdogs fire, rather than repeating stale data). ``max_rate_hz`` sends
+        this type at most that often (status at 100 Hz on an 800 Hz link); the limit carries over
+        when the type is published again."""
         if message.device_type is not self.device_type:
             raise SchemaError(
                 f"endpoint {self.name} is a {self.device_type.value}; message says {message.device_type.value}"
@@ -1862,8 +1866,16 @@ class Endpoint:
             if unknown:
                 raise ParameterError(f"publish(to=...): {unknown} are not peers of {self.name}; peers: {sorted(self._dest)}")
             dests = tuple(self._dest[n] for n in names)
+        interval = 0.0
+        if max_rate_hz is not None:
+            require_positive("publish(max_rate_hz=...)", max_rate_hz)
+            interval = 1.0 / float(max_rate_hz)
         with self._out_lock:
-            self._outgoing[msg.msg_type] = _Outgoing(msg, dests, self._clock())
+            prev = self._outgoing.get(msg.msg_type)
+            out = _Outgoing(msg, dests, self._clock(), interval)
+            if prev is not None:
+                out.last_sent = prev.last_sent
+            self._outgoing[msg.msg_type] = out
         return msg
 
     def unpublish(self, msg_type: str) -> None:
@@ -1878,6 +1890,11 @@ class Endpoint:
             if now - out.published_at > timeout:
                 self._stats["suppressed_stale"] += 1
                 continue
+            if out.min_interval > 0.0:
+                # half a tick of slack, so a 100 Hz limit on an 800 Hz tick grid is not 89 Hz
+                if now - out.last_sent < out.min_interval - 0.5 / self.config.link.send_rate_hz:
+                    continue
+                out.last_sent = now
             self._seq += 1
             frame = Frame(self.name, self.session, self._seq, self._wall(), out.message)
             data = encode(frame, self._key, max_packet_bytes=self.config.link.max_packet_bytes, validate=False)

@@ -13,9 +13,11 @@ lab example ``lab.toml``); the topology and the shared HMAC key are the comms la
 
 **Scheduling.** On a shared or loaded machine a process that is not scheduled for 100 ms
 looks dead to its peers (the watchdogs are 100 ms). ``live.process_priority`` runs every
-thread of a live process with SCHED_RR (threads inherit it), except the CPU-heavy ones that
-are not latency-critical (the simulated operator, the recommender, perception), which drop
-back to normal scheduling so they cannot hold a core for whole round-robin quanta.
+thread of a live process with SCHED_RR (threads inherit it). All threads of a process share
+the interpreter lock, so they share one priority: a normal-priority thread preempted while
+it holds the lock would block the real-time ones (priority inversion through the GIL; seen
+as 100 ms stalls of the haptic process when the follower ran at normal priority). Only the
+central controller's perception thread (long GPU/GL calls) runs at normal priority.
 
 **Three threads per device (3.1.1).** :class:`LiveDevice` runs a *state* thread at 100 Hz
 (the device's :class:`~teleonudge.plant.state_machines.DeviceStateMachine`, local safety,
@@ -696,9 +698,10 @@ class LiveDevice:
             "at_home": bool(self.at_home()),
             "central_seq_seen": int(self.central_seq_seen),
         }
-        # to the central controller only: the link resends every type at its rate (800 Hz on the
-        # teleoperation endpoints), and the devices do not read each other's status
-        self.endpoint.publish(Message("device_status", self.device_type, state, time.time(), payload), to=["central"])
+        # to the central controller only (the devices do not read each other's status), at the
+        # state rate (the link would resend it at its 800 Hz otherwise)
+        self.endpoint.publish(Message("device_status", self.device_type, state, time.time(), payload), to=["central"],
+                              max_rate_hz=self.rates.state_rate_hz)
 
     def device_inputs(self, requested: GlobalState | None, peer_connected: bool) -> DeviceInputs:
         return DeviceInputs(requested=requested, peer_connected=peer_connected, fault=self.fault, estop=self.estop,

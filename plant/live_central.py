@@ -234,6 +234,35 @@ def make_perception(kind: str, task: Any, clock: LogClock, seed: int) -> Any:
 _DEVICE_ENDPOINT = {Device.operator: "operator", Device.avatar: "avatar", Device.haptic: "haptic"}
 
 
+def _ordered_log(path: Path, overwrite: bool) -> Any:
+    """The recommender log shared by the central threads: every record under one lock, its
+    time raised to the previous record's if a thread computed it earlier but wrote it later
+    (``clamped`` counts them; the difference is below one tick of the writing thread)."""
+    from .logs import RecommenderLogWriter
+
+    class OrderedRecommenderLog(RecommenderLogWriter):
+        def __init__(self) -> None:
+            super().__init__(path, overwrite=overwrite)
+            self._lock = threading.Lock()
+            self._last_t = -math.inf
+            self.clamped = 0
+
+        def record(self, kind: str, t: float, /, **fields: Any) -> None:
+            with self._lock:
+                t = float(t)
+                if t < self._last_t:
+                    self.clamped += 1
+                    t = self._last_t
+                self._last_t = t
+                super().record(kind, t, **fields)
+
+        def close(self) -> None:
+            with self._lock:
+                super().close()
+
+    return OrderedRecommenderLog()
+
+
 class CentralController:
     """The central process (module docstring). ``recommender``: any Recommender or None."""
 
@@ -251,7 +280,12 @@ class CentralController:
         self.clock = clock
         self.out = None if out is None else Path(out)
         self.endpoint = endpoint if endpoint is not None else make_endpoint(config, "central", key=key)
+        # self.lock: coordinator, nudge manager, task state (distribution, decision threads);
+        # the supervisor thread never waits for it (a recommender holding it must not be able
+        # to delay the global state broadcast): it has _sup_lock for commands and the relay
         self.lock = threading.RLock()
+        self._sup_lock = threading.Lock()
+        self._final_observe: tuple[float, bool] | None = None
         self.stop_event = threading.Event()
         self._shutdown = threading.Event()
         import dataclasses
@@ -267,10 +301,8 @@ class CentralController:
         self.base = AssistParams.base()
         self.log: Any = None
         if self.out is not None:
-            from .logs import RecommenderLogWriter
-
             self.out.mkdir(parents=True, exist_ok=True)
-            self.log = RecommenderLogWriter(self.out / "recommender.jsonl", overwrite=overwrite)
+            self.log = _ordered_log(self.out / "recommender.jsonl", overwrite)
         self.nudge = NudgeManager(recommender, self.nudge_config, base=self.base, log=self.log)
         self.recommender_name = recommender_name
         self.perception = perception if perception is not None else make_perception(
@@ -331,7 +363,7 @@ class CentralController:
             r = ep.latest(_DEVICE_ENDPOINT[d], "device_status")
             local.append(r.device_state if r is not None else LocalState.offline)
         cmd = self._take_command()
-        with self.lock:
+        with self._sup_lock:
             t = self._t()
             for d, s in zip(DEVICES, local):
                 if s is not self._reported[d] and connected[_DEVICE_ENDPOINT[d]]:
@@ -360,14 +392,14 @@ class CentralController:
         if name == "none":
             return None
         if name == "clutch":
-            with self.lock:
+            with self._sup_lock:
                 self._relay_clutch = not self._relay_clutch
                 self._relay_id = cid
                 self._note("console clutch", clutch=self._relay_clutch)
             return None
         if name == "nudge":
             cues = frozenset(Cue(c) for c in r.payload["cues"])
-            with self.lock:
+            with self._sup_lock:
                 t = self._t()
                 n = Nudge(assist=None, cues=cues, start_time=t, duration=self.settings.manual_nudge_duration, source="operator")
                 self._manual.append(n)
@@ -426,11 +458,20 @@ class CentralController:
         self.trials.append(summary)
         if self.log is not None:
             self.log.trial(t, "end", task=self.settings.task, recommender=self.recommender_name, **summary)
+        # the recommender's final outcome is the decision thread's job (it may be slow)
+        self._final_observe = (t, self.success_at is not None)
+
+    def _observe_final(self) -> None:
+        """The trial-done outcome for the last decision (decision thread, under self.lock)."""
+        if self._final_observe is None:
+            return
+        t, success = self._final_observe
+        self._final_observe = None
         if self._last_decision is not None:
             snap = self._snapshot(t)
             if snap is not None:
                 self.nudge.observe(Outcome(self._last_decision_t, self._last_decision, snap, tuple(self.events), trial_done=True,
-                                           success=self.success_at is not None))
+                                           success=success))
             self._last_decision = None
 
     def _log_transition(self, rec: TransitionRecord) -> None:
@@ -479,8 +520,10 @@ class CentralController:
                         self.events.append(TaskEvent.high_force)
             st = self.coordinator.state
             d = self.nudge.distribute(t, state.value, self.settings.task)
-            self._manual = [n for n in self._manual if n.expires_at() > t]
-            manual = frozenset().union(*(n.cues for n in self._manual)) if self._manual else frozenset()
+            with self._sup_lock:
+                self._manual = [n for n in self._manual if n.expires_at() > t]
+                manual = frozenset().union(*(n.cues for n in self._manual)) if self._manual else frozenset()
+                relay = (self._relay_clutch, self._relay_id)
             self.assist = d.assist
             self.cues = d.cues | manual
             self._log_changes(t, st, poses)
@@ -499,7 +542,6 @@ class CentralController:
                 "data_age": float(min(data_age, 1e7)),
             }
             self._status = status
-            relay = (self._relay_clutch, self._relay_id)
             assist, cues = self.assist, self.cues
             nid = len(self.nudge.active)
         ep = self.endpoint
@@ -508,12 +550,17 @@ class CentralController:
         a["nudge_id"] = int(nid)
         ls = LocalState(state.value)
         wall = time.time()
-        ep.publish(Message("assist_params", DeviceType.central, ls, wall, a))
-        ep.publish(Message("cues", DeviceType.central, ls, wall, {"active": sorted(c.value for c in cues), "nudge_id": int(nid)}))
-        ep.publish(Message("task_status", DeviceType.central, ls, wall, status), to=["operator"])
+        # published at f_dist (10 Hz); sent at twice that (not at the link's 100 Hz): every frame
+        # costs the receivers a MAC check and a schema validation
+        r = 2.0 * self.nudge_config.distribution_rate_hz
+        ep.publish(Message("assist_params", DeviceType.central, ls, wall, a), max_rate_hz=r)
+        ep.publish(Message("cues", DeviceType.central, ls, wall, {"active": sorted(c.value for c in cues), "nudge_id": int(nid)}),
+                   max_rate_hz=r)
+        ep.publish(Message("task_status", DeviceType.central, ls, wall, status), to=["operator"], max_rate_hz=r)
         ep.publish(Message("console_relay", DeviceType.central, ls, wall, {"clutch": relay[0], "command_id": int(relay[1])}),
-                   to=["haptic"])
-        ep.publish(Message("task_target", DeviceType.central, ls, wall, self._target_payload(st)), to=["haptic", "operator"])
+                   to=["haptic"], max_rate_hz=r)
+        ep.publish(Message("task_target", DeviceType.central, ls, wall, self._target_payload(st)), to=["haptic", "operator"],
+                   max_rate_hz=r)
 
     def _target_payload(self, st: Any) -> dict[str, Any]:
         part = self.task.parts.index(st.target) if st.target in self.task.parts else -1
@@ -574,6 +621,7 @@ class CentralController:
         poses = self.perception.object_poses(self._t())
         data_age = self.perception.data_age(self._t())
         with self.lock:
+            self._observe_final()
             t = self._t()
             snap = self._snapshot(t, poses)
             if snap is None:
@@ -596,8 +644,7 @@ class CentralController:
         self.threads = [
             PeriodicLoop("central-supervisor", sc.update_rate_hz, self.supervisor_tick, self.stop_event),
             PeriodicLoop("central-distribution", self.nudge_config.distribution_rate_hz, self.distribution_tick, self.stop_event),
-            PeriodicLoop("central-decision", self.nudge_config.decision_rate_hz, self.decision_tick, self.stop_event,
-                         normal_scheduling=True),
+            PeriodicLoop("central-decision", self.nudge_config.decision_rate_hz, self.decision_tick, self.stop_event),
             PeriodicLoop("central-perception", float(getattr(self.perception, "rate_hz", 15.0)), self.perception_tick,
                          self.stop_event, normal_scheduling=True),
         ]
@@ -616,7 +663,7 @@ class CentralController:
         self.stop_event.set()
         for th in self.threads:
             th.join(2.0)
-        with self.lock:
+        with self._sup_lock:
             t = self._t()
             self.supervisor.update(tuple(self._reported[d] for d in DEVICES),
                                    tuple(self.endpoint.peer_alive(_DEVICE_ENDPOINT[d]) for d in DEVICES), Command.stop, t)
@@ -626,10 +673,11 @@ class CentralController:
         while time.monotonic() < end:
             self._broadcast(self.supervisor.state)
             time.sleep(0.01)
-        with self.lock:
+        with self.lock, self._sup_lock:
             t = self._t()
             if self.trial_active and not self.trial_done:
                 self._end_trial(t, "shutdown")
+            self._observe_final()
             summary = self.summary()
             if self.log is not None:
                 self.log.note(t, "central controller stopped", comms=self.endpoint.counters(),
@@ -663,6 +711,8 @@ class CentralController:
             "threads": {th.name: th.stats.summary() for th in self.threads},
             "epoch": self.clock.epoch,
             "cpu_s": time.process_time(),
+            "thread_cpu_s": {th.name: th.cpu_s for th in self.threads},
+            "log_times_raised": getattr(self.log, "clamped", 0),
         }
 
 

@@ -464,7 +464,7 @@ class HapticDevice(LiveDevice):
             "workspace_margin": float(min(max(margin, -10.0), 1.0)),
         }
         self.endpoint.publish(Message("haptic_aux", DeviceType.haptic, self.machine.state, time.time(), payload),
-                              to=["central"])
+                              to=["central"], max_rate_hz=100.0)
 
     # -- control thread -----------------------------------------------------------------------------------
     def control_tick(self, now: float, due: int) -> None:
@@ -544,7 +544,7 @@ class HapticDevice(LiveDevice):
             # the follower's model steps dt per call: a late call is repeated (up to 3) so its
             # model time keeps up with the wall clock
             threads.append(PeriodicLoop("haptic-operator", 1.0 / period, self.operator_tick, self.stop_event,
-                                        on_error=self._on_error("operator"), max_due=3, normal_scheduling=True))
+                                        on_error=self._on_error("operator"), max_due=3))
         return threads
 
     def observation(self) -> Any:

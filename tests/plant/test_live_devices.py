@@ -70,7 +70,7 @@ class FakeEndpoint:
     def connected(self, now: float | None = None) -> dict[str, bool]:
         return {p: self.peer_alive(p, now) for p in self.peers}
 
-    def publish(self, message: Message, to=None) -> Message:
+    def publish(self, message: Message, to=None, *, max_rate_hz=None) -> Message:
         msg = comms.validate_message(message, SCHEMAS)  # what the real endpoint does: the schema holds
         self.published.append(msg)
         return msg

@@ -172,3 +172,43 @@ def test_live_endpoints_refuse_hostile_datagrams_over_udp(topology):
 
 
 _ = Reason
+
+
+def test_publish_rate_limit_bounds_the_frames_of_a_type(topology):
+    """publish(max_rate_hz=...) (comms, used for device_status, haptic_aux and the central's
+    10 Hz messages): on the 800 Hz avatar link a status limited to 100 Hz is sent at most once
+    per 10 ms less half a tick, while the unlimited type goes every tick. Counted on a raw socket
+    at the central controller's address, by message type."""
+    config, key = topology
+    cc = config.endpoint_config("central")
+    policy = cc.policy(SCHEMAS)
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind((cc.host, cc.port))
+    rx.settimeout(0.2)
+    avatar = comms.Endpoint(config.endpoint_config("avatar"), key=key, schemas=SCHEMAS)
+    rng = np.random.default_rng(3)
+    counts: collections.Counter = collections.Counter()
+    try:
+        t0 = time.monotonic()
+        for _ in range(40):  # ~0.4 s of publishing at 100 Hz, as the state and data threads do
+            for mt, rate in (("device_status", 100.0), ("avatar_state", None)):
+                m = random_message(mt, rng, timestamp=time.time(), device_type=DeviceType.avatar, schemas=SCHEMAS)
+                avatar.publish(m, to=["central"], max_rate_hz=rate)
+            time.sleep(0.01)
+        avatar.unpublish("device_status")
+        avatar.unpublish("avatar_state")
+        elapsed = time.monotonic() - t0
+        while True:
+            try:
+                data, src = rx.recvfrom(65536)
+            except TimeoutError:
+                break
+            f = comms.parse(data, key, policy, source=src)
+            assert not isinstance(f, Rejection), f
+            counts[f.message.msg_type] += 1
+    finally:
+        avatar.close()
+        rx.close()
+    bound = elapsed / (0.01 - 0.5 / 800.0) + 2  # the limiter's guarantee (independent of load)
+    assert 0 < counts["device_status"] <= bound, (counts, bound)
+    assert counts["avatar_state"] > 2 * counts["device_status"], counts  # the unlimited type: every tick

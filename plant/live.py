@@ -66,7 +66,6 @@ from typing import Any
 import numpy as np
 
 from teleonudge.models.config import (
-    ConfigError,
     ParameterError,
     build,
     load_toml,
@@ -828,9 +827,3 @@ def load_key_for(config: LiveConfig, name: str) -> bytes | None:
         return None
     return comms.load_key(ec.auth.key_file, ec.auth.min_key_bytes)
 
-
-def describe_config_error(exc: Exception) -> str:
-    return f"{type(exc).__name__}: {exc}"
-
-
-_ = (ConfigError,)  # re-exported names used by the process modules

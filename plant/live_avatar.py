@@ -588,9 +588,6 @@ class AvatarDevice(LiveDevice):
             if target is not None:
                 self._target[:] = target
 
-    def status_peers(self) -> None:  # pragma: no cover - kept for API symmetry
-        pass
-
     # -- data thread -------------------------------------------------------------------------------
     def _store_setpoint(self, r: Any, now: float) -> None:
         sid = (r.session, r.seq)
@@ -744,7 +741,7 @@ class AvatarDevice(LiveDevice):
                         self._hold_event = hold_event = ("teleop watchdog: no fresh haptic setpoint", fired)
             if self._watchdog_latched:
                 mode = MODE_HOLD
-        if self._mode_engaged_req(mode):
+        if mode == MODE_ENGAGED:
             self.engaged_periods.record(time.perf_counter_ns())
         else:
             self.engaged_periods.gap()
@@ -765,10 +762,6 @@ class AvatarDevice(LiveDevice):
                 self._settle = None
         with self._fb_lock:
             self._fb[:] = b.state
-
-    @staticmethod
-    def _mode_engaged_req(mode: int) -> bool:
-        return mode == MODE_ENGAGED
 
     def _record_hold(self, event: tuple[str, float], now: float, b: ArmBuffers) -> None:
         reason, fired = event

@@ -45,7 +45,6 @@ from typing import Any, Protocol
 import numpy as np
 
 from teleonudge.models import geometry as G
-from teleonudge.models.config import ParameterError
 from teleonudge.models.vocabulary import AssistParams, Cue, Nudge, Outcome, TaskEvent
 
 from .comms import DeviceType, Message
@@ -715,5 +714,3 @@ class CentralController:
             "log_times_raised": getattr(self.log, "clamped", 0),
         }
 
-
-_ = ParameterError

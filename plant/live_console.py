@@ -34,8 +34,8 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from .comms import DeviceType, Message
-from .live import LiveConfig, LiveDevice, LogClock, PeriodicLoop
-from .state_machines import Device, GlobalState, LocalState
+from .live import LiveConfig, LiveDevice, LogClock
+from .state_machines import Device, GlobalState
 
 __all__ = ["OperatorConsole", "status_line", "KEYS", "COMMAND_REPEAT_S"]
 
@@ -95,6 +95,8 @@ class OperatorConsole(LiveDevice):
         self._recoveries = 0
         self._step: tuple[str, str, float] | None = None  # (command, state it was sent in, when)
         self._was_engaged = False
+        self._give_up = False
+        self._last_send = -math.inf
         self._tty_state: Any = None
 
     def at_home(self) -> bool:
@@ -189,7 +191,7 @@ class OperatorConsole(LiveDevice):
                 self.command("stop")
                 self._give_up = True
                 return
-            if now - getattr(self, "_last_send", -math.inf) < 2.0:
+            if now - self._last_send < 2.0:
                 return
         elif self._step is None or self._step[0] != name or self._step[1] != state.value:
             self._step = (name, state.value, now)
@@ -205,7 +207,7 @@ class OperatorConsole(LiveDevice):
         index = int(st.get("trial_index", 0))
         completed = index if trial_done else max(0, index - 1)
         more = completed < self.settings.trials
-        if getattr(self, "_give_up", False):
+        if self._give_up:
             if g is GlobalState.stop:
                 self.finish("stopped after a protocol step timed out")
             elif g is not GlobalState.stop:
@@ -242,9 +244,6 @@ class OperatorConsole(LiveDevice):
         # handshake, home: the system moves on its own
 
     # -- lifecycle ---------------------------------------------------------------------------------------------
-    def make_threads(self) -> list[PeriodicLoop]:
-        return super().make_threads()
-
     def start(self) -> None:
         if self.interactive:
             import termios
@@ -273,5 +272,3 @@ class OperatorConsole(LiveDevice):
         out.update(commands=self.sent, outcome=self.outcome, recoveries=self._recoveries)
         return out
 
-
-_ = LocalState

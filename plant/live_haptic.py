@@ -53,8 +53,8 @@ from .haptic import (
     map_to_handle,
 )
 from .live import LiveConfig, LiveDevice, LogClock, PeriodicLoop
-from .state_machines import Device, DeviceInputs, GlobalState, LocalState
-from .teleop import MODE_ENGAGED, MODE_HANDSHAKE, MODE_HOLD, MODE_PAUSE, R_CONTACT, R_COUPLING, R_GUIDANCE, R_INSERTION, R_RAW, R_TOTAL, R_WALL
+from .state_machines import Device, GlobalState, LocalState
+from .teleop import MODE_ENGAGED, MODE_HANDSHAKE, MODE_HOLD, MODE_PAUSE, R_CONTACT, R_COUPLING, R_GUIDANCE, R_INSERTION, R_RAW, R_TOTAL
 
 __all__ = ["HapticBackend", "VirtualHapticBackend", "HapticController", "HapticDevice", "haptic_render_step", "make_operator"]
 
@@ -607,5 +607,3 @@ class HapticDevice(LiveDevice):
                    operator=type(self.operator).__name__ if self.operator is not None else None)
         return out
 
-
-_ = (R_WALL, R_RAW, DeviceInputs)

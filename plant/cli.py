@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import Any
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -41,6 +42,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.set_defaults(func=_run)
 
 
+def recommender_for(rt: Any, name: str, rng: Any, prior: str | None = None) -> Any:
+    """The recommender ``name`` for the runtime ``rt`` (:func:`teleonudge.studies.recommenders.make_recommender`);
+    a Stackelberg leader gets ``rt``'s follower model and frames as its
+    :class:`~teleonudge.studies.recommenders.RecommenderContext`."""
+    from teleonudge.studies.recommenders import RecommenderContext, make_recommender
+
+    if not name.startswith("stackelberg"):
+        return make_recommender(name, rng, prior=prior)
+    fm = rt.follower_model()
+    ctx = RecommenderContext(task=rt.spec.task, follower_params=fm["params"], observation_params=fm["observation_params"],
+                             gains=fm["gains"], operator_params=fm["operator_params"], decision_period=fm["decision_period"],
+                             base_position=fm["base_position"], tool_offset=fm["tool_offset"], target_offset=fm["target_offset"])
+    return make_recommender(name, rng, prior=prior, context=ctx, base=rt.base)
+
+
 def _run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -59,11 +75,19 @@ def _run(args: argparse.Namespace) -> int:
         if not sep:
             raise ParameterError(f"--event {item!r} must be T:NAME with T in seconds")
     rng = np.random.default_rng([args.seed, 1])  # the recommender's own stream
-    rec = make_recommender(args.recommender, rng, prior=args.prior)
-    summary = run_trial(TrialSpec(task=args.task, recommender=rec, recommender_name=args.recommender, operator=args.operator,
-                                  duration=args.duration, seed=args.seed, out=args.out, video=args.video,
-                                  overwrite=args.overwrite, config_path=args.config, events=tuple(events),
-                                  layout_seed=args.layout_seed))
+    spec = TrialSpec(task=args.task, recommender_name=args.recommender, operator=args.operator,
+                     duration=args.duration, seed=args.seed, out=args.out, video=args.video,
+                     overwrite=args.overwrite, config_path=args.config, events=tuple(events),
+                     layout_seed=args.layout_seed)
+    if args.recommender.startswith("stackelberg"):
+        from teleonudge.plant.runtime import LockstepRuntime
+
+        rt = LockstepRuntime(spec)  # the leader reasons through this trial's follower model
+        rt.host(recommender_for(rt, args.recommender, rng, prior=args.prior), args.recommender)
+        summary = rt.run()
+    else:
+        spec.recommender = make_recommender(args.recommender, rng, prior=args.prior)
+        summary = run_trial(spec)
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     else:

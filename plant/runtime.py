@@ -373,6 +373,38 @@ class LockstepRuntime:
         self.wall_time = 0.0
         self._started = False
 
+    # -- hosting a recommender built on this trial ---------------------------------------------------
+    def host(self, recommender: Recommender | None, name: str | None = None) -> None:
+        """Host ``recommender`` instead of the spec's (before :meth:`run`): for a model-based
+        leader that is built from this trial's follower model (:meth:`follower_model`)."""
+        if self._started:
+            raise ParameterError("host() must be called before the trial starts")
+        self.nudge = NudgeManager(recommender, self.nudge_config, base=self.base, log=self.logs.recommender if self.logs else None)
+        self.spec.recommender = recommender
+        if name is not None:
+            self.spec.recommender_name = name
+
+    def follower_model(self) -> dict[str, Any]:
+        """What a leader reasoning through the follower needs of this trial: the follower
+        operator's internal model (``params``, ``gains``, ``observation_params``,
+        ``operator_params``), the model frame (``base_position`` = p_WB: a point p in {W} is
+        ``p - base_position`` in the model; the frame is translation-only here), the TCP height
+        above the model's tool point (``tool_offset``), the model target above the coordinator's
+        target TCP pose (``target_offset``: the insertion's phases refer to the hole mouth, the
+        target pose is at full depth) and the decision period [s]."""
+        op = self.operator
+        if not isinstance(op, FollowerDriver):
+            raise ParameterError("follower_model() needs the follower operator (operator = 'follower')")
+        M = op.R_BH @ self.R_WH.T
+        if not np.allclose(M, np.eye(3), atol=1e-12):
+            raise ParameterError("the model frame is rotated against {W} (R_BH R_WH^T != I): a translation-only snapshot frame does not fit")
+        tool0 = self.tool_point()  # the arm engages at its start pose: the mapping's tool origin
+        target_offset = float(self.task.receptacle.hole_depth) - self.tool_offset if self.peg is not None else 0.0
+        return {"params": op.params, "gains": op.gains, "observation_params": op.obs_model.params,
+                "operator_params": op.operator_params, "base_position": tuple(float(v) for v in tool0 - op.p_BH),
+                "tool_offset": float(self.tool_offset), "target_offset": target_offset,
+                "decision_period": 1.0 / self.nudge_config.decision_rate_hz}
+
     # -- operators -------------------------------------------------------------------------------
     def _make_operator(self, which: Any, rng: np.random.Generator, TeleopParams: Any) -> Any:
         if not isinstance(which, str):

@@ -20,11 +20,13 @@ from teleonudge.plant.runtime import LockstepRuntime, TrialSpec, run_trial
 
 
 def _insertion(tmp_path: Path, recommender: str, seed: int = 0) -> dict:
-    from teleonudge.studies.recommenders import make_recommender
+    from teleonudge.plant.cli import recommender_for
 
-    rec = make_recommender(recommender, np.random.default_rng([seed, 1]))
-    out = run_trial(TrialSpec(recommender=rec, recommender_name=recommender, operator="follower", duration=180.0,
-                              seed=seed, out=tmp_path / recommender))
+    rt = LockstepRuntime(TrialSpec(recommender_name=recommender, operator="follower", duration=180.0, seed=seed,
+                                   out=tmp_path / recommender))
+    # as `teleonudge plant run`: a Stackelberg leader is built on this trial's follower model
+    rt.host(recommender_for(rt, recommender, np.random.default_rng([seed, 1])), recommender)
+    out = rt.run()
     arm = pd.read_csv(tmp_path / recommender / "arm.csv", sep=";")
     assert out["success"] and out["completion_time"] < 180.0  # the thesis's 3 min limit
     forces = np.linalg.norm(arm[["ee_fx", "ee_fy", "ee_fz"]].to_numpy(), axis=1)
@@ -53,12 +55,12 @@ def test_follower_inserts_over_seeds(tmp_path, seed):
     _insertion(tmp_path, "none", seed)
 
 
+@pytest.mark.slow  # each leader decision costs ~0.5 s of CPU: the trial takes minutes
 def test_follower_inserts_the_peg_with_the_stackelberg_leader(tmp_path):
-    from teleonudge.studies.recommenders import leader_available
-
-    why = leader_available("stackelberg")
-    if why is not None:
-        pytest.skip(f"Stackelberg leader not built yet: {why}")
+    try:
+        from teleonudge.leader.stackelberg import StackelbergLeader  # noqa: F401
+    except ImportError as exc:  # pragma: no cover - the leader room is being written in parallel
+        pytest.skip(f"Stackelberg leader not importable yet: {exc}")
     out = _insertion(tmp_path, "stackelberg")
     assert out["decisions"] > 0
 
@@ -154,7 +156,13 @@ def test_cli_runs_a_trial(tmp_path, teleonudge_cmd):
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary["success"] and (out / "arm.csv").exists()
-    r = subprocess.run([*teleonudge_cmd, "plant", "run", "--recommender", "stackelberg", "--out", str(tmp_path / "x")],
-                       capture_output=True, text=True, timeout=600)
-    if r.returncode != 0:
-        assert r.returncode == 2 and "stackelberg" in r.stderr
+    # the Stackelberg leader is built by studies/recommenders.py on the trial's follower model
+    r = subprocess.run([*teleonudge_cmd, "plant", "run", "--recommender", "stackelberg", "--duration", "1.5", "--json",
+                        "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=900)
+    if r.returncode == 0:
+        summary = json.loads(r.stdout.strip().splitlines()[-1])
+        assert summary["recommender"] == "stackelberg" and summary["fallbacks"] == 0
+        recs = read_recommender_log(tmp_path / "x" / "recommender.jsonl")
+        assert any(rec["kind"] == "input" for rec in recs)  # the leader was asked (engaged, not gated)
+    else:  # the leader room not importable
+        assert r.returncode == 2 and "stackelberg" in r.stderr, r.stderr[-2000:]

@@ -16,8 +16,8 @@ looks dead to its peers (the watchdogs are 100 ms). ``live.process_priority`` ru
 thread of a live process with SCHED_RR (threads inherit it). All threads of a process share
 the interpreter lock, so they share one priority: a normal-priority thread preempted while
 it holds the lock would block the real-time ones (priority inversion through the GIL; seen
-as 100 ms stalls of the haptic process when the follower ran at normal priority). Only the
-central controller's perception thread (long GPU/GL calls) runs at normal priority.
+as 100 ms stalls of the haptic process when the follower ran at normal priority, and as
+seconds-long stalls of the central controller when its perception thread did).
 
 **Three threads per device (3.1.1).** :class:`LiveDevice` runs a *state* thread at 100 Hz
 (the device's :class:`~teleonudge.plant.state_machines.DeviceStateMachine`, local safety,

@@ -645,7 +645,7 @@ class CentralController:
             PeriodicLoop("central-distribution", self.nudge_config.distribution_rate_hz, self.distribution_tick, self.stop_event),
             PeriodicLoop("central-decision", self.nudge_config.decision_rate_hz, self.decision_tick, self.stop_event),
             PeriodicLoop("central-perception", float(getattr(self.perception, "rate_hz", 15.0)), self.perception_tick,
-                         self.stop_event, normal_scheduling=True),
+                         self.stop_event),
         ]
         for th in self.threads:
             th.start()

@@ -18,7 +18,6 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from teleonudge.models.config import ParameterError
 from teleonudge.models.observation import ObservationModel
@@ -81,16 +80,17 @@ def ekf_update(
     cp = c @ cov
     s = cp @ c.T + r
     try:
-        factor = scipy.linalg.cho_factor(s, lower=True, check_finite=False)
+        chol = np.linalg.cholesky(s)  # also the positive-definiteness check and log det S
     except np.linalg.LinAlgError as exc:
         raise ParameterError("innovation covariance S = C P C^T + R is not positive definite (check R)") from exc
-    # one solve for both S^-1 C P (-> K = P C^T S^-1, S symmetric) and S^-1 innovation
-    w = scipy.linalg.cho_solve(factor, np.column_stack([cp, innovation]), check_finite=False)
+    # one solve for both S^-1 C P (-> K = P C^T S^-1, S symmetric) and S^-1 innovation; numpy's
+    # LAPACK wrappers, not scipy's, whose array-API layer costs more than the arithmetic here
+    w = np.linalg.solve(s, np.column_stack([cp, innovation]))
     gain = w[:, :-1].T
     i_kc = np.eye(cov.shape[0]) - gain @ c
     post = i_kc @ cov @ i_kc.T + gain @ r @ gain.T
     nis = float(innovation @ w[:, -1])
-    logdet = 2.0 * float(np.sum(np.log(np.diag(factor[0]))))
+    logdet = 2.0 * float(np.sum(np.log(np.diag(chol))))
     loglik = -0.5 * (nis + logdet + innovation.size * _LOG_2PI)
     return UpdateResult(mean + gain @ innovation, 0.5 * (post + post.T), innovation, s, gain, nis, loglik)
 

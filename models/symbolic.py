@@ -15,13 +15,15 @@ Conventions: a *vector* is CasADi (n, 1) or numpy (B, n); a *scalar* is CasADi (
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["Ops", "CasadiOps", "NumpyOps", "expm_taylor", "expm_squarings"]
+__all__ = ["Ops", "CasadiOps", "NumpyOps", "expm_taylor", "expm_squarings", "CompiledFunction", "compile_function"]
 
 
 class Ops:
@@ -231,29 +233,122 @@ def expm_taylor(ops: Ops, a: Any, squarings: int, order: int = 12, like: Any = N
     return acc
 
 
+def _compiler() -> str | None:
+    """The C compiler for generated code: $CC, else cc/gcc/clang on PATH; None disables."""
+    import shutil
+
+    if os.environ.get("TELEONUDGE_JIT", "1").strip().lower() in ("0", "off", "false", "no"):
+        return None
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("TELEONUDGE_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "teleonudge"
+    )
+    return Path(root) / "casadi"
+
+
+def compile_function(function: ca.Function) -> ca.Function | None:
+    """The same Function as generated C code, compiled once per machine and cached.
+
+    The C source CasADi generates is hashed (SHA-256, with the compiler and flags) to name a
+    shared library under ``$TELEONUDGE_CACHE/casadi`` (default ``~/.cache/teleonudge``); later
+    processes load it without compiling. Returns None — the caller keeps the virtual machine —
+    when no compiler is found, ``TELEONUDGE_JIT=0``, or compilation fails (a warning says why).
+    Compiled and VM evaluation agree to round-off (tests compare them)."""
+    import hashlib
+    import subprocess
+    import tempfile
+    import warnings
+
+    cc = _compiler()
+    if cc is None:
+        return None
+    flags = ["-O1", "-fPIC", "-shared"]
+    name = function.name()
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+            cg.add(function)
+            src_path = Path(tmp) / f"{name}.c"
+            cg.generate(str(Path(tmp)) + os.sep)
+            source = src_path.read_bytes()
+            key = hashlib.sha256(source + cc.encode() + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()[:24]
+            cache = _cache_dir()
+            lib = cache / f"{name}_{key}.so"
+            if not lib.is_file():
+                cache.mkdir(parents=True, exist_ok=True)
+                tmp_lib = Path(tempfile.mkstemp(dir=cache, suffix=".so.tmp")[1])
+                try:
+                    subprocess.run([cc, *flags, str(src_path), "-o", str(tmp_lib), "-lm"], check=True,
+                                   capture_output=True, timeout=600)
+                    os.replace(tmp_lib, lib)  # atomic: concurrent processes may race, both are fine
+                finally:
+                    if tmp_lib.exists():
+                        tmp_lib.unlink()
+        return ca.external(name, str(lib))
+    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+        warnings.warn(f"could not compile CasADi function {name!r} ({exc}); using the virtual machine", stacklevel=2)
+        return None
+
+
 class CompiledFunction:
     """A CasADi Function evaluated through its FunctionBuffer: inputs are copied into
     preallocated arrays bound by memory views and the outputs are read back, which avoids
-    CasADi's per-call conversion of numpy arrays (tens of microseconds) and leaves ~1 us.
+    CasADi's per-call conversion of numpy arrays (tens of microseconds).
+
+    Hot functions are compiled: after ``jit_after`` calls (default 1000, env
+    ``TELEONUDGE_JIT_AFTER``; 0 = at once, negative or ``TELEONUDGE_JIT=0`` = never) the function
+    is generated as C and compiled (:func:`compile_function`, cached on disk, so later
+    processes only load it). The SX virtual machine costs ~10-70 ns per instruction here,
+    compiled code ~30x less (the RK4 state Jacobian: ~87 us -> ~3 us). Being lazy keeps
+    short-lived models (tests, one-off queries) from paying a compile. Generated code performs
+    the same operations in the same order as the VM (no fast-math), so results agree to the
+    last bit on x86-64 (tested).
 
     Outputs are densified at construction (sparse Jacobians become dense arrays). Not
     thread-safe: one instance per thread (the buffers are shared state).
     """
 
-    def __init__(self, function: ca.Function, as_matrix: bool = False) -> None:
+    def __init__(self, function: ca.Function, as_matrix: bool = False, jit_after: int | None = None) -> None:
         self._as_matrix = as_matrix
         ins = function.sx_in() if function.is_a("SXFunction") else function.mx_in()
         outs = [ca.densify(o) for o in function.call(ins)]
         self.function = ca.Function(function.name(), ins, outs, function.name_in(), function.name_out())
+        if jit_after is None:
+            jit_after = int(os.environ.get("TELEONUDGE_JIT_AFTER", "1000"))
+        self._jit_after = jit_after
+        self._calls = 0
+        self.compiled = False
         f = self.function
         self._in = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
         self._out = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
         self._shape_out = [(f.size1_out(i), f.size2_out(i)) for i in range(f.n_out())]
+        self._bind(f)
+        if jit_after == 0:
+            self.compile()
+
+    def _bind(self, f: ca.Function) -> None:
+        self._evaluator = f  # keeps an external library alive
         self._buffer, self._eval = f.buffer()
         for i, a in enumerate(self._in):
             self._buffer.set_arg(i, memoryview(a))
         for i, r in enumerate(self._out):
             self._buffer.set_res(i, memoryview(r))
+
+    def compile(self) -> bool:
+        """Switch to compiled code now (if a compiler is available); True on success."""
+        if not self.compiled:
+            compiled = compile_function(self.function)
+            if compiled is not None:
+                self._bind(compiled)
+                self.compiled = True
+        self._jit_after = -1  # do not try again
+        return self.compiled
 
     def __call__(self, *args: Any) -> list[np.ndarray]:
         """Evaluate; returns fresh arrays: (rows, cols) if ``as_matrix`` or the output has
@@ -262,6 +357,10 @@ class CompiledFunction:
             raise TypeError(f"{self.function.name()} takes {len(self._in)} arguments, got {len(args)}")
         for buf, a in zip(self._in, args):
             buf[:] = np.ravel(a)  # raises on a size mismatch
+        if self._jit_after > 0:
+            self._calls += 1
+            if self._calls >= self._jit_after:
+                self.compile()
         self._eval()
         out = []
         for r, (rows, cols) in zip(self._out, self._shape_out):

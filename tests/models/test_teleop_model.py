@@ -430,3 +430,26 @@ def test_max_stable_delay_brackets_the_onset_of_growth():
         for _ in range(3000):
             x = m.step(x, np.zeros(3), theta)
         assert (np.linalg.norm(x[m.layout["handle_velocity"]]) > 0.01) == grows
+
+
+def test_compiled_code_equals_the_virtual_machine_bit_for_bit(tmp_path, monkeypatch):
+    """The generated-C path of CompiledFunction performs the VM's operations in the same order:
+    the step, the Jacobians and the outputs agree to the last bit (so a run that compiles part
+    way through stays deterministic). Skipped where no C compiler exists."""
+    from teleonudge.models import symbolic
+
+    monkeypatch.setenv("TELEONUDGE_CACHE", str(tmp_path))
+    if symbolic._compiler() is None:
+        pytest.skip("no C compiler on this machine")
+    model = TeleopModel(BASE)  # RK4 with saturating guidance; smaller than the contact model
+    rng = np.random.default_rng(12)
+    theta = random_theta(model, rng)
+    points = [(random_state(model, theta, rng), rng.normal(size=3)) for _ in range(5)]
+    for fast in (model._step_fast, model._jac_x_fast, model._out_fast):
+        vm = [fast(x, u, theta) if fast is not model._out_fast else fast(x, theta) for x, u in points]
+        assert fast.compile() and fast.compiled
+        jit = [fast(x, u, theta) if fast is not model._out_fast else fast(x, theta) for x, u in points]
+        for a, b in zip(vm, jit):
+            for va, vb in zip(a, b):
+                assert np.array_equal(va, vb)
+    assert any(p.suffix == ".so" for p in (tmp_path / "casadi").iterdir())

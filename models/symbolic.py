@@ -304,7 +304,9 @@ class CompiledFunction:
     Hot functions are compiled: after ``jit_after`` calls (default 1000, env
     ``TELEONUDGE_JIT_AFTER``; 0 = at once, negative or ``TELEONUDGE_JIT=0`` = never) the function
     is generated as C and compiled (:func:`compile_function`, cached on disk, so later
-    processes only load it). The SX virtual machine costs ~10-70 ns per instruction here,
+    processes only load it) in a background thread — the caller keeps evaluating on the VM and
+    switches at the first call after the library is ready, so a 1 kHz loop never waits for a
+    compiler. The SX virtual machine costs ~10-70 ns per instruction here,
     compiled code ~30x less (the RK4 state Jacobian: ~87 us -> ~3 us). Being lazy keeps
     short-lived models (tests, one-off queries) from paying a compile. Generated code performs
     the same operations in the same order as the VM (no fast-math), so results agree to the
@@ -324,6 +326,7 @@ class CompiledFunction:
         self._jit_after = jit_after
         self._calls = 0
         self.compiled = False
+        self._ready: ca.Function | None = None  # set by the background compile
         f = self.function
         self._in = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
         self._out = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
@@ -341,7 +344,7 @@ class CompiledFunction:
             self._buffer.set_res(i, memoryview(r))
 
     def compile(self) -> bool:
-        """Switch to compiled code now (if a compiler is available); True on success."""
+        """Switch to compiled code now, blocking (if a compiler is available); True on success."""
         if not self.compiled:
             compiled = compile_function(self.function)
             if compiled is not None:
@@ -349,6 +352,16 @@ class CompiledFunction:
                 self.compiled = True
         self._jit_after = -1  # do not try again
         return self.compiled
+
+    def _compile_in_background(self) -> None:
+        import threading
+
+        self._jit_after = -1
+
+        def work() -> None:
+            self._ready = compile_function(self.function)
+
+        threading.Thread(target=work, name=f"jit-{self.function.name()}", daemon=True).start()
 
     def __call__(self, *args: Any) -> list[np.ndarray]:
         """Evaluate; returns fresh arrays: (rows, cols) if ``as_matrix`` or the output has
@@ -360,7 +373,10 @@ class CompiledFunction:
         if self._jit_after > 0:
             self._calls += 1
             if self._calls >= self._jit_after:
-                self.compile()
+                self._compile_in_background()
+        elif self._ready is not None and not self.compiled:
+            self._bind(self._ready)  # the background compile finished: switch (same results)
+            self.compiled = True
         self._eval()
         out = []
         for r, (rows, cols) in zip(self._out, self._shape_out):

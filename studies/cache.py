@@ -25,7 +25,7 @@ from teleonudge.models.params import TeleopParams
 from teleonudge.models.teleop import TeleopModel
 from teleonudge.models.vocabulary import AssistParams
 
-__all__ = ["cache_dir", "teleop_model", "observation_model", "task_phases", "gains_for"]
+__all__ = ["cache_dir", "scratch_root", "teleop_model", "observation_model", "task_phases", "gains_for", "config"]
 
 
 def cache_dir() -> Path:
@@ -34,21 +34,53 @@ def cache_dir() -> Path:
     return root
 
 
+def scratch_root() -> str | None:
+    """A RAM-backed directory for trial scratch files when the machine has one (/dev/shm):
+    the plant's log writers fsync on close, which costs milliseconds per file on a disk and
+    nothing on tmpfs; the logs are copied into the study directory afterwards anyway."""
+    shm = Path("/dev/shm")
+    return str(shm) if shm.is_dir() and os.access(shm, os.W_OK) else None
+
+
+_CONFIGS: dict[tuple, object] = {}
+
+
+def config(loader, source=None):
+    """``loader(source)`` (a config classmethod such as ``NudgeConfig.from_config``) once per
+    process and source; config records are frozen, so sharing them is safe."""
+    key = (getattr(loader, "__qualname__", repr(loader)), getattr(loader, "__module__", ""), source)
+    if key not in _CONFIGS:
+        _CONFIGS[key] = loader(source) if source is not None else loader()
+    return _CONFIGS[key]
+
+
 _MODELS: dict[str, TeleopModel] = {}
 _OBS: dict[tuple[str, str], ObservationModel] = {}
 _GAINS: dict[str, GainSet] = {}
+_GRID_KEYS: dict[tuple, str] = {}
+
+
+_FINGERPRINTS: dict[TeleopParams, str] = {}
+
+
+def fingerprint(params: TeleopParams) -> str:
+    """``params.fingerprint()`` memoised on the (frozen, hashable) record."""
+    hit = _FINGERPRINTS.get(params)
+    if hit is None:
+        hit = _FINGERPRINTS[params] = params.fingerprint()
+    return hit
 
 
 def teleop_model(params: TeleopParams) -> TeleopModel:
     """The :class:`TeleopModel` of ``params`` (built once per process)."""
-    key = params.fingerprint()
+    key = fingerprint(params)
     if key not in _MODELS:
         _MODELS[key] = TeleopModel(params)
     return _MODELS[key]
 
 
 def observation_model(params: TeleopParams, obs: ObservationParams) -> ObservationModel:
-    key = (params.fingerprint(), json.dumps(obs.__dict__, sort_keys=True, default=repr))
+    key = (fingerprint(params), repr(obs))
     if key not in _OBS:
         _OBS[key] = ObservationModel(teleop_model(params), obs)
     return _OBS[key]
@@ -61,7 +93,7 @@ def task_phases(task: str) -> TaskPhases:
 
 def _grid_key(params: TeleopParams, phases: TaskPhases, grid: Sequence[AssistParams]) -> str:
     blob = json.dumps({
-        "params": params.fingerprint(),
+        "params": fingerprint(params),
         "phases": repr(phases),
         "grid": [a.as_vector().tolist() for a in grid],
         "format": GainSet.FORMAT,
@@ -73,7 +105,10 @@ def gains_for(params: TeleopParams, task: str, grid: Sequence[AssistParams]) -> 
     """The follower gains of ``task`` for the internal model ``params`` on ``grid`` (memory,
     then disk cache, else derived and stored)."""
     phases = task_phases(task)
-    key = _grid_key(params, phases, grid)
+    key = _GRID_KEYS.get((params, task, tuple(a.as_vector().tobytes() for a in grid)))
+    if key is None:
+        key = _grid_key(params, phases, grid)
+        _GRID_KEYS[(params, task, tuple(a.as_vector().tobytes() for a in grid))] = key
     if key in _GAINS:
         return _GAINS[key]
     path = cache_dir() / f"gains-{task}-{key}.npz"

@@ -107,7 +107,9 @@ def run_unit(unit: WorkUnit, context: Any) -> list[tuple[dict[str, Any], bytes]]
         for job in unit.jobs:
             prepare_trial(job, context)
         return out
-    with tempfile.TemporaryDirectory(prefix="teleonudge-trial-") as scratch:
+    from .cache import scratch_root
+
+    with tempfile.TemporaryDirectory(prefix="teleonudge-trial-", dir=scratch_root()) as scratch:
         if unit.engine == "batched":
             from .batch import run_batch
 

@@ -83,7 +83,7 @@ class FeedbackMode:
         """True if a hosted recommender is consulted in this mode."""
         return self.info_channel or self.dynamic_channel
 
-    @property
+    @functools.cached_property
     def indicator_cues(self) -> frozenset[Cue]:
         return frozenset(Cue(c) for c in self.indicators)
 

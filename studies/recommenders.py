@@ -131,7 +131,9 @@ def make_recommender(name: str, rng: np.random.Generator, *, prior: str | None =
         from teleonudge.bandit.config import BanditConfig
         from teleonudge.bandit.recommender import BanditRecommender, HeuristicPolicy
 
-        config = BanditConfig.load(settings.bandit_config)
+        from .cache import config as cached
+
+        config = cached(BanditConfig.load, settings.bandit_config)
         if name == "heuristic":
             return HeuristicPolicy(config, rng, base=base)
         return BanditRecommender(config, rng, base=base, prior=prior or settings.bandit_prior or None)

@@ -39,6 +39,7 @@ and ``success`` when the peg tip is ``insertion_depth`` below the mouth within
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time as _time
@@ -251,17 +252,24 @@ class SimulatedParticipant:
         return float(math.sqrt(max(0.0, float(np.mean(self.follower.belief.variance_of("robot_position"))))))
 
 
-def _gain_grid(cfg: ModelLevelConfig) -> list[AssistParams]:
-    base = AssistParams.base()
-    return [base.replace(guidance_scale=g, workspace_scale=w, haptic_resistance_scale=r)
-            for g in cfg.guidance_grid for w in cfg.workspace_grid for r in cfg.resistance_grid]
+@functools.lru_cache(maxsize=16)
+def _gain_grid(cfg: ModelLevelConfig) -> tuple[AssistParams, ...]:
+    base = cache.config(AssistParams.base)
+    return tuple(base.replace(guidance_scale=g, workspace_scale=w, haptic_resistance_scale=r)
+                 for g in cfg.guidance_grid for w in cfg.workspace_grid for r in cfg.resistance_grid)
 
 
 def _fixed_parameters(mode: FeedbackMode, traits: ParticipantTraits) -> AssistParams:
-    base = AssistParams.base()
+    base = cache.config(AssistParams.base)
     if mode.manual_adjustment and traits.preferred_workspace_scale is not None:
         return base.replace(workspace_scale=traits.preferred_workspace_scale)
     return base
+
+
+def _intent_config():
+    from teleonudge.follower.intent import IntentConfig
+
+    return IntentConfig.from_config()
 
 
 def prepare_trial(job: TrialJob, context: StudyContext = StudyContext()) -> str:
@@ -287,7 +295,7 @@ def run_model_trial(job: TrialJob, context: StudyContext = StudyContext()) -> di
 
 
 class _ModelTrial:
-    def __init__(self, job: TrialJob, context: StudyContext) -> None:
+    def __init__(self, job: TrialJob, context: StudyContext, batched: bool = False) -> None:
         from teleonudge.plant.coordinator import CoordinatorConfig, TaskCoordinator
         from teleonudge.plant.logs import TrialLogs
         from teleonudge.plant.nudge import NudgeConfig, NudgeManager
@@ -296,15 +304,18 @@ class _ModelTrial:
         spec, traits = job.spec, job.traits
         cfg = context.model_level
         self.cfg = cfg
-        modes = context.modes()
+        modes = cache.config(load_modes, context.modes_source or None)
         self.mode = modes[spec.mode]
         self.world_def = task_world(spec.task, cfg, spec.peg)
         params = mode_teleop_params(self.mode, self.world_def.params, modes.rendering)
         self.model = cache.teleop_model(params)
         self.dt = params.dt
-        obs_nominal = ObservationParams.from_config(cfg.teleop)
-        self.obs_world = cache.observation_model(params, scaled_observation_params(obs_nominal, traits.perception_noise_scale))
+        obs_nominal = cache.config(ObservationParams.from_config, cfg.teleop)
         obs_internal = cache.observation_model(params, obs_nominal)
+        self.obs_world_nominal, self.obs_internal = obs_nominal, obs_internal
+        # the batched engine scales the nominal noise per participant itself (no model per participant)
+        self.obs_world = obs_internal if batched else cache.observation_model(
+            params, scaled_observation_params(obs_nominal, traits.perception_noise_scale))
         self.gains = cache.gains_for(params, spec.task, _gain_grid(cfg))
         cond = trial_condition(traits, spec.index, self.dt, context.learning)
         streams = np.random.SeedSequence(spec.seed).spawn(4)
@@ -315,7 +326,7 @@ class _ModelTrial:
         self.catalogue = CueCatalogue.default()
         self.fixed = _fixed_parameters(self.mode, traits)
         rt = context.runtime_config or None
-        self.nudge_config = NudgeConfig.from_config(rt)
+        self.nudge_config = cache.config(NudgeConfig.from_config, rt)
         period = 1.0 / self.nudge_config.decision_rate_hz
         inner = None
         if self.mode.uses_recommender:
@@ -334,7 +345,8 @@ class _ModelTrial:
         out.mkdir(parents=True, exist_ok=True)
         self.logs = TrialLogs(out)
         self.nudge = NudgeManager(self.gate, self.nudge_config, base=self.fixed, log=self.logs.recommender)
-        self.coordinator = TaskCoordinator(self.world_def.task, CoordinatorConfig.from_config(rt))
+        self.coordinator = TaskCoordinator(self.world_def.task, cache.config(CoordinatorConfig.from_config, rt),
+                                           cache.config(_intent_config))
         self.div_coord = self._divider(self.nudge_config.distribution_rate_hz, "distribution_rate_hz")
         self.div_decide = self._divider(self.nudge_config.decision_rate_hz, "decision_rate_hz")
         self.div_oplog = self._divider(cfg.operator_log_rate_hz, "operator_log_rate_hz")
@@ -456,6 +468,10 @@ class _ModelTrial:
                     self._event(t, TaskEvent.insertion_complete, part=wd.task.active_peg, depth=depth, lateral=lateral)
                     self._event(t, TaskEvent.success)
                     self.logs.recommender.success(t, True, task="insertion", part=wd.task.active_peg)
+                elif p.truth.done:  # back up without the peg in: try again from the approach
+                    self.logs.recommender.note(t, "participant", event="retry", phase=p.phase)
+                    p.start(p.targets, p.part, "retry")
+                    self._progress_at, self._stalls = t, 0
             return
         if p.truth.index != before and self.grasped is None:
             entered = p.phases.phases[p.truth.index]
@@ -610,10 +626,15 @@ class _ModelTrial:
 
     def _log_operator(self, t: float) -> None:
         p = self.participant
+        u = p.last_u
         self.logs.recommender.operator_input(
-            t, human_force=p.last_u, max_force=p.follower.params.max_force, belief_std=p.belief_std,
-            phase=p.phase, part=p.part, noticed=sorted(c.value for c in p.noticed),
-            perceived_assist=p.perceived.as_vector())
+            t, human_force=[float(u[0]), float(u[1]), float(u[2])], max_force=float(p.follower.params.max_force),
+            belief_std=self._belief_std(), phase=p.phase, part=p.part, noticed=sorted(c.value for c in p.noticed),
+            perceived_assist=[float(v) for v in p.perceived.as_vector()])
+
+    def _belief_std(self) -> float:
+        """The participant's believed robot-position std [m] (the batched engine overrides it)."""
+        return self.participant.belief_std
 
     # -- the loop ------------------------------------------------------------------------------------------------
     def _start_mark(self) -> None:

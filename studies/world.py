@@ -173,7 +173,18 @@ class TaskWorld:
 
 def task_world(task_name: str, config: ModelLevelConfig, peg: str = "") -> TaskWorld:
     """The model-level world of ``task_name`` ("insertion", "gearbox", "training"); ``peg`` is
-    the insertion trial's peg (default: the task's active peg)."""
+    the insertion trial's peg (default: the task's active peg). Memoised (records are frozen)."""
+    key = (task_name, config, peg)
+    hit = _WORLDS.get(key)
+    if hit is None:
+        hit = _WORLDS[key] = _task_world(task_name, config, peg)
+    return hit
+
+
+_WORLDS: dict[tuple, TaskWorld] = {}
+
+
+def _task_world(task_name: str, config: ModelLevelConfig, peg: str = "") -> TaskWorld:
     base = config.teleop_params
     if base.dof != 3:
         raise ParameterError(f"the model-level tasks use the 3-DoF translational model, got dof = {base.dof}")

@@ -1,0 +1,183 @@
+"""Batches of evaluations of a model's CasADi Functions as compiled C loops.
+
+:class:`BatchFunction` evaluates a CasADi Function (dense column-vector inputs and outputs) for
+B argument rows at once: CasADi's own code generator writes the C of the Function (the same
+expression graph the model evaluates one state at a time), a small wrapper loops over the
+batch, and the shared library is compiled once (``cc -O2``, no fast-math, so the results equal
+CasADi's own evaluation to the last bit, which a test checks) and kept in the cache directory
+under the hash of its source. Without a C compiler it falls back to evaluating the Function's
+``map`` (slower, same numbers).
+
+:class:`BatchStep` is ``f_discrete(x, u, theta)`` of a
+:class:`~teleonudge.models.teleop.TeleopModel`; :class:`BatchOutputs` its ``f_outputs(x,
+theta)`` (robot command, rendered force, contact force, contact potential, holding force).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .cache import cache_dir
+
+__all__ = ["BatchFunction", "BatchStep", "BatchOutputs", "BatchObservation", "compiler_available"]
+
+_LIBS: dict[str, ctypes.CDLL] = {}
+
+
+def compiler_available() -> str | None:
+    """The C compiler to use (``$CC``, cc, gcc or clang), or None."""
+    for cc in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if cc and shutil.which(cc):
+            return cc
+    return None
+
+
+def _wrapper(name: str, n_in: int, n_out: int) -> str:
+    ins = ", ".join(f"const double* in{i}, int s{i}" for i in range(n_in))
+    outs = ", ".join(f"double* out{i}, int r{i}" for i in range(n_out))
+    set_in = " ".join(f"arg[{i}] = in{i} + (long)b * s{i};" for i in range(n_in))
+    set_out = " ".join(f"res[{i}] = out{i} + (long)b * r{i};" for i in range(n_out))
+    return (
+        "#include <stdlib.h>\n"
+        f'#include "{name}.h"\n'
+        f"int {name}_batch(int B, {ins}, {outs}) {{\n"
+        "  casadi_int sz_arg, sz_res, sz_iw, sz_w;\n"
+        f"  {name}_work(&sz_arg, &sz_res, &sz_iw, &sz_w);\n"
+        "  const double* arg[64]; double* res[64];\n"
+        "  casadi_int* iw = (casadi_int*)malloc(sizeof(casadi_int) * (sz_iw + 1));\n"
+        "  double* w = (double*)malloc(sizeof(double) * (sz_w + 1));\n"
+        "  for (int b = 0; b < B; ++b) {\n"
+        f"    {set_in} {set_out}\n"
+        f"    {name}(arg, res, iw, w, 0);\n"
+        "  }\n"
+        "  free(iw); free(w);\n"
+        "  return 0;\n"
+        "}\n"
+    )
+
+
+def _build(function) -> ctypes.CDLL | None:
+    import casadi as ca
+
+    cc = compiler_available()
+    if cc is None:
+        return None
+    name = function.name()
+    with tempfile.TemporaryDirectory(prefix="teleonudge-cg-") as tmp:
+        cwd = os.getcwd()
+        os.chdir(tmp)
+        try:
+            g = ca.CodeGenerator(f"{name}.c", {"with_header": True})
+            g.add(function)
+            g.generate()
+        finally:
+            os.chdir(cwd)
+        src = (Path(tmp) / f"{name}.c").read_text()
+        header = (Path(tmp) / f"{name}.h").read_text()
+        wrapper = _wrapper(name, function.n_in(), function.n_out())
+        digest = hashlib.sha256((src + header + wrapper + cc).encode()).hexdigest()[:20]
+        out_dir = cache_dir() / "compiled"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        lib_path = out_dir / f"{name}-{digest}.so"
+        if str(lib_path) in _LIBS:
+            return _LIBS[str(lib_path)]
+        if not lib_path.is_file():
+            (Path(tmp) / "wrap.c").write_text(wrapper)
+            part = out_dir / f".{lib_path.name}.{os.getpid()}.tmp"
+            proc = subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", str(part), f"{name}.c", "wrap.c"], cwd=tmp,
+                                  capture_output=True, text=True)
+            if proc.returncode != 0:
+                return None
+            os.replace(part, lib_path)
+    lib = ctypes.CDLL(str(lib_path))
+    _LIBS[str(lib_path)] = lib
+    return lib
+
+
+class BatchFunction:
+    """A CasADi Function over a batch: ``f(*inputs)`` with inputs (B, n_i) (or (n_i,) shared)
+    returns a tuple of outputs (B, m_j)."""
+
+    def __init__(self, function, compiled: bool = True) -> None:
+        self.function = function
+        self.in_sizes = [function.size1_in(i) * function.size2_in(i) for i in range(function.n_in())]
+        self.out_sizes = [function.size1_out(i) * function.size2_out(i) for i in range(function.n_out())]
+        self._fn = None
+        if compiled:
+            lib = _build(function)
+            if lib is not None:
+                fn = getattr(lib, f"{function.name()}_batch")
+                dp = ctypes.POINTER(ctypes.c_double)
+                fn.argtypes = [ctypes.c_int] + [dp, ctypes.c_int] * (len(self.in_sizes) + len(self.out_sizes))
+                fn.restype = ctypes.c_int
+                self._fn = fn
+        self.compiled = self._fn is not None
+
+    def __call__(self, *inputs: np.ndarray) -> tuple[np.ndarray, ...]:
+        b = max(np.atleast_2d(a).shape[0] for a in inputs)
+        args = []
+        for a, n in zip(inputs, self.in_sizes):
+            a = np.asarray(a, dtype=np.float64)
+            if a.ndim == 1:
+                args.append((np.ascontiguousarray(a), 0))  # shared by every row (stride 0)
+            else:
+                args.append((np.ascontiguousarray(a), n))
+        outs = [np.empty((b, m)) for m in self.out_sizes]
+        if self._fn is None:
+            fm = self.function.map(b)
+            res = fm(*[a if s == 0 else a.T for a, s in args])
+            res = res if isinstance(res, (list, tuple)) else [res]
+            return tuple(np.asarray(r).reshape(m, b).T.copy() for r, m in zip(res, self.out_sizes))
+        dp = ctypes.POINTER(ctypes.c_double)
+        call: list = [b]
+        for a, s in args:
+            call += [a.ctypes.data_as(dp), s]
+        for o, m in zip(outs, self.out_sizes):
+            call += [o.ctypes.data_as(dp), m]
+        self._fn(*call)
+        return tuple(outs)
+
+
+class BatchStep(BatchFunction):
+    """``f_discrete(x, u, theta)`` of a TeleopModel over a batch -> (B, nx)."""
+
+    def __init__(self, model, compiled: bool = True) -> None:
+        super().__init__(model.f_discrete, compiled)
+        self.model = model
+
+    def __call__(self, x: np.ndarray, u: np.ndarray, theta: np.ndarray) -> np.ndarray:  # type: ignore[override]
+        return super().__call__(x, u, theta)[0]
+
+
+class BatchOutputs(BatchFunction):
+    """``f_outputs(x, theta)`` of a TeleopModel over a batch: (robot_command, rendered_force,
+    contact_force, contact_potential, holding_force), each (B, .)."""
+
+    def __init__(self, model, compiled: bool = True) -> None:
+        super().__init__(model.f_outputs, compiled)
+        self.model = model
+
+
+class BatchObservation:
+    """The observation model's ``h(x, theta)`` and ``diag R(x, theta, phi)`` over a batch, as
+    compiled C loops (-> (B, ny) each)."""
+
+    def __init__(self, observation, compiled: bool = True) -> None:
+        self.observation = observation
+        self._h = BatchFunction(observation.h, compiled)
+        self._r = BatchFunction(observation.r_diag, compiled)
+        self.compiled = self._h.compiled and self._r.compiled
+
+    def observe(self, x: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        return self._h(x, theta)[0]
+
+    def noise_var(self, x: np.ndarray, theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+        return self._r(x, theta, phi)[0]

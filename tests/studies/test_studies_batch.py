@@ -1,0 +1,143 @@
+"""The batched model-level engine: compiled evaluation equal to CasADi's, per-trial noise
+streams (a trial's logs do not depend on its batch companions), resumable studies, and its
+agreement with the exact engine."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from teleonudge.studies import cache
+from teleonudge.studies.batch import counter_normals, run_batch
+from teleonudge.studies.compiled import BatchObservation, BatchOutputs, BatchStep, compiler_available
+from teleonudge.studies.executors import LocalExecutor
+from teleonudge.studies.metrics import trial_metrics
+from teleonudge.studies.participants import draw_participants
+from teleonudge.studies.protocol import TrialSpec
+from teleonudge.studies.study import run_study
+from teleonudge.studies.trial import TrialJob, run_model_trial
+from teleonudge.studies.world import ModelLevelConfig, task_world
+
+
+def test_compiled_functions_equal_casadi_to_the_last_bit():
+    if compiler_available() is None:
+        pytest.skip("no C compiler: the numpy fallback is used")
+    w = task_world("insertion", ModelLevelConfig.load(), "peg_medium")
+    m = cache.teleop_model(w.params)
+    rng = np.random.default_rng(0)
+    th = np.tile(m.theta(target=w.to_model(w.mouth_w())), (50, 1))
+    th[:, 0] = rng.uniform(0, 2, 50)
+    x = np.tile(m.rest_state(th[0]), (50, 1)) + 0.01 * rng.standard_normal((50, m.nx))
+    x[:, m.layout["robot_position"]][:, 2] -= 0.07  # some rows in contact with the receptacle
+    u = rng.standard_normal((50, 3))
+    step, out = BatchStep(m), BatchOutputs(m)
+    assert step.compiled and out.compiled
+    got = step(x, u, th)
+    cmd, rendered, contact, _, _ = out(x, th)
+    for i in range(50):
+        assert np.array_equal(got[i], m.step(x[i], u[i], th[i]))
+        assert np.array_equal(contact[i], m.contact_force(x[i], th[i]))
+        assert np.array_equal(rendered[i], m.rendered_force(x[i], th[i]))
+    obs = cache.observation_model(w.params, __import__("teleonudge.models.observation", fromlist=["x"]).ObservationParams())
+    bo = BatchObservation(obs)
+    phi = np.zeros(5)
+    assert np.array_equal(bo.observe(x, th)[3], obs.observe(x[3], th[3]))
+    assert np.array_equal(bo.noise_var(x, th, phi)[7], obs.noise_var(x[7], th[7], phi))
+
+
+def test_counter_streams_are_standard_normal_and_independent():
+    keys = np.random.default_rng(1).integers(0, 2**63, 4000, dtype=np.int64).astype(np.uint64)
+    z = counter_normals(keys, np.zeros(4000, dtype=np.uint64), 30)
+    z2 = counter_normals(keys, np.ones(4000, dtype=np.uint64), 30)
+    flat = z.ravel()
+    # 120000 draws: the sample mean has sd 0.0029 and the variance sd 0.0041; 5 sd bounds
+    assert abs(flat.mean()) < 0.015 and abs(flat.var() - 1.0) < 0.021
+    # correlations between lanes, rows and counters: sd 1/sqrt(4000) = 0.016; 5 sd
+    assert abs(np.corrcoef(z[:, 0], z[:, 1])[0, 1]) < 0.08
+    assert abs(np.corrcoef(z[:, 0], z2[:, 0])[0, 1]) < 0.08
+    assert abs(np.corrcoef(z[:-1, 5], z[1:, 5])[0, 1]) < 0.08
+    from scipy import stats
+
+    assert stats.kstest(flat[:20000], "norm").pvalue > 1e-4
+
+
+def test_a_trial_does_not_depend_on_its_batch_companions(tmp_path):
+    people = draw_participants(3, np.random.default_rng(4), mismatch=1.0)
+    jobs = [TrialJob(TrialSpec(p.participant_id, 2, "insertion", "base", 180.0, 900 + i, peg="peg_small"), p, "none", "")
+            for i, p in enumerate(people)]
+    together = [dataclasses.replace(j, out=str(tmp_path / "b" / str(i))) for i, j in enumerate(jobs)]
+    res = run_batch(together)
+    alone = dataclasses.replace(jobs[1], out=str(tmp_path / "a"))
+    res1 = run_batch([alone], capacity=1)
+    for name in ("arm.csv", "haptic.csv", "recommender.jsonl", "summary.json"):
+        assert (tmp_path / "b" / "1" / name).read_bytes() == (tmp_path / "a" / name).read_bytes()
+    assert res[1]["completion_time"] == res1[0]["completion_time"] and all(r["engine"] == "batched" for r in res)
+    m = trial_metrics(tmp_path / "a")
+    assert m["trial_id"] == jobs[1].spec.trial_id and np.isfinite(m["workload_proxy"])
+    # refilled slots: 3 trials through a batch of 2
+    refill = [dataclasses.replace(j, out=str(tmp_path / "r" / str(i))) for i, j in enumerate(jobs)]
+    run_batch(refill, capacity=2)
+    assert (tmp_path / "r" / "2" / "arm.csv").read_bytes() == (tmp_path / "b" / "2" / "arm.csv").read_bytes()
+
+
+@pytest.fixture
+def tiny():
+    from teleonudge.studies.protocol import ProtocolConfig
+    from teleonudge.studies.study import StudyConfig
+
+    base = ProtocolConfig.load()
+    proto = dataclasses.replace(base, participants=2, tasks=("gearbox",), modes=("base", "full"),
+                                training=dataclasses.replace(base.training, enabled=False),
+                                gearbox=dataclasses.replace(base.gearbox, repetitions=1))
+    return StudyConfig(name="tinyb", seed=8, participants=2, arms=("heuristic",), mismatch=0.5, protocol=proto,
+                       engine="batched")
+
+
+def _digest(root):
+    import hashlib
+    import json
+
+    out = {}
+    for p in sorted((root / "logs").rglob("*")):
+        if p.is_file():
+            out[str(p.relative_to(root))] = hashlib.sha256(p.read_bytes()).hexdigest()
+    for p in sorted((root / "results").rglob("*.json")):
+        body = json.loads(p.read_text())
+        body.pop("wall_time", None)
+        out[str(p.relative_to(root))] = hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+    return out
+
+
+def test_batched_study_resumes_and_matches(tmp_path, tiny):
+    ex = LocalExecutor(workers=0, progress=False)
+    run_study(tiny, tmp_path / "a", ex, analyze=False, max_trials=2)
+    run_study(tiny, tmp_path / "a", ex, analyze=False)
+    run_study(tiny, tmp_path / "b", ex, analyze=False)
+    assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
+
+
+@pytest.mark.slow
+def test_batched_agrees_with_the_exact_engine(tmp_path):
+    """Same participants and seeds (mismatch 1): the gearbox agrees closely (free space, where
+    the steady-state belief differs from the EKF only in its transients); in the insertion the
+    batched participant does not fuse the felt contact force, and is slower in contact.
+    Measured on 8 participants each (seed 2): gearbox completion 13.2 vs 13.1 s, path 2.99 vs
+    2.97 m; insertion completion 5.6 vs 4.1 s, success 1.0 both."""
+    people = draw_participants(8, np.random.default_rng(2), mismatch=1.0)
+    for task, peg, limit in (("gearbox", "", 300.0), ("insertion", "peg_medium", 180.0)):
+        jobs = [TrialJob(TrialSpec(p.participant_id, 1, task, "base", limit, 100 + i, peg=peg), p, "none",
+                         str(tmp_path / task / "b" / str(i))) for i, p in enumerate(people)]
+        batched = run_batch(jobs)
+        exact = [run_model_trial(dataclasses.replace(j, out=str(tmp_path / task / "e" / str(i)))) for i, j in enumerate(jobs)]
+        tb = np.mean([r["completion_time"] for r in batched])
+        te = np.mean([r["completion_time"] for r in exact])
+        assert np.mean([r["success"] for r in batched]) == np.mean([r["success"] for r in exact]) == 1.0
+        if task == "gearbox":
+            assert tb == pytest.approx(te, rel=0.15)
+            pb = np.mean([trial_metrics(tmp_path / task / "b" / str(i))["path_length"] for i in range(8)])
+            pe = np.mean([trial_metrics(tmp_path / task / "e" / str(i))["path_length"] for i in range(8)])
+            assert pb == pytest.approx(pe, rel=0.15)
+        else:
+            assert te / 2 < tb < 2 * te

@@ -31,26 +31,32 @@ def available() -> bool:
     return _HAVE_NUMBA
 
 
-def rollout_numba(p) -> dict[str, np.ndarray]:
+def packed_index(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Packed storage of a symmetric (m, m) block: the (m, m) table of entry indices and the
+    row/column of each of the m(m+1)/2 entries (row <= column)."""
+    rows, cols = np.triu_indices(m)
+    table = np.empty((m, m), dtype=np.int64)
+    table[rows, cols] = np.arange(rows.size)
+    table[cols, rows] = np.arange(rows.size)
+    return table, rows.astype(np.int64), cols.astype(np.int64)
+
+
+def rollout_numba(p, chunk: int = CHUNK) -> dict[str, np.ndarray]:
     """Run a :class:`~teleonudge.leader.prediction.Prepared` with the compiled kernel."""
     if not _HAVE_NUMBA:
         raise ImportError("the numba engine needs numba (it is a core dependency of teleonudge: pip install numba)")
     m, nc, n = p.m, p.n_candidates, p.n
-    groups = len(p.dyn_rows)
-    rmax = max(len(r) for r, _ in p.dyn_rows)
-    tmax = max(len(s) for _, s in p.dyn_rows)
-    dyn_rows = np.full((groups, rmax), -1, dtype=np.int64)
-    dyn_srcs = np.zeros((groups, tmax), dtype=np.int64)
-    dyn_nrows = np.zeros(groups, dtype=np.int64)
-    ns = p.w_lin[0].shape[0]
-    w_lin = np.zeros((ns, groups, rmax, tmax, nc, n))
-    w_cov = np.zeros((ns, groups, rmax, tmax, nc, n))
-    for g, ((rows, srcs), wl, wc) in enumerate(zip(p.dyn_rows, p.w_lin, p.w_cov)):
-        dyn_rows[g, : len(rows)] = rows
-        dyn_srcs[g, : len(srcs)] = srcs
-        dyn_nrows[g] = len(rows)
-        w_lin[:, g, : len(rows), : len(srcs)] = wl
-        w_cov[:, g, : len(rows), : len(srcs)] = wc
+    dyn_r = np.array([r for rows, _ in p.dyn_rows for r in rows], dtype=np.int64)
+    dyn_src = np.array([srcs for rows, srcs in p.dyn_rows for _ in rows], dtype=np.int64)
+    uu = nc * n
+
+    def flat(a: np.ndarray) -> np.ndarray:  # (..., N, n) -> (..., U), contiguous (a view if it is already)
+        return np.ascontiguousarray(a).reshape(a.shape[:-2] + (uu,))
+
+    wl = p.w_lin[0] if len(p.w_lin) == 1 else np.concatenate(p.w_lin, axis=1)  # (S, nd, T, N, n)
+    wc = p.w_cov[0] if len(p.w_cov) == 1 else np.concatenate(p.w_cov, axis=1)
+    pk, pk_row, pk_col = packed_index(m)
+    cov0 = flat(p.cov0)[pk_row, pk_col]  # (m(m+1)/2, U)
     hor = p.steps
     out_task = np.empty((nc, hor + 1))
     out_var = np.empty((nc, hor + 1))
@@ -59,15 +65,10 @@ def rollout_numba(p) -> dict[str, np.ndarray]:
     out_robot = np.empty((hor + 1, nc, n))
     out_u = np.empty((nc, hor, n))
     final = np.empty((nc, n))
-    uu = nc * n
-
-    def flat(a: np.ndarray) -> np.ndarray:  # (..., N, n) -> (..., U), contiguous
-        return np.ascontiguousarray(a).reshape(a.shape[:-2] + (uu,))
-
     _kernel(
-        p.seg_of_step.astype(np.int64), dyn_rows, dyn_srcs, dyn_nrows,
-        p.shift_dst.astype(np.int64), p.shift_src.astype(np.int64),
-        flat(w_lin), flat(w_cov), flat(p.b_in), flat(p.c0), flat(p.q),
+        p.seg_of_step.astype(np.int64), dyn_r, dyn_src, flat(wl), flat(wc),
+        p.shift_dst.astype(np.int64), p.shift_src.astype(np.int64), pk, pk_row, pk_col,
+        flat(p.b_in), flat(p.c0), flat(p.q),
         flat(p.target_frame), flat(p.guidance_gain), p.guidance_sat.astype(float),
         p.group_of_axis.astype(np.int64), p.obs_handle_var.astype(float), int(p.obs_r_index),
         flat(p.cue_info), np.ascontiguousarray(p.cue_dist_weight, dtype=float), flat(p.cue_dist_dir),
@@ -76,49 +77,51 @@ def rollout_numba(p) -> dict[str, np.ndarray]:
         flat(p.gain), flat(p.x_ref), np.ascontiguousarray(p.u_ref),
         float(p.max_force), float(p.alpha_kappa), float(p.alpha_sigma_ref),
         int(p.reaction_steps), np.ascontiguousarray(p.pending), np.ascontiguousarray(p.frames),
-        flat(p.state0), flat(p.belief0), flat(p.cov0),
-        bool(p.unbiased), flat(p.ref_robot), flat(p.var_weights),
+        flat(p.state0), flat(p.belief0), cov0,
+        bool(p.unbiased), flat(p.ref_robot), flat(p.var_weights), int(chunk),
         out_task, out_var, out_trace, out_alpha, out_robot, out_u, final,
     )
     return {"task": out_task, "var": out_var, "trace": out_trace, "alpha": out_alpha, "robot": out_robot,
             "commands": out_u, "final_var": final}
 
 
-def _kernel_py(seg, dyn_rows, dyn_srcs, dyn_nrows, shift_dst, shift_src, w_lin, w_cov, b_in, c0, q,
-               target_frame, guidance_gain, guidance_sat, group_of_axis, obs_handle_var, ri,
-               cue_info, cue_dist_weight, cue_dist_dir, cue_align, vis_trans, vis_const_var,
-               vis_std0, vis_std1, dist_eps, target_robot, gain, x_ref, u_ref, max_force, kappa, sigma_ref,
-               reaction_steps, pending, frames, state0, belief0, cov0, unbiased, ref_robot, var_weights,
-               out_task, out_var, out_trace, out_alpha, out_robot, out_u, final):  # pragma: no cover - compiled
-    # Layout: every per-axis quantity is flattened to U = N * n (index i = c * n + a), the batch
-    # index last. Candidates are independent, so they are processed in chunks of CH candidates
-    # over the whole horizon: a chunk's arrays stay in cache and the innermost loops run over
-    # the chunk's contiguous axes (vectorised by the compiler).
+def _rollout_kernel(seg, dyn_r, dyn_src, wl, wc, shift_dst, shift_src, pk, pk_row, pk_col, b_in, c0, q,
+                    target_frame, guidance_gain, guidance_sat, group_of_axis, obs_handle_var, ri,
+                    cue_info, cue_dist_weight, cue_dist_dir, cue_align, vis_trans, vis_const_var,
+                    vis_std0, vis_std1, dist_eps, target_robot, gain, x_ref, u_ref, max_force, kappa, sigma_ref,
+                    reaction_steps, pending, frames, state0, belief0, cov0, unbiased, ref_robot, var_weights, chunk,
+                    out_task, out_var, out_trace, out_alpha, out_robot, out_u, final):  # pragma: no cover - compiled
     m = state0.shape[0]
     nc = frames.shape[0]
     n = frames.shape[1]
-    groups = dyn_rows.shape[0]
-    tmax = dyn_srcs.shape[1]
+    nd = dyn_r.shape[0]
+    nt = dyn_src.shape[1]
+    npk = pk_row.shape[0]
     hor = out_task.shape[1] - 1
     nsh = shift_dst.shape[0]
     ngroups = 0
     for a in range(n):
         if group_of_axis[a] + 1 > ngroups:
             ngroups = group_of_axis[a] + 1
-    ch = CHUNK
+    ch = chunk
     chu = ch * n
-    cov = np.empty((m, m, chu))
-    nxt_cov = np.empty((m, m, chu))
+    cov = np.empty((npk, chu))
+    nxt_cov = np.empty((npk, chu))
+    left = np.empty((nd, m, chu))
+    av = np.empty((m, chu))
+    bv = np.empty((m, chu))
+    ka = np.empty((m, chu))
+    kb = np.empty((m, chu))
     dev = np.empty((m, chu))
     fbv = np.empty((n, chu))
-    left = np.empty((m, m, chu))
-    k1 = np.empty((m, chu))
-    row = np.empty((m, chu))
     world = np.empty((m, chu))
     belief = np.empty((m, chu))
     nxt = np.empty((m, chu))
+    hv = np.empty(chu)
     rv = np.empty(chu)
     info = np.empty(chu)
+    s1i = np.empty(chu)
+    s2i = np.empty(chu)
     z = np.empty(chu)
     nu_h = np.empty(chu)
     alpha = np.empty(ch)
@@ -131,13 +134,15 @@ def _kernel_py(seg, dyn_rows, dyn_srcs, dyn_nrows, shift_dst, shift_src, w_lin, 
         ncl = ce - cs
         i0 = cs * n
         nul = ncl * n
+        for i in range(nul):
+            hv[i] = obs_handle_var[i % n]
         for r in range(m):
             for i in range(nul):
                 world[r, i] = state0[r, i0 + i]
                 belief[r, i] = belief0[r, i0 + i]
-            for j in range(m):
-                for i in range(nul):
-                    cov[r, j, i] = cov0[r, j, i0 + i]
+        for e in range(npk):
+            for i in range(nul):
+                cov[e, i] = cov0[e, i0 + i]
         for h in range(reaction_steps):
             for c in range(ncl):
                 for o in range(n):
@@ -176,43 +181,53 @@ def _kernel_py(seg, dyn_rows, dyn_srcs, dyn_nrows, shift_dst, shift_src, w_lin, 
                         g = g + (cue_dist_weight[cs + c] * (dist_w - dist_b)) * cue_dist_dir[i0 + i]
                         z[i] = g / info[i]
                         nu_h[i] = world[0, i] - belief[0, i]
-            # ---- update 1: handle position (state 0) --------------------------------------
-            for r in range(m):
-                for i in range(nul):
-                    row[r, i] = cov[0, r, i]
+            # ---- the two scalar updates (handle position, delayed robot pose), fused ------
+            # a = P e_0, s1 = a_0 + r_h; b = (P - a a^T/s1) e_ri, s2 = b_ri + 1/info;
+            # P <- P - a a^T/s1 - b b^T/s2 (exactly the two sequential Kalman updates)
+            a0 = av[0]
             for i in range(nul):
-                rv[i] = 1.0 / (row[0, i] + obs_handle_var[i % n])  # rv is free again here
+                s1i[i] = 1.0 / (cov[pk[0, 0], i] + hv[i])
+            kri = ka[ri]
+            for i in range(nul):
+                kri[i] = cov[pk[0, ri], i] * s1i[i]
             for r in range(m):
+                c0r = cov[pk[0, r]]
+                c1r = cov[pk[ri, r]]
+                ar = av[r]
+                kar = ka[r]
+                br = bv[r]
                 for i in range(nul):
-                    k1[r, i] = cov[r, 0, i] * rv[i]
+                    x0 = c0r[i]
+                    ar[i] = x0
+                    kar[i] = x0 * s1i[i]
+                    br[i] = c1r[i] - kri[i] * x0
+            bri = bv[ri]
+            for i in range(nul):
+                s2i[i] = 1.0 / (bri[i] + 1.0 / info[i])
+            for r in range(m):
+                br = bv[r]
+                kbr = kb[r]
+                for i in range(nul):
+                    kbr[i] = br[i] * s2i[i]
             if not unbiased:
                 for r in range(m):
                     for i in range(nul):
-                        belief[r, i] = belief[r, i] + k1[r, i] * nu_h[i]
+                        belief[r, i] = belief[r, i] + ka[r, i] * nu_h[i]
                 for i in range(nul):
-                    z[i] = z[i] - k1[ri, i] * nu_h[i]
-            for r in range(m):
-                for j in range(m):
-                    for i in range(nul):
-                        cov[r, j, i] = cov[r, j, i] - k1[r, i] * row[j, i]
-            # ---- update 2: delayed robot pose (state ri), equivalent information -------
-            for r in range(m):
-                for i in range(nul):
-                    row[r, i] = cov[ri, r, i]
-            for i in range(nul):
-                rv[i] = 1.0 / (row[ri, i] + 1.0 / info[i])
-            for r in range(m):
-                for i in range(nul):
-                    k1[r, i] = cov[r, ri, i] * rv[i]
-            if not unbiased:
+                    z[i] = z[i] - ka[ri, i] * nu_h[i]
                 for r in range(m):
                     for i in range(nul):
-                        belief[r, i] = belief[r, i] + k1[r, i] * z[i]
-            for r in range(m):
-                for j in range(m):
-                    for i in range(nul):
-                        cov[r, j, i] = cov[r, j, i] - k1[r, i] * row[j, i]
+                        belief[r, i] = belief[r, i] + kb[r, i] * z[i]
+            for e in range(npk):
+                ce_ = cov[e]
+                kar = ka[pk_row[e]]
+                kbr = kb[pk_row[e]]
+                aj = av[pk_col[e]]
+                bj = bv[pk_col[e]]
+                for i in range(nul):
+                    ce_[i] = ce_[i] - kar[i] * aj[i] - kbr[i] * bj[i]
             # ---- stage ---------------------------------------------------------------------
+            e22 = pk[2, 2]
             for c in range(ncl):
                 t_acc = 0.0
                 v_acc = 0.0
@@ -220,7 +235,7 @@ def _kernel_py(seg, dyn_rows, dyn_srcs, dyn_nrows, shift_dst, shift_src, w_lin, 
                 p_acc = 0.0
                 for a in range(n):
                     i = c * n + a
-                    pv = cov[2, 2, i]
+                    pv = cov[e22, i]
                     p_acc += pv
                     w_acc += var_weights[i0 + i] * pv
                     if vis_trans[a]:
@@ -238,16 +253,22 @@ def _kernel_py(seg, dyn_rows, dyn_srcs, dyn_nrows, shift_dst, shift_src, w_lin, 
             # ---- follower command (handle coordinates) ------------------------------------
             src = world if unbiased else belief
             for j in range(m):
-                xr_row = x_ref[s, j, i0 : i0 + nul]
+                dj = dev[j]
+                sj = src[j]
+                xj = x_ref[s, j, i0 : i0 + nul]
                 for i in range(nul):
-                    dev[j, i] = src[j, i] - xr_row[i]
+                    dj[i] = sj[i] - xj[i]
             for o in range(n):
+                fo = fbv[o]
+                g0 = gain[s, o, 0, i0 : i0 + nul]
+                d0 = dev[0]
                 for i in range(nul):
-                    fbv[o, i] = 0.0
-                for j in range(m):
-                    g_row = gain[s, o, j, i0 : i0 + nul]
+                    fo[i] = g0[i] * d0[i]
+                for j in range(1, m):
+                    gj = gain[s, o, j, i0 : i0 + nul]
+                    dj = dev[j]
                     for i in range(nul):
-                        fbv[o, i] = fbv[o, i] + g_row[i] * dev[j, i]
+                        fo[i] = fo[i] + gj[i] * dj[i]
             for c in range(ncl):
                 for o in range(n):
                     fb = 0.0
@@ -298,75 +319,97 @@ def _kernel_py(seg, dyn_rows, dyn_srcs, dyn_nrows, shift_dst, shift_src, w_lin, 
                                 i = c * n + a
                                 e = target_frame[s, i0 + i] - x[0, i]
                                 force[i] = force[i] - guidance_gain[s, i0 + i] * e * (1.0 - sig)
-                for g in range(groups):
-                    for rr in range(dyn_nrows[g]):
-                        r = dyn_rows[g, rr]
+                for dd in range(nd):
+                    r = dyn_r[dd]
+                    nr = nxt[r]
+                    w0 = wl[s, dd, 0, i0 : i0 + nul]
+                    w1 = wl[s, dd, 1, i0 : i0 + nul]
+                    w2 = wl[s, dd, 2, i0 : i0 + nul]
+                    x0_ = x[dyn_src[dd, 0]]
+                    x1_ = x[dyn_src[dd, 1]]
+                    x2_ = x[dyn_src[dd, 2]]
+                    for i in range(nul):
+                        nr[i] = w0[i] * x0_[i] + w1[i] * x1_[i] + w2[i] * x2_[i]
+                    for t in range(3, nt):
+                        wt_ = wl[s, dd, t, i0 : i0 + nul]
+                        xt_ = x[dyn_src[dd, t]]
                         for i in range(nul):
-                            acc = w_lin[s, g, rr, 0, i0 + i] * x[dyn_srcs[g, 0], i]
-                            for t in range(1, tmax):
-                                acc = acc + w_lin[s, g, rr, t, i0 + i] * x[dyn_srcs[g, t], i]
-                            if r < 4:
-                                acc = acc + b_in[s, r, i0 + i] * force[i] + c0[s, r, i0 + i]
-                            nxt[r, i] = acc
+                            nr[i] = nr[i] + wt_[i] * xt_[i]
+                    if r < 4:
+                        br_ = b_in[s, r, i0 : i0 + nul]
+                        cr_ = c0[s, r, i0 : i0 + nul]
+                        for i in range(nul):
+                            nr[i] = nr[i] + br_[i] * force[i] + cr_[i]
                 for h in range(nsh):
+                    nr = nxt[shift_dst[h]]
+                    xs = x[shift_src[h]]
                     for i in range(nul):
-                        nxt[shift_dst[h], i] = x[shift_src[h], i]
+                        nr[i] = xs[i]
                 for r in range(m):
+                    xr_ = x[r]
+                    nr = nxt[r]
                     for i in range(nul):
-                        x[r, i] = nxt[r, i]
-            # ---- predict: covariance, A P A^T + Q (sparse rows, batch innermost) -------------
-            # P is symmetric: L = A_dyn P only for the dynamic rows; P'[dyn, dyn] = L A_dyn^T;
-            # P'[dyn, shift] = L[:, src(shift)] (and its transpose); P'[shift, shift] = P[src, src]
-            for g in range(groups):
-                for rr in range(dyn_nrows[g]):
-                    r = dyn_rows[g, rr]
-                    s0 = dyn_srcs[g, 0]
-                    w0 = w_cov[s, g, rr, 0, i0 : i0 + nul]
+                        xr_[i] = nr[i]
+            # ---- predict: covariance, A P A^T + Q (packed symmetric, sparse rows) ---------
+            # L = A_dyn P (dynamic rows only); P'[dyn, dyn] = L A_dyn^T; P'[dyn, shift] =
+            # L[:, src(shift)]; P'[shift, shift] = P[src, src]
+            for dd in range(nd):
+                w0 = wc[s, dd, 0, i0 : i0 + nul]
+                w1 = wc[s, dd, 1, i0 : i0 + nul]
+                w2 = wc[s, dd, 2, i0 : i0 + nul]
+                for j in range(m):
+                    lj = left[dd, j]
+                    c0_ = cov[pk[dyn_src[dd, 0], j]]
+                    c1_ = cov[pk[dyn_src[dd, 1], j]]
+                    c2_ = cov[pk[dyn_src[dd, 2], j]]
+                    for i in range(nul):  # three sources fused (fewer loads and stores)
+                        lj[i] = w0[i] * c0_[i] + w1[i] * c1_[i] + w2[i] * c2_[i]
+                for t in range(3, nt):
+                    wt_ = wc[s, dd, t, i0 : i0 + nul]
                     for j in range(m):
-                        out_row = left[r, j, :nul]
-                        c_row = cov[s0, j, :nul]
+                        lj = left[dd, j]
+                        c_ = cov[pk[dyn_src[dd, t], j]]
                         for i in range(nul):
-                            out_row[i] = w0[i] * c_row[i]
-                        for t in range(1, tmax):
-                            wt_ = w_cov[s, g, rr, t, i0 : i0 + nul]
-                            c_row = cov[dyn_srcs[g, t], j, :nul]
-                            for i in range(nul):
-                                out_row[i] = out_row[i] + wt_[i] * c_row[i]
+                            lj[i] = lj[i] + wt_[i] * c_[i]
+            for d1 in range(nd):
+                for d2 in range(d1, nd):
+                    out_ = nxt_cov[pk[dyn_r[d1], dyn_r[d2]]]
+                    w0 = wc[s, d2, 0, i0 : i0 + nul]
+                    w1 = wc[s, d2, 1, i0 : i0 + nul]
+                    w2 = wc[s, d2, 2, i0 : i0 + nul]
+                    l0 = left[d1, dyn_src[d2, 0]]
+                    l1 = left[d1, dyn_src[d2, 1]]
+                    l2 = left[d1, dyn_src[d2, 2]]
+                    for i in range(nul):
+                        out_[i] = w0[i] * l0[i] + w1[i] * l1[i] + w2[i] * l2[i]
+                    for t in range(3, nt):
+                        wt_ = wc[s, d2, t, i0 : i0 + nul]
+                        lt = left[d1, dyn_src[d2, t]]
+                        for i in range(nul):
+                            out_[i] = out_[i] + wt_[i] * lt[i]
+                for h in range(nsh):
+                    out_ = nxt_cov[pk[dyn_r[d1], shift_dst[h]]]
+                    lh = left[d1, shift_src[h]]
+                    for i in range(nul):
+                        out_[i] = lh[i]
             for h1 in range(nsh):
-                for h2 in range(nsh):
+                for h2 in range(h1, nsh):
+                    out_ = nxt_cov[pk[shift_dst[h1], shift_dst[h2]]]
+                    c_ = cov[pk[shift_src[h1], shift_src[h2]]]
                     for i in range(nul):
-                        nxt_cov[shift_dst[h1], shift_dst[h2], i] = cov[shift_src[h1], shift_src[h2], i]
-            for g2 in range(groups):
-                for r2r in range(dyn_nrows[g2]):
-                    r2 = dyn_rows[g2, r2r]
-                    for h in range(nsh):
-                        for i in range(nul):
-                            v = left[r2, shift_src[h], i]
-                            nxt_cov[r2, shift_dst[h], i] = v
-                            nxt_cov[shift_dst[h], r2, i] = v
-                    for g in range(groups):
-                        for rr in range(dyn_nrows[g]):
-                            col = dyn_rows[g, rr]
-                            out_row = nxt_cov[r2, col, :nul]
-                            w0 = w_cov[s, g, rr, 0, i0 : i0 + nul]
-                            l_row = left[r2, dyn_srcs[g, 0], :nul]
-                            for i in range(nul):
-                                out_row[i] = w0[i] * l_row[i]
-                            for t in range(1, tmax):
-                                wt_ = w_cov[s, g, rr, t, i0 : i0 + nul]
-                                l_row = left[r2, dyn_srcs[g, t], :nul]
-                                for i in range(nul):
-                                    out_row[i] = out_row[i] + wt_[i] * l_row[i]
+                        out_[i] = c_[i]
             for r in range(4):
-                for j in range(4):
+                for j in range(r, 4):
+                    out_ = nxt_cov[pk[r, j]]
+                    qq = q[s, r, j, i0 : i0 + nul]
                     for i in range(nul):
-                        nxt_cov[r, j, i] = nxt_cov[r, j, i] + q[s, r, j, i0 + i]
+                        out_[i] = out_[i] + qq[i]
             swap = cov
             cov = nxt_cov
             nxt_cov = swap
         for c in range(ncl):
             for a in range(n):
-                final[cs + c, a] = cov[2, 2, c * n + a]
+                final[cs + c, a] = cov[e22, c * n + a]
 
 
-_kernel = numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(_kernel_py) if _HAVE_NUMBA else None
+_kernel = numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(_rollout_kernel) if _HAVE_NUMBA else None

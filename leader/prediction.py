@@ -55,6 +55,7 @@ coordinates; tests require agreement to 1e-10.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from collections.abc import Mapping, Sequence
@@ -145,9 +146,24 @@ class CandidateSet:
         return self.assist.shape[0]
 
     @property
+    def key(self) -> tuple:
+        """A hashable identity of the set's content (the memo key of the prediction model)."""
+        k = self.__dict__.get("_key")
+        if k is None:
+            k = (self.assist.shape, self.assist.tobytes(), self.segments,
+                 tuple(tuple(sorted(c.value for c in cs)) for cs in self.cues))
+            object.__setattr__(self, "_key", k)
+        return k
+
+    @property
     def phi(self) -> np.ndarray:
-        """(N, len(INFO_CUES)) information structure of each candidate."""
-        return np.array([[1.0 if c in cs else 0.0 for c in INFO_CUES] for cs in self.cues])
+        """(N, len(INFO_CUES)) information structure of each candidate (read-only)."""
+        p = self.__dict__.get("_phi")
+        if p is None:
+            p = np.array([[1.0 if c in cs else 0.0 for c in INFO_CUES] for cs in self.cues]).reshape(len(self.cues), len(INFO_CUES))
+            p.setflags(write=False)
+            object.__setattr__(self, "_phi", p)
+        return p
 
     def segment_of_step(self) -> np.ndarray:
         """Segment index of every step 0..H (the last step keeps the last segment)."""
@@ -241,6 +257,42 @@ class RolloutResult:
     engine: str
 
 
+@dataclasses.dataclass(frozen=True)
+class _SetConstants:
+    """The state-independent part of a :class:`Prepared` (:meth:`PredictionModel.constants`):
+    it depends on the candidate set, the phase, the target and the model only. Layouts as in
+    :class:`Prepared`; N candidates, S segments, F frame classes."""
+
+    n_candidates: int
+    n_segments: int
+    seg_of_step: np.ndarray  # (H+1,)
+    phi: np.ndarray  # (N, len(INFO_CUES))
+    x_t: np.ndarray  # (N*S, n) guidance target in handle coordinates, candidate-major
+    x_t0: np.ndarray  # (N, n) ... of the first segment
+    frame_class: np.ndarray  # (N,) frame class of each candidate (same cue set and x_t0)
+    class_rep: np.ndarray  # (F,) one candidate of each class
+    w_lin: list[np.ndarray]  # per dyn group (S, R, T, N, n)
+    b_in: np.ndarray  # (S, 4, N, n)
+    gk: np.ndarray  # (S, N, n) s_g k_g [N/m]
+    q: np.ndarray  # (S, 4, 4, N, n)
+    strongest: np.ndarray  # (N*S,) largest s_g k_g of each candidate segment [N/m]
+    gains_handle: np.ndarray  # (N, S*nu*|handle blocks|, n) GainSet gains on the handle-type blocks
+    gains_robot: np.ndarray  # (N, S*nu*|robot blocks|, n) ... robot-type blocks
+    x_ref_blocks: np.ndarray  # (N*S, m, n) phase reference per block (offset p_BH removed)
+    u_ref: np.ndarray  # (S, N, nu)
+    strength: np.ndarray  # (S, N)
+    change_between: np.ndarray  # (N,) change cost between segments
+    cue_cost: np.ndarray  # (N,)
+    w_d: np.ndarray  # (N,) 1/var of the distance cue (0 if off)
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            for a in (v if isinstance(v, list) else [v]):
+                if isinstance(a, np.ndarray):
+                    a.setflags(write=False)  # shared by every Prepared built from this set
+
+
 class PredictionModel:
     """Builds and runs the batched prediction of the follower for a set of candidates.
 
@@ -250,6 +302,9 @@ class PredictionModel:
     ``world`` (optional) is the model with the task environment, used only for the contact
     force term of the cost.
     """
+
+    #: Candidate sets whose state-independent part is memoised (:meth:`constants`).
+    SET_CACHE = 8
 
     def __init__(
         self,
@@ -310,6 +365,12 @@ class PredictionModel:
         self._span = np.maximum(self.ranges.upper() - self.ranges.lower(), 1e-12)
         self._dyn_rows, self._shift_dst, self._shift_src = self._patterns()
         self._q_cache: dict[bytes, np.ndarray] = {}
+        self._set_cache: collections.OrderedDict[tuple, _SetConstants] = collections.OrderedDict()
+        self._step_weights = dt * self.discount ** np.arange(self.horizon + 1)  # gamma^k dt
+        op = observation.params
+        self._vis_const = np.where(self._trans, 0.0, op.visual_orientation_std**2)
+        for a in (self._sat, self._group_of_axis, self._trans, self._step_weights, self._vis_const, self._shift_dst, self._shift_src):
+            a.setflags(write=False)  # shared by every Prepared
 
     # ------------------------------------------------------------------------------------
     # layout helpers
@@ -490,17 +551,16 @@ class PredictionModel:
                     self._q_cache[assist[i].tobytes()] = q[j].copy()
         return out
 
-    def _dynamics(self, assist: np.ndarray, jac_diag: np.ndarray):
-        """Per-axis dynamic rows of the linear part and of the covariance Jacobian for assist
-        rows (B, 4) with the guidance-remainder Jacobian diagonal ``jac_diag`` (B, n) [N/m]:
-        (w_lin, w_cov) per pattern group (R, T, B, n), b (4, B, n)."""
+    def _dynamics(self, assist: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+        """Per-axis dynamic rows of the linear part for assist rows (B, 4): w_lin per pattern
+        group (R, T, B, n) and the input column b (4, B, n). (The covariance Jacobian adds the
+        guidance remainder's Jacobian on source column 0 per decision, see :meth:`prepare`.)"""
         b = assist.shape[0]
         n, d = self.n, self.d
         theta = self._theta(assist, np.zeros(n))
         exps = self.model.handle_exponentials(theta)  # per group (B, 3, 3) or (B, 5, 5)
         k = self._k
         scale = self._scale(assist)
-        w_lin: list[np.ndarray] = []
         b_in = np.zeros((4, b, n))
         if d >= 1:
             wh = np.zeros((2, 3, b, n))
@@ -517,27 +577,16 @@ class PredictionModel:
                     wr[r, 0, :, sl] = er[r, 0]
                     wr[r, 1, :, sl] = er[r, 1]
                     wr[r, 2, :, sl] = er[r, 2] * k.robot_stiffness[sl] * scale[:, sl]
-            w_lin = [wh, wr]
-        else:
-            w4 = np.zeros((4, 4, b, n))
-            for gi, (lo, hi) in enumerate(self._groups):
-                e = exps[gi]
-                sl = slice(lo, hi)
-                for r in range(4):
-                    for c in range(4):
-                        w4[r, c, :, sl] = e[:, r, c : c + 1]
-                    b_in[r, :, sl] = e[:, r, 4:5]
-            w_lin = [w4]
-        w_cov = [w.copy() for w in w_lin]
-        # the guidance remainder force -s_g k_g rho(e) enters like the human force; its
-        # Jacobian w.r.t. x_h is +s_g k_g J_rho (e = x_t - x_h), on source column 0 (x_h)
-        gain = assist[:, 0:1] * k.guidance_stiffness[None, :]
-        jac = gain * jac_diag
-        rows_first = w_cov[0]
-        nrows = rows_first.shape[0]
-        for r in range(nrows):
-            rows_first[r, 0] += b_in[r] * jac
-        return w_lin, w_cov, b_in
+            return [wh, wr], b_in
+        w4 = np.zeros((4, 4, b, n))
+        for gi, (lo, hi) in enumerate(self._groups):
+            e = exps[gi]
+            sl = slice(lo, hi)
+            for r in range(4):
+                for c in range(4):
+                    w4[r, c, :, sl] = e[:, r, c : c + 1]
+                b_in[r, :, sl] = e[:, r, 4:5]
+        return [w4], b_in
 
     def _remainder_jacobian(self, err: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Diagonal (B, n) of R_f^T J_rho R_f and the largest off-diagonal |.| per row (B,),
@@ -553,9 +602,10 @@ class PredictionModel:
             s = 1.0 / np.sqrt(1.0 + np.sum(e * e, axis=1) / sat**2)
             jac = (1.0 - s)[:, None, None] * np.eye(hi - lo) + (s**3 / sat**2)[:, None, None] * e[:, :, None] * e[:, None, :]
             f = frames[:, lo:hi, lo:hi]
-            jf = np.einsum("nba,nbc,ncd->nad", f, jac, f)
-            diag[:, lo:hi] = np.einsum("naa->na", jf)
-            jo = jf - np.einsum("na,ab->nab", diag[:, lo:hi], np.eye(hi - lo))
+            jf = f.transpose(0, 2, 1) @ jac @ f
+            dg = np.diagonal(jf, axis1=1, axis2=2)
+            diag[:, lo:hi] = dg
+            jo = jf - dg[:, :, None] * np.eye(hi - lo)
             off = np.maximum(off, np.max(np.abs(jo), axis=(1, 2)))
         return diag, off
 
@@ -566,7 +616,14 @@ class PredictionModel:
     def prepare(self, point: DecisionPoint, candidates: CandidateSet, gain_index: np.ndarray | None = None) -> Prepared:
         """All per-decision, per-candidate arrays of the prediction model. ``gain_index``
         (N, S) overrides the GainSet grid point per candidate segment (the bilevel leader holds
-        the warm start's)."""
+        the warm start's).
+
+        What depends only on the candidate set, the phase, the target and the model (the
+        per-candidate exponentials, process noise, gains, phase references, assistance and cue
+        costs) is memoised per candidate set (:meth:`constants`); per decision only the
+        state-dependent part is computed: the task frames (one per *frame class*: candidates
+        with the same cue set and the same first-segment guidance target share one), the
+        rotations into them, the guidance-remainder Jacobian and the initial condition."""
         mdl, n, m, d = self.model, self.n, self.m, self.d
         if point.state.shape != (mdl.nx,) or point.belief_mean.shape != (mdl.nx,) or point.belief_cov.shape != (mdl.nx, mdl.nx):
             raise ParameterError(f"DecisionPoint needs state/belief_mean ({mdl.nx},) and belief_cov ({mdl.nx}, {mdl.nx})")
@@ -577,58 +634,58 @@ class PredictionModel:
         horizon = sum(candidates.segments)
         if horizon != self.horizon:
             raise ParameterError(f"candidate segments sum to {horizon} steps, the horizon is {self.horizon}")
-        nc, ns = candidates.size, len(candidates.segments)
-        assist = candidates.assist  # (N, S, 4)
-        flat = assist.reshape(nc * ns, 4)
-        phi = candidates.phi
+        sc = self.constants(point.phase, point.target, candidates, gain_index)
+        nc, ns = sc.n_candidates, sc.n_segments
         target = point.target
         lay = mdl.layout
-        # ---- frames (from the first segment) -------------------------------------------
-        info, w_d, c_d, align_h = self.info_matrices(point, phi)
+        cls = sc.frame_class
+        # ---- task frames, one per frame class --------------------------------------------
+        info_c, _, c_d, align_c = self.info_matrices(point, sc.phi[sc.class_rep])
         mu_h = point.belief_mean[lay["handle_position"]]
-        x_t0 = self.handle_target(assist[:, 0, :], target)
-        direction = x_t0 - mu_h
-        frames = self.frames(info, direction)
-        robot_frames = np.einsum("ij,njk->nik", self._rot, frames)
-        info_f = np.einsum("nba,nbc,ncd->nad", frames, info, frames)
-        cue_info = np.einsum("naa->na", info_f).copy()
-        # ---- per segment ---------------------------------------------------------------
-        x_t = self.handle_target(flat, target)  # (N*S, n) handle coords
-        frames_s = np.repeat(frames, ns, axis=0)
-        jdiag, joff = self._remainder_jacobian(x_t - mu_h, frames_s)
-        w_lin, w_cov, b_in = self._dynamics(flat, jdiag)
-        w_lin = [w.reshape(w.shape[:2] + (nc, ns, n)).transpose(3, 0, 1, 2, 4) for w in w_lin]
-        w_cov = [w.reshape(w.shape[:2] + (nc, ns, n)).transpose(3, 0, 1, 2, 4) for w in w_cov]
-        b_in = b_in.reshape(4, nc, ns, n).transpose(2, 0, 1, 3)
-        target_frame = np.einsum("nba,nb->na", frames_s, x_t).reshape(nc, ns, n).transpose(1, 0, 2)
-        gk = (flat[:, 0:1] * self._k.guidance_stiffness[None, :]).reshape(nc, ns, n).transpose(1, 0, 2)
-        c0 = b_in * (gk * target_frame)[:, None, :, :]
+        frames_c = self.frames(info_c, sc.x_t0[sc.class_rep] - mu_h)
+        robot_c = self._rot @ frames_c  # (F, n, n) T_r = R_BH R_f
+        frames_ct = frames_c.transpose(0, 2, 1)
+        robot_ct = robot_c.transpose(0, 2, 1)
+        cue_info_c = np.diagonal(frames_ct @ info_c @ frames_c, axis1=1, axis2=2)
+        seen_rel = -c_d
+        norm = float(np.linalg.norm(seen_rel))
+        direction_robot = seen_rel / norm if norm > 0 else np.zeros(n)
+        # task-relevant variance: along the direction to the target with weight 1, across it
+        # with weight variance_lateral (translational axes only)
+        along = robot_ct @ direction_robot  # (F, n)
+        lam = self.weights.variance_lateral
+        var_w_c = np.where(self._trans[None, :], lam + (1.0 - lam) * along * along, 0.0)
+        state0_c = self.to_frame(point.state, frames_c)
+        belief0_c = self.to_frame(point.belief_mean, frames_c)
+        cov0_c, dropped_cov_c = self._cov_blocks(point.belief_cov, frames_c, unique=False)
+        frames = frames_c[cls]
+        robot_frames = robot_c[cls]
+        # ---- per candidate segment -------------------------------------------------------
+        frames_s = frames if ns == 1 else np.repeat(frames, ns, axis=0)
+        jdiag, joff = self._remainder_jacobian(sc.x_t - mu_h, frames_s)
+        # the guidance remainder force -s_g k_g rho(e) enters like the human force; its
+        # Jacobian w.r.t. x_h is +s_g k_g J_rho (e = x_t - x_h), on source column 0 (x_h)
+        jac = sc.gk * jdiag.reshape(nc, ns, n).transpose(1, 0, 2)  # (S, N, n) [N/m]
+        w_cov = [w.copy() for w in sc.w_lin]
+        first = w_cov[0]
+        first[:, :, 0] += sc.b_in[:, : first.shape[1]] * jac[:, None]
+        target_frame = (sc.x_t[:, None, :] @ frames_s)[:, 0, :].reshape(nc, ns, n).transpose(1, 0, 2)  # (S, N, n)
+        c0 = sc.b_in * (sc.gk * target_frame)[:, None, :, :]
         if d >= 1:
             c0[:, 2:] = 0.0
-        q = self._process_noise(flat).reshape(nc, ns, n, 4, 4).transpose(1, 3, 4, 0, 2)
-        # dropped guidance cross-stiffness relative to the coupling stiffness (dimensionless)
         kc = max(float(np.max(self._k.coupling_stiffness)), 1e-12)
-        strongest = np.max(flat[:, 0:1] * self._k.guidance_stiffness[None, :], axis=1)
-        dropped_coupling = (strongest * joff / kc).reshape(nc, ns).max(axis=1)
-        # ---- follower policy per segment -----------------------------------------------
-        spec = self.phases[point.phase]
-        gidx = self.gains.grid_indices(flat).reshape(nc, ns) if gain_index is None else np.asarray(gain_index, dtype=int)
-        if gidx.shape != (nc, ns):
-            raise ParameterError(f"gain_index must be (N, S) = ({nc}, {ns})")
-        k_full = self.gains.gains[self.phases.index(point.phase)][gidx]  # (N, S, nu, nx)
-        x_ref, u_ref, r_ref = self._references(flat, spec, target)
-        x_ref_f = self.to_frame(x_ref, frames_s).reshape(m, nc, ns, n).transpose(2, 0, 1, 3)
-        ref_robot = x_ref_f[:, 2]  # (S, N, n)
-        kb = k_full.reshape(nc, ns, n, m, n)  # (N, S, nu, j, b)
-        gain = np.empty((ns, n, m, nc, n))
+        dropped_coupling = (sc.strongest * joff / kc).reshape(nc, ns).max(axis=1)
+        # ---- follower policy per segment: gains and references rotated into the frames -----
         hnd, rob, _ = self._block_types()
-        gain[:, :, hnd] = np.einsum("nsujb,nba->sujna", kb[:, :, :, hnd, :], frames)
-        gain[:, :, rob] = np.einsum("nsujb,nba->sujna", kb[:, :, :, rob, :], robot_frames)
-        u_ref = u_ref.reshape(nc, ns, n).transpose(1, 0, 2)
+        gain = np.empty((ns, n, m, nc, n))
+        gain[:, :, hnd] = (sc.gains_handle @ frames).reshape(nc, ns, n, hnd.size, n).transpose(1, 2, 3, 0, 4)
+        gain[:, :, rob] = (sc.gains_robot @ robot_frames).reshape(nc, ns, n, rob.size, n).transpose(1, 2, 3, 0, 4)
+        robot_s = robot_frames if ns == 1 else np.repeat(robot_frames, ns, axis=0)
+        x_ref_f = np.empty((ns, m, nc, n))
+        x_ref_f[:, hnd] = (sc.x_ref_blocks[:, hnd, :] @ frames_s).reshape(nc, ns, hnd.size, n).transpose(1, 2, 0, 3)
+        x_ref_f[:, rob] = (sc.x_ref_blocks[:, rob, :] @ robot_s).reshape(nc, ns, rob.size, n).transpose(1, 2, 0, 3)
+        ref_robot = x_ref_f[:, 2]  # (S, N, n)
         # ---- initial condition ---------------------------------------------------------
-        state0 = self.to_frame(point.state, frames)
-        belief0 = self.to_frame(point.belief_mean, frames)
-        cov0, dropped_cov = self._cov_blocks(point.belief_cov, frames)
         unbiased = bool(np.array_equal(point.state, point.belief_mean))
         r = self.reaction_steps
         if r:
@@ -643,47 +700,98 @@ class PredictionModel:
         else:
             pending = np.zeros((0, nc, n))
         # ---- cost pieces ---------------------------------------------------------------
-        dt = mdl.params.dt
-        step_w = dt * self.discount ** np.arange(self.horizon + 1)
-        base = self.base.as_vector()
-        strength = np.sum(((assist - base) / self._span) ** 2, axis=2).T  # (S, N)
         now = point.assist.as_vector()
-        change = np.sum(((assist[:, 0, :] - now) / self._span) ** 2, axis=1)
-        if ns > 1:
-            change = change + np.sum(((np.diff(assist, axis=1)) / self._span) ** 2, axis=(1, 2))
-        cue_cost = np.array([sum(self.cue_costs[c] for c in cs) for cs in candidates.cues], dtype=float)
-        seen_rel = -c_d
-        norm = float(np.linalg.norm(seen_rel))
-        direction_robot = seen_rel / norm if norm > 0 else np.zeros(n)
-        # task-relevant variance: along the direction to the target with weight 1, across it
-        # with weight variance_lateral (translational axes only)
-        along = np.einsum("nba,b->na", robot_frames, direction_robot)
-        lam = self.weights.variance_lateral
-        var_w = np.where(self._trans[None, :], lam + (1.0 - lam) * along * along, 0.0)
+        assist = candidates.assist
+        change = np.sum(((assist[:, 0, :] - now) / self._span) ** 2, axis=1) + sc.change_between
         op = self.observation.params
-        vis_const = np.where(self._trans, 0.0, op.visual_orientation_std**2)
         unc = self.phases.uncertainty if self.operator.uncertainty_scaling else UncertaintyScaling(kappa=0.0)
         return Prepared(
-            n_candidates=nc, m=m, n=n, steps=self.horizon, seg_of_step=candidates.segment_of_step(),
+            n_candidates=nc, m=m, n=n, steps=self.horizon, seg_of_step=sc.seg_of_step,
             frames=frames, robot_frames=robot_frames,
             dyn_rows=self._dyn_rows, shift_dst=self._shift_dst, shift_src=self._shift_src,
-            w_lin=w_lin, w_cov=w_cov, b_in=b_in, c0=c0, q=q,
-            target_frame=target_frame, guidance_gain=gk, guidance_sat=self._sat.copy(),
-            group_of_axis=self._group_of_axis.copy(),
+            w_lin=sc.w_lin, w_cov=w_cov, b_in=sc.b_in, c0=c0, q=sc.q,
+            target_frame=target_frame, guidance_gain=sc.gk, guidance_sat=self._sat,
+            group_of_axis=self._group_of_axis,
             obs_handle_var=np.full(n, op.proprioception_std**2), obs_r_index=self.r_index,
-            cue_info=cue_info, cue_dist_weight=w_d,
-            cue_dist_dir=np.einsum("nba,b->na", robot_frames, c_d),
-            cue_align=np.einsum("nba,nbc,ncd->nad", frames, align_h, frames),
-            vis_trans=self._trans.copy(), vis_const_var=vis_const,
+            cue_info=cue_info_c[cls], cue_dist_weight=sc.w_d,
+            cue_dist_dir=(robot_ct @ c_d)[cls],
+            cue_align=(frames_ct @ align_c @ frames_c)[cls],
+            vis_trans=self._trans, vis_const_var=self._vis_const,
             vis_std0=op.visual_std_at_target, vis_std1=op.visual_std_per_metre, dist_eps=op.distance_smoothing,
-            target_robot=np.einsum("nba,b->na", robot_frames, target - self._offset),
-            gain=gain, x_ref=x_ref_f, u_ref=u_ref, max_force=self.operator.max_force,
+            target_robot=(robot_ct @ (target - self._offset))[cls],
+            gain=gain, x_ref=x_ref_f, u_ref=sc.u_ref, max_force=self.operator.max_force,
             alpha_kappa=unc.kappa, alpha_sigma_ref=unc.sigma_ref,
             reaction_steps=r, pending=pending,
-            state0=state0, belief0=belief0, cov0=cov0, unbiased=unbiased,
-            ref_robot=ref_robot, trans_mask=self._trans.copy(), var_weights=var_w, weights=self.weights, step_weights=step_w,
-            assist_cost=strength, change_cost=change, cue_cost=cue_cost,
-            dropped_coupling=dropped_coupling, dropped_cov=dropped_cov, direction_robot=direction_robot,
+            state0=state0_c[:, cls], belief0=belief0_c[:, cls], cov0=cov0_c[:, :, cls], unbiased=unbiased,
+            ref_robot=ref_robot, trans_mask=self._trans, var_weights=var_w_c[cls], weights=self.weights,
+            step_weights=self._step_weights,
+            assist_cost=sc.strength, change_cost=change, cue_cost=sc.cue_cost,
+            dropped_coupling=dropped_coupling, dropped_cov=dropped_cov_c[cls], direction_robot=direction_robot,
+        )
+
+    def constants(self, phase: str, target: np.ndarray, candidates: CandidateSet,
+                  gain_index: np.ndarray | None = None) -> _SetConstants:
+        """The state-independent part of :meth:`prepare` for ``candidates`` in ``phase`` towards
+        ``target``, memoised (the last few candidate sets; a leader's candidate set repeats
+        from decision to decision while the parameters in force and the cues allowed do)."""
+        gkey = None if gain_index is None else np.asarray(gain_index, dtype=np.int64).tobytes()
+        key = (candidates.key, phase, np.asarray(target, dtype=float).tobytes(), gkey)
+        hit = self._set_cache.get(key)
+        if hit is not None:
+            self._set_cache.move_to_end(key)
+            return hit
+        sc = self._build_constants(phase, np.asarray(target, dtype=float), candidates, gain_index)
+        self._set_cache[key] = sc
+        while len(self._set_cache) > self.SET_CACHE:
+            self._set_cache.popitem(last=False)
+        return sc
+
+    def _build_constants(self, phase: str, target: np.ndarray, candidates: CandidateSet,
+                         gain_index: np.ndarray | None) -> _SetConstants:
+        n, m = self.n, self.m
+        nc, ns = candidates.size, len(candidates.segments)
+        assist = candidates.assist  # (N, S, 4)
+        flat = assist.reshape(nc * ns, 4)
+        phi = candidates.phi
+        x_t = self.handle_target(flat, target)  # (N*S, n) handle coords
+        x_t0 = x_t.reshape(nc, ns, n)[:, 0]
+        # candidates with the same cue set and first-segment guidance target share a task frame
+        _, class_rep, frame_class = np.unique(np.concatenate([phi, x_t0], axis=1), axis=0,
+                                              return_index=True, return_inverse=True)
+        w_lin, b_in = self._dynamics(flat)
+        w_lin = [np.ascontiguousarray(w.reshape(w.shape[:2] + (nc, ns, n)).transpose(3, 0, 1, 2, 4)) for w in w_lin]
+        b_in = np.ascontiguousarray(b_in.reshape(4, nc, ns, n).transpose(2, 0, 1, 3))
+        gk = np.ascontiguousarray((flat[:, 0:1] * self._k.guidance_stiffness[None, :]).reshape(nc, ns, n).transpose(1, 0, 2))
+        q = np.ascontiguousarray(self._process_noise(flat).reshape(nc, ns, n, 4, 4).transpose(1, 3, 4, 0, 2))
+        strongest = np.max(flat[:, 0:1] * self._k.guidance_stiffness[None, :], axis=1)
+        spec = self.phases[phase]
+        gidx = self.gains.grid_indices(flat).reshape(nc, ns) if gain_index is None else np.asarray(gain_index, dtype=int)
+        if gidx.shape != (nc, ns):
+            raise ParameterError(f"gain_index must be (N, S) = ({nc}, {ns})")
+        k_full = self.gains.gains[self.phases.index(phase)][gidx]  # (N, S, nu, nx)
+        kb = k_full.reshape(nc, ns, n, m, n)  # (N, S, nu, j, b)
+        hnd, rob, pos = self._block_types()
+        gains_handle = np.ascontiguousarray(kb[:, :, :, hnd, :]).reshape(nc, ns * n * hnd.size, n)
+        gains_robot = np.ascontiguousarray(kb[:, :, :, rob, :]).reshape(nc, ns * n * rob.size, n)
+        x_ref, u_ref, _ = self._references(flat, spec, target)
+        blocks = x_ref.reshape(nc * ns, m, n).copy()
+        blocks[:, pos, :] -= self._offset
+        u_ref = np.ascontiguousarray(u_ref.reshape(nc, ns, n).transpose(1, 0, 2))
+        base = self.base.as_vector()
+        strength = np.ascontiguousarray(np.sum(((assist - base) / self._span) ** 2, axis=2).T)  # (S, N)
+        between = np.zeros(nc)
+        if ns > 1:
+            between = np.sum(((np.diff(assist, axis=1)) / self._span) ** 2, axis=(1, 2))
+        cue_cost = np.array([sum(self.cue_costs[c] for c in cs) for cs in candidates.cues], dtype=float)
+        op = self.observation.params
+        idx = {c: i for i, c in enumerate(INFO_CUES)}
+        w_d = phi[:, idx[Cue.distance]] / op.distance_std**2
+        return _SetConstants(
+            n_candidates=nc, n_segments=ns, seg_of_step=candidates.segment_of_step(), phi=phi, x_t=x_t,
+            x_t0=np.ascontiguousarray(x_t0), frame_class=frame_class.reshape(-1), class_rep=class_rep,
+            w_lin=w_lin, b_in=b_in, gk=gk, q=q, strongest=strongest, gains_handle=gains_handle,
+            gains_robot=gains_robot, x_ref_blocks=blocks, u_ref=u_ref, strength=strength, change_between=between,
+            cue_cost=cue_cost, w_d=w_d,
         )
 
     def _references(self, assist: np.ndarray, spec, target: np.ndarray):
@@ -715,12 +823,16 @@ class PredictionModel:
         u_ref = -(coupling + fg + device)
         return x, u_ref, robot_ref
 
-    def _cov_blocks(self, cov: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _cov_blocks(self, cov: np.ndarray, frames: np.ndarray, unique: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Per-axis blocks (m, m, N, n) of Sigma0 in each frame and the relative Frobenius size of
-        the cross-axis part that is dropped (N,). Computed once per distinct frame."""
+        the cross-axis part that is dropped (N,). Computed once per distinct frame (``unique``;
+        pass False when the frames are distinct already)."""
         nc = frames.shape[0]
-        uniq, inverse = np.unique(frames.reshape(nc, -1), axis=0, return_inverse=True)
-        fu = uniq.reshape(-1, self.n, self.n)
+        if unique:
+            uniq, inverse = np.unique(frames.reshape(nc, -1), axis=0, return_inverse=True)
+            fu = uniq.reshape(-1, self.n, self.n)
+        else:
+            fu, inverse = frames, np.arange(nc)
         c = np.asarray(cov, dtype=float).reshape(self.m, self.n, self.m, self.n)
         hnd, rob, _ = self._block_types()
         robot = self._rot @ fu  # (F, n, n)
@@ -733,6 +845,8 @@ class PredictionModel:
         total = float(np.sum(c * c))  # rotation invariant
         kept = np.sum(out * out, axis=(0, 1, 3))
         dropped = np.sqrt(np.maximum(total - kept, 0.0)) / math.sqrt(max(total, 1e-300))
+        if not unique:
+            return out, dropped
         inverse = inverse.reshape(-1)
         return out[:, :, inverse, :], dropped[inverse]
 
@@ -758,7 +872,8 @@ class PredictionModel:
         sw = prep.step_weights
         seg = prep.seg_of_step
         robot_f = raw["robot"]  # (H+1, N, n) frame coords
-        robot = np.einsum("nab,knb->nka", prep.robot_frames, robot_f) + self._offset
+        t_r = prep.robot_frames
+        robot = robot_f.transpose(1, 0, 2) @ t_r.transpose(0, 2, 1) + self._offset  # (N, H+1, n) in {B}
         task = w.task_error * (raw["task"] @ sw)
         var = w.belief_variance * (raw["var"] @ sw)
         if self.world is not None and not self.world.params.environment.is_free_space and w.contact_force > 0:
@@ -766,16 +881,16 @@ class PredictionModel:
             contact = w.contact_force * (np.sum(f * f, axis=2) @ sw)
         else:
             contact = np.zeros(nc)
-        assist = w.assist_strength * np.sum(prep.assist_cost[seg].T * sw, axis=1)
+        seg_w = np.bincount(seg, weights=sw, minlength=prep.assist_cost.shape[0])  # sum of gamma^k dt per segment
+        assist = w.assist_strength * (seg_w @ prep.assist_cost)
         cue = w.cue_cost * prep.cue_cost * float(np.sum(sw))
         change = w.assist_change * prep.change_cost
         terms = {"task_error": task, "contact_force": contact, "belief_variance": var,
                  "assist_strength": assist, "cue_cost": cue, "assist_change": change}
-        cost = sum(terms[k] for k in COST_TERMS)
+        cost = task + contact + var + assist + cue + change  # the order of COST_TERMS
         fin = raw["final_var"]  # (N, n) frame axes
-        t_r = prep.robot_frames
-        final_b = np.einsum("nab,nb,nab->na", t_r, fin, t_r)
-        along_f = np.einsum("nba,b->na", t_r, prep.direction_robot)
+        final_b = ((t_r * t_r) @ fin[:, :, None])[:, :, 0]  # diag(T diag(v) T^T)
+        along_f = t_r.transpose(0, 2, 1) @ prep.direction_robot
         along = np.sum(along_f * along_f * fin, axis=1)
         return RolloutResult(
             cost=cost, terms=terms, robot_position=robot, position_variance=raw["trace"],

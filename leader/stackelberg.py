@@ -24,6 +24,7 @@ distance), the marginal benefit is small and the cue is not chosen. ``tests/lead
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import itertools
 import math
@@ -120,6 +121,8 @@ class StackelbergLeader:
         self.tracker = BeliefTracker(self.design, self.observation, self.operator, self.config.snapshot.max_tracker_gap)
         self.engine = self._engine(self.config.engine)
         self.assist_now: AssistParams | None = None
+        self._cand_cache: collections.OrderedDict[tuple, tuple] = collections.OrderedDict()
+        self._grid_cache: dict[bytes, np.ndarray] = {}
         self.last: Decision | None = None
         self.outcomes = 0
 
@@ -137,6 +140,9 @@ class StackelbergLeader:
         """(G, 4) distinct assistance vectors around ``current`` (row 0 = ``current``)."""
         grid = self.config.candidates
         now = current.as_vector()
+        hit = self._grid_cache.get(now.tobytes()) if hasattr(self, "_grid_cache") else None
+        if hit is not None:
+            return hit.copy()
         lo, hi = self.ranges.lower(), self.ranges.upper()
         offs = [grid.offsets(f) for f in ASSIST_FIELDS]
         if grid.layout == "product":
@@ -157,7 +163,33 @@ class StackelbergLeader:
             if key not in seen:
                 seen.add(key)
                 rows.append(v)
-        return np.array(rows)
+        out = np.array(rows)
+        if hasattr(self, "_grid_cache"):
+            if len(self._grid_cache) > 64:
+                self._grid_cache.clear()
+            self._grid_cache[now.tobytes()] = out.copy()
+        return out
+
+    def _candidate_set(self, assist_ok: list[np.ndarray], cue_ok: list[frozenset[Cue]], active: frozenset[Cue]):
+        """The CandidateSet of every allowed assistance row times every allowed new-cue subset
+        (row 0 = the baseline), the new cues per candidate and their sorted names. Memoised: the
+        set repeats while the parameters in force and the allowed cues do, and the prediction
+        model memoises its state-independent part per set (PredictionModel.constants)."""
+        rows = np.array(assist_ok, dtype=float).reshape(len(assist_ok), len(ASSIST_FIELDS))
+        key = (rows.tobytes(), tuple(tuple(sorted(c.value for c in cs)) for cs in cue_ok), tuple(sorted(c.value for c in active)))
+        hit = self._cand_cache.get(key)
+        if hit is not None:
+            self._cand_cache.move_to_end(key)
+            return hit
+        new_cues = tuple(cs for _ in range(rows.shape[0]) for cs in cue_ok)
+        assist = np.repeat(rows, len(cue_ok), axis=0)[:, None, :]
+        cands = CandidateSet(assist, tuple(frozenset(active | cs) for cs in new_cues), (self.config.horizon,))
+        names = tuple(sorted(c.value for c in cs) for cs in new_cues)
+        out = (cands, new_cues, names)
+        self._cand_cache[key] = out
+        while len(self._cand_cache) > 8:
+            self._cand_cache.popitem(last=False)
+        return out
 
     def cue_subsets(self, active: frozenset[Cue]) -> list[frozenset[Cue]]:
         """New-cue subsets (row 0 = none) of the configured cues not already on display."""
@@ -208,12 +240,7 @@ class StackelbergLeader:
                 cue_rej.append({"cues": sorted(c.value for c in cs), "reasons": reasons})
             else:
                 cue_ok.append(cs)
-        rows, new_cues = [], []
-        for v in assist_ok:
-            for cs in cue_ok:
-                rows.append(v)
-                new_cues.append(cs)
-        cands = CandidateSet(np.array(rows)[:, None, :], tuple(frozenset(active | cs) for cs in new_cues), (self.config.horizon,))
+        cands, new_cues, new_names = self._candidate_set(assist_ok, cue_ok, active)
         t1 = time.perf_counter()
         prep = self.prediction.prepare(point, cands)
         t2 = time.perf_counter()
@@ -232,7 +259,7 @@ class StackelbergLeader:
         elif not issued:
             why = (f"predicted improvement {improvement:.4g} (relative {rel:.3g}) below the threshold "
                    f"(min_improvement {rule.min_improvement:g}, min_relative_improvement {rule.min_relative_improvement:g})")
-        diag = self._diagnostics(point, cands, new_cues, res, prep, best, issued, improvement, rel, why,
+        diag = self._diagnostics(point, cands, new_names, res, prep, best, issued, improvement, rel, why,
                                  assist_rej, cue_rej, {"candidates": (t1 - t0) * 1e3, "prepare": (t2 - t1) * 1e3,
                                                        "rollout": (t3 - t2) * 1e3})
         diag["timing_ms"]["total"] = _round((time.perf_counter() - t0) * 1e3, 4)
@@ -291,19 +318,16 @@ class StackelbergLeader:
         along = res.variance_along_target.tolist()
         disc = prep.step_weights / float(np.sum(prep.step_weights))
         mean_var = (res.position_variance @ disc).tolist()
-        rows = []
-        for i in range(cands.size):
-            status = "baseline" if i == 0 else ("chosen" if (issued and i == best) else
-                                                ("best, below threshold" if i == best else "higher cost"))
-            rows.append({
-                "assist": assists[i],
-                "new_cues": sorted(c.value for c in new_cues[i]),
-                "cost": costs[i],
-                "terms": {k: term_cols[k][i] for k in COST_TERMS},
-                "posterior_variance": {"final_diag": final[i], "along_target": along[i],
-                                       "discounted_mean_trace": mean_var[i]},
-                "status": status,
-            })
+        n_c = cands.size
+        term_rows = [dict(zip(COST_TERMS, vals)) for vals in zip(*(term_cols[k] for k in COST_TERMS))]
+        status = ["higher cost"] * n_c
+        status[0] = "baseline"
+        if best != 0:
+            status[best] = "chosen" if issued else "best, below threshold"
+        rows = [{"assist": a, "new_cues": list(nm), "cost": c, "terms": tr,
+                 "posterior_variance": {"final_diag": fd, "along_target": al, "discounted_mean_trace": mv},
+                 "status": st}
+                for a, nm, c, tr, fd, al, mv, st in zip(assists, new_cues, costs, term_rows, final, along, mean_var, status)]
         chosen = None
         if issued:
             chosen = {"index": best, "assist": rows[best]["assist"], "new_cues": rows[best]["new_cues"],

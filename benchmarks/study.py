@@ -51,20 +51,27 @@ def model_level(engine: str, quick: bool, scratch: Path) -> dict:
     from teleonudge.studies.protocol import TrialSpec
     from teleonudge.studies.trial import StudyContext, TrialJob, prepare_trial
 
-    people = (model_matched("M"), draw_participants(1, np.random.default_rng(11), mismatch=1.0)[0])
-    specs = []
-    seeds = range(2 if quick else 4)
-    for s in seeds:
-        for mode, rec in (("base", "none"), ("manual", "none"), ("full", "bandit")):
-            specs.append((TrialSpec("B", 1, "insertion", mode, 180.0, 1000 + s, peg="peg_medium"), rec))
-            specs.append((TrialSpec("B", 2, "gearbox", mode, 300.0, 2000 + s, repetition=1), rec))
-    jobs = [TrialJob(spec, p, rec, "", arm=f"{rec}-{p.participant_id}-{spec.seed}")
-            for spec, rec in specs for p in people]
+    # many participants per (task, mode) so the batched engine steps them together; half of
+    # them model-matched, half drawn at mismatch 1 (reaction delays make the Smith predictor run)
+    n = 8 if quick else 64
+    if engine == "exact":
+        n = 2 if quick else 4
+    people = [model_matched(f"M{i:03d}") for i in range(n // 2)] + list(
+        draw_participants(n - n // 2, np.random.default_rng(11), mismatch=1.0, prefix="B"))
+    groups = [("insertion", "base", "none", "peg_medium", 180.0), ("gearbox", "base", "none", "", 300.0),
+              ("insertion", "full", "bandit", "peg_medium", 180.0)]
+    jobs = []
+    for g, (task, mode, rec, peg, limit) in enumerate(groups):
+        for i, p in enumerate(people):
+            spec = TrialSpec(p.participant_id, 1, task, mode, limit, 1000 * (g + 1) + i, peg=peg, repetition=1)
+            jobs.append(TrialJob(spec, p, rec, "", arm=rec))
     ctx = StudyContext()
-    for j in jobs:  # gains derived before timing (cached on disk)
+    for j in {(j.spec.task, j.spec.mode): j for j in jobs}.values():  # gains derived before timing
         prepare_trial(j, ctx)
     root = scratch / "model"
     ex = LocalExecutor(workers=0, progress=False)
+    warm = [dataclasses.replace(j, arm=f"warm-{j.arm}") for j in jobs[:: max(1, len(people))]]
+    ex.run(scratch / "warm", warm, ctx, engine=engine, batch_size=len(jobs))  # compiled code loaded, caches filled
     t0 = time.perf_counter()
     res = ex.run(root, jobs, ctx, engine=engine, batch_size=len(jobs))
     wall = time.perf_counter() - t0

@@ -191,9 +191,17 @@ class BilevelLeader:
             "ipopt.hessian_approximation": "limited-memory", "ipopt.max_iter": self.config.max_iter,
             "ipopt.tol": self.config.tol, "ipopt.acceptable_tol": 10 * self.config.tol,
         })
-        sol = solver(x0=z0, lbx=np.zeros(p), ubx=np.ones(p))
+        # the first segment (the one issued) stays within what the discrete leader may issue:
+        # fields in cool-down or in contact held, the workspace scale within the command-jump guard
+        lo_z, hi_z = np.zeros(p), np.ones(p)
+        b_lo, b_hi = self.discrete.assist_bounds(point, snapshot)
+        span = np.maximum(self.hi[f] - self.lo[f], 1e-12)
+        lo_z[:nf] = np.clip((b_lo[f] - self.lo[f]) / span, 0.0, 1.0)
+        hi_z[:nf] = np.clip((b_hi[f] - self.lo[f]) / span, 0.0, 1.0)
+        z0 = np.clip(z0, lo_z, hi_z)
+        sol = solver(x0=z0, lbx=lo_z, ubx=hi_z)
         stats = solver.stats()
-        z_star = np.clip(np.asarray(sol["x"]).ravel(), 0.0, 1.0)
+        z_star = np.clip(np.asarray(sol["x"]).ravel(), lo_z, hi_z)
         j_star = evaluate(z_star)[0]
         j_warm = evaluate(z0)[0]
         use_warm = not (j_star <= j_warm)
@@ -245,20 +253,13 @@ class BilevelLeader:
         return Nudge(assist=None, cues=frozenset(), start_time=t, duration=0.0, source=self.source, diagnostics=diag)
 
     def decide(self, snapshot: TaskSnapshot) -> Nudge:
-        """Recommender protocol (the snapshot mapping of the discrete leader)."""
+        """Recommender protocol (the snapshot mapping of the discrete leader,
+        :meth:`StackelbergLeader.snapshot_point`)."""
         d = self.discrete
-        t = float(snapshot.t)
-        unusable = (snapshot.global_state != "engaged" or snapshot.has_nonfinite() or snapshot.target_pose is None
-                    or snapshot.task != d.gains.task or snapshot.phase not in d.gains.phases.names)
-        if unusable:
-            return d.decide(snapshot)  # the discrete leader explains why it cannot decide
-        assist = snapshot.assist or d.assist_now or d.base
-        state = d.mapper.state(snapshot)
-        target = d.mapper.target(snapshot)
-        active = frozenset(c for nd in snapshot.active_nudges for c in nd.cues if nd.start_time <= t < nd.expires_at())
-        cov = d.tracker.advance(t, state, d.design.theta(assist, target), d.observation.phi(active | d.ledger.active_cues()))
-        point = DecisionPoint(t, state, state, cov, snapshot.phase, target, assist, active)
-        d.assist_now = assist
+        point, why = d.snapshot_point(snapshot)
+        if point is None:
+            return Nudge.none(float(snapshot.t), source=self.source, why_none=why)
+        d.assist_now = point.assist
         return self.decide_state(point, snapshot)
 
     def observe(self, outcome: Outcome) -> None:

@@ -8,6 +8,7 @@ scale with the model rate. Positions in metres, forces in newtons.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -31,6 +32,7 @@ __all__ = [
     "ModalityBudget",
     "BudgetConfig",
     "SnapshotFrame",
+    "Guards",
     "BilevelConfig",
     "LeaderConfig",
 ]
@@ -169,6 +171,35 @@ class SnapshotFrame:
 
 
 @dataclasses.dataclass(frozen=True)
+class Guards:
+    """Where the leader's free-space prediction is not to be trusted (4.2, first limitation:
+    the model of the follower is wrong in ways it cannot see). Candidates these rules reject
+    are listed with the rule in the diagnostics, like budget and cool-down rejections."""
+
+    # a workspace-scale change moves the commanded robot pose at once by |ds_ws| |x_h| (the
+    # mapping is not re-anchored); the free-space model scores the jump as free motion, and
+    # into contact it jams (the insertion of the plant: +0.5 at |x_h| = 42 mm moved the peg
+    # 21 mm into the hole's rim). Larger jumps are rejected [m]
+    max_command_jump: float = 0.01
+    # with the contact force |F_contact| of the snapshot at or above this, no assistance
+    # change is issued (the prediction has no contact dynamics; cues still are) [N]
+    contact_force_gate: float = 5.0
+    # a snapshot whose robot pose is further than this from where the model's mapping puts it,
+    # |x_r - (s_ws R_BH x_h + p_BH)|, is in another frame (a wrong [leader.snapshot] frame, a
+    # mapping re-anchored far away): no decision. The robot's tracking lag alone reaches
+    # ~0.15 m at 1 m/s in the model-level gearbox (impedance + delay), a few mm at rest [m]
+    max_mapping_residual: float = 0.25
+
+    def __post_init__(self) -> None:
+        for name in ("max_command_jump", "contact_force_gate", "max_mapping_residual"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
+                raise ParameterError(f"guards.{name} must be a number (inf disables the rule), got {v!r}")
+            require_positive(f"guards.{name}", float(v))
+            object.__setattr__(self, name, float(v))
+
+
+@dataclasses.dataclass(frozen=True)
 class BilevelConfig:
     """The continuous bilevel leader (eq. 4.2): a piecewise-constant AssistParams trajectory of
     ``segments`` pieces over the horizon, solved by IPOPT."""
@@ -207,6 +238,7 @@ class LeaderConfig:
     choice: ChoiceRule = dataclasses.field(default_factory=ChoiceRule)
     budgets: BudgetConfig = dataclasses.field(default_factory=BudgetConfig)
     snapshot: SnapshotFrame = dataclasses.field(default_factory=SnapshotFrame)
+    guards: Guards = dataclasses.field(default_factory=Guards)
     bilevel: BilevelConfig = dataclasses.field(default_factory=BilevelConfig)
 
     def __post_init__(self) -> None:

@@ -413,3 +413,115 @@ def _rollout_kernel(seg, dyn_r, dyn_src, wl, wc, shift_dst, shift_src, pk, pk_ro
 
 
 _kernel = numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(_rollout_kernel) if _HAVE_NUMBA else None
+
+
+# ---- the leader's belief tracker: covariance-only EKF steps with frozen sparse A and C --------
+
+
+def csr(matrix: np.ndarray, tol: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Compressed sparse rows (row pointers, column indices, values) of a dense matrix."""
+    m = np.asarray(matrix, dtype=float)
+    rows, cols = np.nonzero(np.abs(m) > tol)
+    ptr = np.zeros(m.shape[0] + 1, dtype=np.int64)
+    np.add.at(ptr, rows + 1, 1)
+    return np.cumsum(ptr), cols.astype(np.int64), np.ascontiguousarray(m[rows, cols])
+
+
+def riccati_steps_numba(cov: np.ndarray, a: np.ndarray, q: np.ndarray, c: np.ndarray, r: np.ndarray, steps: int,
+                        rtol: float) -> tuple[np.ndarray, bool]:
+    """:func:`teleonudge.leader.tracker.propagate_covariance` compiled, with A and C as sparse
+    rows: returns (P, ok); ok is False if an innovation covariance was not positive definite."""
+    if not _HAVE_NUMBA:
+        raise ImportError("riccati_steps_numba needs numba")
+    ap, ai, av_ = csr(a)
+    cp_, ci, cv = csr(c)
+    p = np.array(cov, dtype=float)
+    ok = _riccati(p, ap, ai, av_, np.ascontiguousarray(q, dtype=float), cp_, ci, cv,
+                  np.ascontiguousarray(r, dtype=float), int(steps), float(rtol))
+    return p, bool(ok)
+
+
+def _riccati_py(p, a_ptr, a_idx, a_val, q, c_ptr, c_idx, c_val, r, steps, rtol):  # pragma: no cover - compiled
+    nx = p.shape[0]
+    ny = r.shape[0]
+    ap = np.empty((nx, nx))
+    prior = np.empty((nx, nx))
+    cp = np.empty((ny, nx))
+    s = np.empty((ny, ny))
+    x = np.empty((ny, nx))
+    for _ in range(steps):
+        # predict: prior = A p A^T + Q
+        for i in range(nx):
+            for j in range(nx):
+                ap[i, j] = 0.0
+            for kk in range(a_ptr[i], a_ptr[i + 1]):
+                k = a_idx[kk]
+                v = a_val[kk]
+                for j in range(nx):
+                    ap[i, j] += v * p[k, j]
+        for i in range(nx):
+            for j in range(nx):
+                acc = q[i, j]
+                for kk in range(a_ptr[j], a_ptr[j + 1]):
+                    acc += ap[i, a_idx[kk]] * a_val[kk]
+                prior[i, j] = acc
+        # update: S = C prior C^T + R, X = S^-1 C prior (= K^T), post = prior - X^T C prior
+        for i in range(ny):
+            for j in range(nx):
+                acc = 0.0
+                for kk in range(c_ptr[i], c_ptr[i + 1]):
+                    acc += c_val[kk] * prior[c_idx[kk], j]
+                cp[i, j] = acc
+        for i in range(ny):
+            for j in range(ny):
+                acc = r[i, j]
+                for kk in range(c_ptr[j], c_ptr[j + 1]):
+                    acc += cp[i, c_idx[kk]] * c_val[kk]
+                s[i, j] = acc
+        # Cholesky S = L L^T in place (lower triangle)
+        for j in range(ny):
+            d = s[j, j]
+            for k in range(j):
+                d -= s[j, k] * s[j, k]
+            if not d > 0.0:
+                return False
+            d = np.sqrt(d)
+            s[j, j] = d
+            for i in range(j + 1, ny):
+                acc = s[i, j]
+                for k in range(j):
+                    acc -= s[i, k] * s[j, k]
+                s[i, j] = acc / d
+        for j in range(nx):  # forward and back substitution, column by column
+            for i in range(ny):
+                acc = cp[i, j]
+                for k in range(i):
+                    acc -= s[i, k] * x[k, j]
+                x[i, j] = acc / s[i, i]
+            for i in range(ny - 1, -1, -1):
+                acc = x[i, j]
+                for k in range(i + 1, ny):
+                    acc -= s[k, i] * x[k, j]
+                x[i, j] = acc / s[i, i]
+        diff = 0.0
+        norm = 0.0
+        for i in range(nx):
+            for j in range(i, nx):
+                acc_ij = prior[i, j]
+                acc_ji = prior[j, i]
+                for k in range(ny):
+                    acc_ij -= x[k, i] * cp[k, j]
+                    acc_ji -= x[k, j] * cp[k, i]
+                v = 0.5 * (acc_ij + acc_ji)
+                dv = v - p[i, j]
+                w = 2.0 if j > i else 1.0
+                diff += w * dv * dv
+                norm += w * v * v
+                p[i, j] = v
+                p[j, i] = v
+        if diff <= rtol * rtol * norm:
+            break
+    return True
+
+
+_riccati = numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(_riccati_py) if _HAVE_NUMBA else None

@@ -46,6 +46,7 @@ from teleonudge.models.vocabulary import (
     AssistRanges,
     Cue,
     CueCatalogue,
+    Modality,
     Nudge,
     Outcome,
     TaskSnapshot,
@@ -170,6 +171,90 @@ class StackelbergLeader:
             self._grid_cache[now.tobytes()] = out.copy()
         return out
 
+    # ---- what the snapshot allows ----------------------------------------------------------
+
+    def _snapshot_limits(self, snapshot: TaskSnapshot | None) -> tuple[dict[str, float], dict[str, float], list[str]]:
+        """The nudge manager's remaining budgets and cool-downs from the snapshot, made safe:
+        a non-finite or negative budget counts as none left, a non-finite cool-down as still
+        cooling down; keys that name no modality, cue or assistance field are ignored. The
+        notes say what was changed or ignored (diagnostics ``inputs.notes``)."""
+        if snapshot is None:
+            return {}, {}, []
+        notes: list[str] = []
+        mods = {m.value for m in Modality}
+        names = mods | {c.value for c in Cue} | set(ASSIST_FIELDS)
+        budgets: dict[str, float] = {}
+        for k, v in snapshot.budgets.items():
+            if k not in mods:
+                notes.append(f"budgets[{k!r}] ignored (not a modality: {sorted(mods)})")
+                continue
+            try:
+                x = float(v)
+            except (TypeError, ValueError):
+                x = math.nan
+            if not math.isfinite(x) or x < 0.0:
+                notes.append(f"budgets[{k!r}] = {v!r} taken as 0 (none left)")
+                x = 0.0
+            budgets[k] = x
+        cooldowns: dict[str, float] = {}
+        for k, v in snapshot.cooldowns.items():
+            if k not in names:
+                notes.append(f"cooldowns[{k!r}] ignored (not a modality, cue or assistance field)")
+                continue
+            try:
+                x = float(v)
+            except (TypeError, ValueError):
+                x = math.nan
+            if math.isnan(x):
+                notes.append(f"cooldowns[{k!r}] = {v!r} taken as still cooling down")
+                x = math.inf
+            cooldowns[k] = x
+        return budgets, cooldowns, notes
+
+    def _contact_and_handle(self, point: DecisionPoint, snapshot: TaskSnapshot | None) -> tuple[float, float]:
+        """|F_contact| of the snapshot [N] (0 without one) and |x_h|, the translational handle
+        deflection from the mapping origin [m]."""
+        contact = float(np.linalg.norm(snapshot.contact_wrench[:3])) if snapshot is not None else 0.0
+        x_h = point.state[self.design.layout["handle_position"]][: min(self.design.n, 3)]
+        return contact, float(np.linalg.norm(x_h))
+
+    def _guard_reasons(self, v: np.ndarray, now: np.ndarray, changed: list[str], contact: float, handle: float) -> list[str]:
+        """Why the guards (``[leader.guards]``) reject changing the assistance to ``v``."""
+        if not changed:
+            return []
+        g = self.config.guards
+        out = []
+        if contact >= g.contact_force_gate:
+            out.append(f"contact (|F| {contact:.1f} N >= contact_force_gate {g.contact_force_gate:g} N: "
+                       "the free-space prediction cannot score an assistance change in contact)")
+        if "workspace_scale" in changed:
+            i = ASSIST_FIELDS.index("workspace_scale")
+            jump = abs(float(v[i]) - float(now[i])) * handle
+            if jump > g.max_command_jump:
+                out.append(f"command jump ({jump * 1e3:.1f} mm > max_command_jump {g.max_command_jump * 1e3:.1f} mm: "
+                           f"workspace change with the handle {handle * 1e3:.0f} mm from its origin)")
+        return out
+
+    def assist_bounds(self, point: DecisionPoint, snapshot: TaskSnapshot | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) (4,) for the assistance issued at ``point``: the safe ranges, narrowed
+        to the value in force for a field in cool-down (ledger or snapshot) or for every field in
+        contact, and for the workspace scale to the command-jump guard. (For the bilevel
+        leader's first segment; call after :meth:`evaluate`, which advances the ledger.)"""
+        lo, hi = self.ranges.lower().copy(), self.ranges.upper().copy()
+        now = point.assist.as_vector()
+        _, cooldowns, _ = self._snapshot_limits(snapshot)
+        contact, handle = self._contact_and_handle(point, snapshot)
+        g = self.config.guards
+        t = float(point.t)
+        for i, f in enumerate(ASSIST_FIELDS):
+            if contact >= g.contact_force_gate or self.ledger.assist_reasons([f], t, cooldowns):
+                lo[i] = hi[i] = now[i]
+        i = ASSIST_FIELDS.index("workspace_scale")
+        if handle > 0.0 and math.isfinite(g.max_command_jump):
+            step = g.max_command_jump / handle
+            lo[i], hi[i] = max(lo[i], now[i] - step), min(hi[i], now[i] + step)
+        return np.minimum(lo, now), np.maximum(hi, now)
+
     def _candidate_set(self, assist_ok: list[np.ndarray], cue_ok: list[frozenset[Cue]], active: frozenset[Cue]):
         """The CandidateSet of every allowed assistance row times every allowed new-cue subset
         (row 0 = the baseline), the new cues per candidate and their sorted names. Memoised: the
@@ -220,15 +305,16 @@ class StackelbergLeader:
         t0 = time.perf_counter()
         t = float(point.t)
         self.ledger.advance(t)
-        budgets = dict(snapshot.budgets) if snapshot is not None else {}
-        cooldowns = dict(snapshot.cooldowns) if snapshot is not None else {}
+        budgets, cooldowns, notes = self._snapshot_limits(snapshot)
         active = frozenset(point.active_cues) | self.ledger.active_cues()
         grid = self.assist_grid(point.assist)
         now = point.assist.as_vector()
+        contact, handle = self._contact_and_handle(point, snapshot)
+        guards = self.config.guards
         assist_ok, assist_rej = [], []
         for v in grid:
             changed = [f for f, a, b in zip(ASSIST_FIELDS, v, now) if a != b]
-            reasons = self.ledger.assist_reasons(changed, t, cooldowns)
+            reasons = self.ledger.assist_reasons(changed, t, cooldowns) + self._guard_reasons(v, now, changed, contact, handle)
             if reasons:
                 assist_rej.append({"assist": [_round(a) for a in v], "reasons": reasons})
             else:
@@ -262,6 +348,7 @@ class StackelbergLeader:
         diag = self._diagnostics(point, cands, new_names, res, prep, best, issued, improvement, rel, why,
                                  assist_rej, cue_rej, {"candidates": (t1 - t0) * 1e3, "prepare": (t2 - t1) * 1e3,
                                                        "rollout": (t3 - t2) * 1e3})
+        diag["inputs"] = {"contact_force": _round(contact, 6), "handle_distance": _round(handle, 6), "notes": notes}
         diag["timing_ms"]["total"] = _round((time.perf_counter() - t0) * 1e3, 4)
         if issued:
             v = cands.assist[best, 0]
@@ -274,30 +361,49 @@ class StackelbergLeader:
         return Decision(nudge, point, cands, tuple(new_cues), res, best if issued else None, best, improvement)
 
     def decide(self, snapshot: TaskSnapshot) -> Nudge:
-        """Recommender protocol: map the snapshot (see :mod:`teleonudge.leader.tracker`), then
-        :meth:`decide_state`. Unusable snapshots give "no nudge" with the reason."""
+        """Recommender protocol: map the snapshot (:meth:`snapshot_point`, mapping in
+        :mod:`teleonudge.leader.tracker`), then :meth:`decide_state`. A snapshot that cannot be
+        used gives "no nudge" with the reason in ``diagnostics.why_none``."""
+        point, why = self.snapshot_point(snapshot)
+        if point is None:
+            return Nudge.none(float(snapshot.t), source=self.source, why_none=why)
+        self.assist_now = point.assist
+        return self.decide_state(point, snapshot)
+
+    def snapshot_point(self, snapshot: TaskSnapshot) -> tuple[DecisionPoint | None, str | None]:
+        """The decision point of a plant snapshot (state and target mapped from {W} to the
+        model's {B}, belief covariance from the tracker, cues on display from the active
+        nudges and the ledger) — or (None, why) if the snapshot cannot be used: not engaged,
+        non-finite values, another task or phase, no target, a degenerate quaternion, or a
+        robot pose the model's mapping does not explain (``guards.max_mapping_residual``)."""
         t = float(snapshot.t)
         if snapshot.global_state != "engaged":
-            return Nudge.none(t, source=self.source, why_none=f"not engaged (global_state {snapshot.global_state!r})")
+            return None, f"not engaged (global_state {snapshot.global_state!r})"
         if snapshot.has_nonfinite():
-            return Nudge.none(t, source=self.source, why_none="snapshot has non-finite values")
+            return None, "snapshot has non-finite values"
         if snapshot.task != self.gains.task:
-            return Nudge.none(t, source=self.source, why_none=f"task {snapshot.task!r}: gains are for {self.gains.task!r}")
+            return None, f"task {snapshot.task!r}: gains are for {self.gains.task!r}"
         if snapshot.phase not in self.gains.phases.names:
-            return Nudge.none(t, source=self.source, why_none=f"phase {snapshot.phase!r} is not a phase of {self.gains.task!r}")
+            return None, f"phase {snapshot.phase!r} is not a phase of {self.gains.task!r}"
         if snapshot.target_pose is None:
-            return Nudge.none(t, source=self.source, why_none="no target pose in the snapshot")
+            return None, "no target pose in the snapshot"
+        if self.design.n == 6:
+            for name, q in (("ee_orientation", snapshot.ee_orientation), ("target_pose[3:]", snapshot.target_pose[3:])):
+                if not abs(float(np.linalg.norm(q)) - 1.0) < 1e-3:
+                    return None, f"{name} is not a unit quaternion (|q| = {float(np.linalg.norm(q)):.4g})"
         assist = snapshot.assist or self.assist_now or self.base
         state = self.mapper.state(snapshot)
         target = self.mapper.target(snapshot)
+        residual = self.mapper.residual(state, assist)
+        if residual > self.config.guards.max_mapping_residual:
+            return None, (f"robot pose {residual * 1e3:.0f} mm from where the model's mapping puts it "
+                          f"(> guards.max_mapping_residual {self.config.guards.max_mapping_residual * 1e3:.0f} mm): "
+                          "the snapshot frame does not fit (re-anchored mapping, or wrong [leader.snapshot] frame)")
         theta = self.design.theta(assist, target)
         active = frozenset(c for nd in snapshot.active_nudges for c in nd.cues
                            if nd.start_time <= t < nd.expires_at()) | self.ledger.active_cues()
-        phi = self.observation.phi(active)
-        cov = self.tracker.advance(t, state, theta, phi)
-        point = DecisionPoint(t, state, state, cov, snapshot.phase, target, assist, active)
-        self.assist_now = assist
-        return self.decide_state(point, snapshot)
+        cov = self.tracker.advance(t, state, theta, self.observation.phi(active))
+        return DecisionPoint(t, state, state, cov, snapshot.phase, target, assist, active), None
 
     def observe(self, outcome: Outcome) -> None:
         """The leader is model-based and does not learn; it counts outcomes (and forgets its

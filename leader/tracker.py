@@ -21,7 +21,6 @@ import math
 
 import numpy as np
 
-from teleonudge.follower.ekf import ekf_predict, ekf_update
 from teleonudge.follower.operator import OperatorParams
 from teleonudge.models.config import ParameterError
 from teleonudge.models.observation import ObservationModel
@@ -30,7 +29,7 @@ from teleonudge.models.vocabulary import TaskSnapshot
 
 from .config import SnapshotFrame
 
-__all__ = ["prior_covariance", "SnapshotMapper", "BeliefTracker"]
+__all__ = ["prior_covariance", "propagate_covariance", "SnapshotMapper", "BeliefTracker"]
 
 
 def prior_covariance(model: TeleopModel, operator: OperatorParams) -> np.ndarray:
@@ -104,6 +103,19 @@ class SnapshotMapper:
             x[j : j + n] = x_r - lag * dt * v_r
         return x
 
+    def residual(self, state: np.ndarray, assist) -> float:
+        """|x_r - (s_ws R_BH x_h + p_BH)| [m] (translation): how far the mapped robot pose is from
+        where the model's handle-to-robot mapping puts it. Millimetres while the robot tracks
+        (delay, compliance, contact); centimetres when the snapshot is in another frame."""
+        mdl = self.model
+        lay, lin = mdl.layout, min(mdl.n, 3)
+        x_h = state[lay["handle_position"]]
+        x_r = state[lay["robot_position"]]
+        scale = np.ones(mdl.n)
+        scale[:lin] = assist.workspace_scale
+        cmd = mdl.params.axis_rotation() @ (scale * x_h) + mdl.params.axis_offset()
+        return float(np.linalg.norm((x_r - cmd)[:lin]))
+
     def target(self, snapshot: TaskSnapshot) -> np.ndarray:
         if snapshot.target_pose is None:
             raise ParameterError("TaskSnapshot.target_pose is needed by the Stackelberg leader (it predicts towards the target)")
@@ -143,14 +155,40 @@ class BeliefTracker:
             q = self.model.process_noise_cov(th)
             c = self.observation.jacobian(state, th)
             r = self.observation.noise_cov(state, th, ph)
-            y = self.observation.observe(state, th)
-            cov = self.cov
-            for _ in range(steps):
-                cov = ekf_predict(state, cov, u, lambda x, v: x, lambda x, v: a, q)[1]
-                cov = ekf_update(state, cov, y, lambda x: y, lambda x: c, r).cov
-            self.cov = cov
+            self.cov = propagate_covariance(self.cov, a, q, c, r, steps)
         if self.t is None or t >= self.t:
             self.t = t
         self.theta = np.asarray(theta, dtype=float).copy()
         self.phi = np.asarray(phi, dtype=float).copy()
         return self.cov.copy()
+
+
+def propagate_covariance(cov: np.ndarray, a: np.ndarray, q: np.ndarray, c: np.ndarray, r: np.ndarray, steps: int,
+                         rtol: float = 1e-13) -> np.ndarray:
+    """``steps`` EKF steps of the covariance alone with frozen matrices (nx, nx) -> (nx, nx):
+    predict P = A P A^T + Q (as :func:`~teleonudge.follower.ekf.ekf_predict`), update
+    P = P - K C P with the optimal gain K = P C^T (C P C^T + R)^-1 (algebraically the Joseph
+    form of :func:`~teleonudge.follower.ekf.ekf_update`; a third of its products; symmetrised
+    every step; tests: equal to the follower's functions to round-off). The recursion is
+    time-invariant (a Riccati difference equation), so it stops early once a step changes P by
+    less than ``rtol`` relative (Frobenius): the remaining steps would change it by round-off."""
+    from . import kernels
+
+    if kernels.available():
+        p, ok = kernels.riccati_steps_numba(cov, a, q, c, r, steps, rtol)
+        if not ok:
+            raise ParameterError("innovation covariance S = C P C^T + R is not positive definite (check R)")
+        return p
+    p = np.array(cov, dtype=float)
+    at, ct = a.T, c.T
+    for _ in range(int(steps)):
+        prior = a @ p @ at + q
+        cp = c @ prior
+        gain_t = np.linalg.solve(cp @ ct + r, cp)  # K^T = S^-1 C P (S symmetric)
+        post = prior - gain_t.T @ cp
+        post = 0.5 * (post + post.T)
+        done = np.linalg.norm(post - p) <= rtol * np.linalg.norm(post)
+        p = post
+        if done:
+            break
+    return p

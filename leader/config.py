@@ -195,7 +195,8 @@ class Guards:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
                 raise ParameterError(f"guards.{name} must be a number (inf disables the rule), got {v!r}")
-            require_positive(f"guards.{name}", float(v))
+            if not v > 0.0:
+                raise ParameterError(f"guards.{name} must be > 0 (inf disables the rule), got {v!r}")
             object.__setattr__(self, name, float(v))
 
 

@@ -11,8 +11,12 @@ steps filterpy's EKF (frozen Jacobians, R at the prior mean, as the leader's pre
 and the LQG command one candidate and one step at a time; the leader's GainSet holds the same
 32 gains, so both compute one decision (their costs are compared).
 
-Pinned to one core, BLAS single-threaded. Times: median over repeats (and the minimum, the
-least disturbed on a shared machine, for reference).
+Pinned to one core, BLAS single-threaded. Times: median over repeats of the wall time and of
+the thread's CPU time (time.thread_time: what the decision itself costs, robust on a shared
+machine where the wall time also counts the time other processes hold the core), and the
+minimum wall time (the least disturbed run); the load average before and after is reported
+with them. ``snapshot_decision_cpu_ms`` is the plant's path: ``decide(TaskSnapshot)`` with the
+snapshot mapping and the belief tracker propagating 0.5 s (one decision period at 2 Hz).
 
     python benchmarks/leader.py [--quick]
 
@@ -113,6 +117,40 @@ def naive_decision(lead, point, cands, new_cues):
     return costs
 
 
+def _snapshot_path(params, gains, cfg, lead, point, reps):
+    """CPU and wall times [ms] of decide(TaskSnapshot) every 0.5 s (simulated) on the benchmark's
+    state: the mapping {W} -> {B}, the tracker's 50 covariance steps and the decision. The
+    threshold is set out of reach so that nothing is committed and every call sees the same
+    candidate set (the cost of a decision, not of the ledger's history)."""
+    from teleonudge.leader.config import ChoiceRule
+    from teleonudge.leader.stackelberg import StackelbergLeader
+    from teleonudge.models.vocabulary import TaskSnapshot
+
+    snap_lead = StackelbergLeader(params, gains, dataclasses.replace(cfg, choice=ChoiceRule(min_improvement=1e12)))
+    lay = lead.design.layout
+    x = point.state
+    rot = snap_lead.mapper.rot_wb
+    p_wb = snap_lead.mapper.p_wb
+
+    def snapshot(t):
+        return TaskSnapshot(t=t, task=gains.task, phase=point.phase, ee_position=rot @ x[lay["robot_position"]] + p_wb,
+                            ee_twist=np.concatenate([rot @ x[lay["robot_velocity"]], np.zeros(3)]),
+                            handle_position=x[lay["handle_position"]],
+                            handle_twist=np.concatenate([x[lay["handle_velocity"]], np.zeros(3)]),
+                            target="peg", target_pose=np.concatenate([rot @ point.target + p_wb, [1.0, 0.0, 0.0, 0.0]]),
+                            assist=point.assist)
+
+    snap_lead.decide(snapshot(0.0))  # warm-up (the tracker's kernel)
+    cpu, wall = [], []
+    for k in range(1, reps + 1):
+        s = snapshot(0.5 * k)
+        t0, c0 = time.perf_counter(), time.thread_time()
+        snap_lead.decide(s)
+        cpu.append((time.thread_time() - c0) * 1e3)
+        wall.append((time.perf_counter() - t0) * 1e3)
+    return cpu, wall
+
+
 def _assist(v):
     from teleonudge.models.vocabulary import AssistParams
 
@@ -161,18 +199,20 @@ def main(argv: list[str] | None = None) -> int:
     x0[d.layout["handle_velocity"]] = [0.05, 0.02, -0.03]
     cov = prior_covariance(d, OperatorParams())
     point = lead.point(0.0, x0, "approach", target, operating, belief_cov=cov)
+    load_before = os.getloadavg()
     dec = lead.evaluate(point)  # warm-up (numba compiles or loads its cache)
     n_cand = dec.candidates.size
     reps = 5 if args.quick else 40
     times, cpu, prep_ms, roll_ms = [], [], [], []
     for _ in range(reps):
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), time.thread_time()
         dec = lead.evaluate(point)
+        cpu.append((time.thread_time() - c0) * 1e3)
         times.append((time.perf_counter() - t0) * 1e3)
-        cpu.append((time.process_time() - c0) * 1e3)
         prep_ms.append(dec.nudge.diagnostics["timing_ms"]["prepare"])
         roll_ms.append(dec.nudge.diagnostics["timing_ms"]["rollout"])
     ours_med, ours_min = float(np.median(times)), float(np.min(times))
+    snap_cpu, snap_wall = _snapshot_path(params, gains, cfg, lead, point, reps)
     # naive: the same candidates, one at a time
     cands: CandidateSet = dec.candidates
     naive_reps = 1 if not args.quick else 1
@@ -190,9 +230,13 @@ def main(argv: list[str] | None = None) -> int:
     for _ in range(2):
         res = bil.solve(point)
         bt.append(res.solve_ms)
-    print(f"leader decision: N = {n_cand} candidates, H = {cfg.horizon} steps, engine {lead.engine}, {pinned}")
-    print(f"  ours   median {ours_med:8.2f} ms  (min {ours_min:.2f}, CPU {np.median(cpu):.2f}; prepare {np.median(prep_ms):.2f}, "
-          f"rollout {np.median(roll_ms):.2f})")
+    load_after = os.getloadavg()
+    print(f"leader decision: N = {n_cand} candidates, H = {cfg.horizon} steps, engine {lead.engine}, {pinned}; "
+          f"load average {load_before[0]:.2f} before, {load_after[0]:.2f} after")
+    print(f"  ours   median {ours_med:8.2f} ms wall, {np.median(cpu):.2f} ms CPU (min wall {ours_min:.2f}; "
+          f"prepare {np.median(prep_ms):.2f}, rollout {np.median(roll_ms):.2f})")
+    print(f"  snapshot path (mapping + tracker over 0.5 s + decision): median {np.median(snap_wall):.2f} ms wall, "
+          f"{np.median(snap_cpu):.2f} ms CPU")
     print(f"  naive  {naive_med:10.1f} ms  (filterpy EKF + python-control dlqr, one candidate at a time)")
     print(f"  speedup {naive_med / ours_med:7.1f}x; same argmin: {same_choice}; max relative cost difference {rel:.2e}")
     print(f"  bilevel solve median {np.median(bt):.1f} ms ({res.status}, {res.iterations} iterations, "
@@ -209,7 +253,10 @@ def main(argv: list[str] | None = None) -> int:
         "speedup": round(naive_med / ours_med, 1),
         "bilevel_solve_ms": round(float(np.median(bt)), 1),
         "decision_min_ms": round(ours_min, 3),
-        "decision_cpu_ms": round(float(np.median(cpu)), 3),  # process CPU time: robust on a shared machine
+        "decision_cpu_ms": round(float(np.median(cpu)), 3),  # thread CPU time: robust on a shared machine
+        "snapshot_decision_ms": round(float(np.median(snap_wall)), 3),
+        "snapshot_decision_cpu_ms": round(float(np.median(snap_cpu)), 3),
+        "load_average": [round(load_before[0], 2), round(load_after[0], 2)],
         "prepare_ms": round(float(np.median(prep_ms)), 3),
         "rollout_ms": round(float(np.median(roll_ms)), 3),
         "n_candidates": int(n_cand),

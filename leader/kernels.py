@@ -71,6 +71,7 @@ def rollout_numba(p, chunk: int = CHUNK) -> dict[str, np.ndarray]:
         flat(p.b_in), flat(p.c0), flat(p.q),
         flat(p.target_frame), flat(p.guidance_gain), p.guidance_sat.astype(float),
         p.group_of_axis.astype(np.int64), p.obs_handle_var.astype(float), int(p.obs_r_index),
+        np.ascontiguousarray(np.einsum("sojca,sjca->soca", p.gain, p.x_ref)).reshape(p.gain.shape[0], n, uu),
         flat(p.cue_info), np.ascontiguousarray(p.cue_dist_weight, dtype=float), flat(p.cue_dist_dir),
         np.ascontiguousarray(p.cue_align), p.vis_trans.astype(np.bool_), p.vis_const_var.astype(float),
         float(p.vis_std0), float(p.vis_std1), float(p.dist_eps), flat(p.target_robot),
@@ -87,7 +88,7 @@ def rollout_numba(p, chunk: int = CHUNK) -> dict[str, np.ndarray]:
 
 def _rollout_kernel(seg, dyn_r, dyn_src, wl, wc, shift_dst, shift_src, pk, pk_row, pk_col, b_in, c0, q,
                     target_frame, guidance_gain, guidance_sat, group_of_axis, obs_handle_var, ri,
-                    cue_info, cue_dist_weight, cue_dist_dir, cue_align, vis_trans, vis_const_var,
+                    k_xref, cue_info, cue_dist_weight, cue_dist_dir, cue_align, vis_trans, vis_const_var,
                     vis_std0, vis_std1, dist_eps, target_robot, gain, x_ref, u_ref, max_force, kappa, sigma_ref,
                     reaction_steps, pending, frames, state0, belief0, cov0, unbiased, ref_robot, var_weights, chunk,
                     out_task, out_var, out_trace, out_alpha, out_robot, out_u, final):  # pragma: no cover - compiled
@@ -112,7 +113,6 @@ def _rollout_kernel(seg, dyn_r, dyn_src, wl, wc, shift_dst, shift_src, pk, pk_ro
     bv = np.empty((m, chu))
     ka = np.empty((m, chu))
     kb = np.empty((m, chu))
-    dev = np.empty((m, chu))
     fbv = np.empty((n, chu))
     world = np.empty((m, chu))
     belief = np.empty((m, chu))
@@ -252,23 +252,29 @@ def _rollout_kernel(seg, dyn_r, dyn_src, wl, wc, shift_dst, shift_src, pk, pk_ro
                 break
             # ---- follower command (handle coordinates) ------------------------------------
             src = world if unbiased else belief
-            for j in range(m):
-                dj = dev[j]
-                sj = src[j]
-                xj = x_ref[s, j, i0 : i0 + nul]
-                for i in range(nul):
-                    dj[i] = sj[i] - xj[i]
+            # K~ (mu - x_ref) = K~ mu - (K~ x_ref), the second term per segment from the wrapper;
+            # four state rows per pass
             for o in range(n):
                 fo = fbv[o]
-                g0 = gain[s, o, 0, i0 : i0 + nul]
-                d0 = dev[0]
+                kr = k_xref[s, o, i0 : i0 + nul]
                 for i in range(nul):
-                    fo[i] = g0[i] * d0[i]
-                for j in range(1, m):
-                    gj = gain[s, o, j, i0 : i0 + nul]
-                    dj = dev[j]
+                    fo[i] = -kr[i]
+                for j in range(0, m - 3, 4):
+                    g0 = gain[s, o, j, i0 : i0 + nul]
+                    g1 = gain[s, o, j + 1, i0 : i0 + nul]
+                    g2 = gain[s, o, j + 2, i0 : i0 + nul]
+                    g3 = gain[s, o, j + 3, i0 : i0 + nul]
+                    x0_ = src[j]
+                    x1_ = src[j + 1]
+                    x2_ = src[j + 2]
+                    x3_ = src[j + 3]
                     for i in range(nul):
-                        fo[i] = fo[i] + gj[i] * dj[i]
+                        fo[i] = fo[i] + g0[i] * x0_[i] + g1[i] * x1_[i] + g2[i] * x2_[i] + g3[i] * x3_[i]
+                for j in range(m - m % 4, m):
+                    gj = gain[s, o, j, i0 : i0 + nul]
+                    xj = src[j]
+                    for i in range(nul):
+                        fo[i] = fo[i] + gj[i] * xj[i]
             for c in range(ncl):
                 for o in range(n):
                     fb = 0.0

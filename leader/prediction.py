@@ -364,6 +364,7 @@ class PredictionModel:
         self._robot_exp = model.robot_exponentials() if self.d >= 1 else None
         self._span = np.maximum(self.ranges.upper() - self.ranges.lower(), 1e-12)
         self._dyn_rows, self._shift_dst, self._shift_src = self._patterns()
+        self._robot_blocks = self._block_types()[1]
         self._q_cache: dict[bytes, np.ndarray] = {}
         self._set_cache: collections.OrderedDict[tuple, _SetConstants] = collections.OrderedDict()
         self._step_weights = dt * self.discount ** np.arange(self.horizon + 1)  # gamma^k dt
@@ -833,15 +834,17 @@ class PredictionModel:
             fu = uniq.reshape(-1, self.n, self.n)
         else:
             fu, inverse = frames, np.arange(nc)
-        c = np.asarray(cov, dtype=float).reshape(self.m, self.n, self.m, self.n)
-        hnd, rob, _ = self._block_types()
-        robot = self._rot @ fu  # (F, n, n)
-        out = np.empty((self.m, self.m, fu.shape[0], self.n))
-        for rows, ti in ((hnd, fu), (rob, robot)):
-            for cols, tj in ((hnd, fu), (rob, robot)):
-                sub = c[np.ix_(rows, np.arange(self.n), cols, np.arange(self.n))].transpose(0, 2, 1, 3)  # (I, J, b, c)
-                z = np.tensordot(sub, tj, axes=([3], [1]))  # (I, J, b, F, a): sum_c C[b, c] T_j[f, c, a]
-                out[np.ix_(rows, cols)] = np.sum(z * ti.transpose(1, 0, 2)[None, None], axis=2)  # sum_b T_i[f, b, a] (.)
+        m, n = self.m, self.n
+        c = np.asarray(cov, dtype=float).reshape(m, n, m, n)
+        f = fu.shape[0]
+        # the rotation of every per-axis state block: T[j] = R_f (handle type) or R_BH R_f (robot type)
+        t = np.empty((m, f, n, n))
+        t[:] = fu
+        t[self._robot_blocks] = self._rot @ fu
+        # Y[I, f, a, (J, c)] = sum_b T[I, f, b, a] C[I, b, J, c]; out[I, J, f, a] = sum_c Y[I, f, a, J, c] T[J, f, c, a]
+        y = t.transpose(0, 1, 3, 2) @ c.reshape(m, 1, n, m * n)  # (m, F, n, m*n)
+        y = y.reshape(m, f, n, m, n)
+        out = np.sum(y * t.transpose(1, 3, 0, 2)[None], axis=4).transpose(0, 3, 1, 2)  # (m, m, F, n)
         total = float(np.sum(c * c))  # rotation invariant
         kept = np.sum(out * out, axis=(0, 1, 3))
         dropped = np.sqrt(np.maximum(total - kept, 0.0)) / math.sqrt(max(total, 1e-300))

@@ -1,11 +1,23 @@
-"""Compiled form (numba) of the batched rollout of :mod:`teleonudge.leader.prediction`.
+"""Compiled forms (numba) of the leader's inner loops: the batched rollout of
+:mod:`teleonudge.leader.prediction` and the belief tracker's covariance steps.
 
-The same arithmetic as ``_rollout_numpy``, in the same order and the same batch-last layout,
-but fused into loops whose innermost index runs over the candidates' axes (contiguous, so the
-compiler vectorises them) without temporaries: numpy spends most of its time allocating and
-walking small arrays, ~40 array operations per step. Tests require agreement with the numpy
-engine to round-off. numba is a core dependency (it also compiles the plant loop); if it cannot be imported the
-leader falls back to the numpy engine.
+The rollout performs the arithmetic of ``_rollout_numpy`` in the same batch-last layout (every
+per-axis quantity flattened to U = N n lanes), fused into loops whose innermost index runs over
+the lanes of a chunk of candidates (contiguous 1-D row views, so the compiler vectorises them)
+without temporaries — numpy spends most of its time allocating and walking small arrays. Three
+rearrangements, exact up to round-off:
+
+* the per-axis covariance block is symmetric and stored packed (m(m+1)/2 rows of U lanes);
+* the two scalar measurement updates of a step (handle position, delayed robot pose) are one
+  rank-2 update P - a a^T/s1 - b b^T/s2 (a = P e_0, b = (P - a a^T/s1) e_ri);
+* dynamic rows with three sources are summed in one pass, and the command is K mu - (K x_ref)
+  with K x_ref per segment from the wrapper.
+
+Tests require agreement with the numpy engine (1e-12) and with the per-candidate loop (1e-10).
+The tracker's kernel (:func:`riccati_steps_numba`) uses A and C as sparse rows. numba is a core
+dependency (it also compiles the plant loop); if it cannot be imported the leader falls back to
+numpy. Kernels are cached on disk (``cache=True``): the first process after an edit of this file
+compiles them (~10-20 s), later ones load them.
 """
 
 from __future__ import annotations

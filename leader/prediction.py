@@ -47,6 +47,12 @@ Structure exploited (all exact for the model just described, except one approxim
    A (each dynamic row has three sources, shift rows are copies).
 4. An unbiased belief (mu0 = x0) stays unbiased: the expected innovation is zero, so the belief
    mean is not propagated separately (it is when the leader is handed a biased belief).
+5. What does not depend on the state — per-candidate exponentials, process noise, GainSet
+   gains, phase references, assistance and cue costs — is memoised per candidate set
+   (:meth:`PredictionModel.constants`; a leader's candidate set repeats while the parameters in
+   force and the allowed cues do). Candidates with the same cue set and first-segment guidance
+   target share one task frame, so frames, rotations of the initial condition and covariance
+   blocks are computed once per frame class.
 
 :mod:`teleonudge.leader.reference` steps the same model one candidate at a time with the
 follower's own functions (ekf_predict/ekf_update, phase_reference, GainSet.gain) in the model's

@@ -14,6 +14,19 @@ and so only in the follower's belief; each candidate's predicted posterior varia
 position (per axis of {B} at the horizon, along the direction to the target, and its discounted
 mean) is in the diagnostics, so a user sees *why* a cue was chosen.
 
+Guards (``[leader.guards]``, :class:`~teleonudge.leader.config.Guards`): the prediction is the
+follower's free-space design model, so a workspace-scale change that would jump the commanded
+robot pose by more than ``max_command_jump``, any assistance change in contact
+(``contact_force_gate``) and snapshots the model's mapping does not explain
+(``max_mapping_residual``) are refused, with the rule named in the diagnostics — the thesis's
+first limitation (4.2) made visible rather than acted on.
+
+Public API: ``decide(snapshot)`` / ``observe(outcome)`` (the Recommender protocol),
+``decide_state(point, snapshot=None)``, ``evaluate(point, snapshot=None)`` (nothing committed),
+``snapshot_point(snapshot)``, ``point(...)``, ``assist_grid(current)``, ``cue_subsets(active)``,
+``assist_bounds(point, snapshot=None)``; attributes ``prediction``, ``ledger``, ``tracker``,
+``mapper``, ``last`` (the last :class:`Decision`).
+
 A property of this model, not a bug (thesis 4.2, second limitation): the cost rewards a
 tighter belief wherever the variance is large — the uncertainty-scaled follower then acts more
 decisively and the variance term itself falls — so with the default weights the leader shows the

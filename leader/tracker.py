@@ -2,17 +2,52 @@
 
 The model-level world hands the leader the model state (and, if it has one, the follower's
 actual belief) through :meth:`StackelbergLeader.decide_state`; the plant hands it a
-:class:`~teleonudge.models.vocabulary.TaskSnapshot`. For a snapshot:
+:class:`~teleonudge.models.vocabulary.TaskSnapshot` through ``decide`` (both leaders use
+:meth:`StackelbergLeader.snapshot_point`). The mapping, field by field:
 
-* the model state is read off the snapshot: handle pose and velocity (device frame = the
-  model's handle frame {H}), robot pose and velocity (world frame {W} -> robot base {B} by
-  ``[leader.snapshot]``); the channel's shift registers, which no snapshot carries, are filled
-  by constant-velocity back-extrapolation x[k-l] = x[k] - l dt v[k];
-* the follower's belief is the leader's own estimate (:class:`BeliefTracker`): its mean is the
-  model state (an unbiased follower: the leader has no better guess of the operator's error),
-  its covariance the follower's EKF covariance propagated from the previous decision with the
-  cues that were actually on display in between (Jacobians at the current state, at most
-  ``max_tracker_gap`` seconds); it starts at the follower's prior (OperatorParams).
+==========================  ========================================================================
+snapshot (frames of 3.5.2)  model (per-axis state of the follower's design model, {B} = robot base)
+==========================  ========================================================================
+``handle_position``,        x_h, v_h: the device frame *is* the model's handle frame {H}, and the
+``handle_twist[:3]``        position is the deflection from the mapping origin (the plant engages
+                            with the handle there: x_r_cmd = s_ws R_BH x_h + p_BH, 4.1.2)
+``ee_position``,            x_r = R_WB^T (p - p_WB), v_r = R_WB^T v with ``[leader.snapshot]``
+``ee_twist[:3]``            ``base_position`` p_WB and ``base_rpy_deg`` R_WB. ``ee_position`` must be
+                            the model's tool point (the plant's TCP is shifted onto it by the studies'
+                            adapter, ``teleonudge.studies.recommenders.ModelFrameLeader``)
+``ee_orientation``,         6-DoF models only: rotation vectors R_WB^T log(q) (unit quaternions
+``handle_twist[3:]``        required; 3-DoF models ignore orientations)
+``target_pose[:3]``         the phase target in {B} (the model's target convention, e.g. the hole
+                            mouth for the insertion; the adapter shifts the coordinator's pose)
+shift registers             not in a snapshot: constant-velocity back-extrapolation
+                            x[k-l] = x[k] - l dt v[k]
+``assist``                  the parameters in force (else the leader's last issued, else ``base``)
+``active_nudges``           the cues of the nudges active at ``t`` (``start_time <= t < expires``)
+                            plus those of the leader's own ledger: on display in every candidate's
+                            observation model (phi), never offered again
+``budgets``, ``cooldowns``  honoured on top of the leader's ledger (:mod:`teleonudge.leader.budget`);
+                            keys: modality names (budgets); modality, cue or assistance-field names
+                            (cool-downs, > 0 = cooling). Non-finite or negative budgets count as none
+                            left, NaN cool-downs as cooling; unknown keys are ignored; both noted in
+                            ``diagnostics.inputs.notes``
+``contact_wrench[:3]``      |F| >= ``guards.contact_force_gate``: no assistance change (the prediction
+                            is free space); reported in ``diagnostics.inputs.contact_force``
+``global_state``, ``task``, not engaged, another task, a phase the gains do not know, no target,
+``phase``, NaN anywhere     non-finite values, a degenerate quaternion: "no nudge", reason in
+                            ``diagnostics.why_none``
+==========================  ========================================================================
+
+Consistency check: the mapped robot pose must lie within ``guards.max_mapping_residual`` of
+where the mapping puts it, |x_r - (s_ws R_BH x_h + p_BH)| (:meth:`SnapshotMapper.residual`) — a
+few millimetres at rest, up to ~0.15 m of tracking lag at 1 m/s; a wrong ``[leader.snapshot]``
+frame or a mapping re-anchored far away (a clutch) is refused instead of predicted from.
+
+The follower's belief is the leader's own estimate (:class:`BeliefTracker`): its mean is the
+model state (an unbiased follower: the leader has no better guess of the operator's error), its
+covariance the follower's EKF covariance propagated from the previous decision with the cues
+that were actually on display in between (Jacobians at the current state, at most
+``max_tracker_gap`` seconds, :func:`propagate_covariance`: compiled, ~1 ms for a 0.5 s gap); it
+starts at the follower's prior (OperatorParams) and is reset when a trial ends.
 """
 
 from __future__ import annotations

@@ -263,6 +263,11 @@ class GripperConfig:
     finger_damping: float = 600.0  # [N s/m]: closing speed <= force_limit / damping
     finger_armature: float = 0.1  # [kg] reflected inertia of the hand's finger drive
     finger_solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)  # stiff pads (MuJoCo solimp)
+    # MuJoCo solref of the pads (time constant [s], damping ratio [-]). The pads have contact
+    # priority, so their solref -- not the part's -- sets the grasp contacts; MuJoCo's default
+    # (0.02 s) lets a squeezed peg sink ~0.8 mm into each pad and creep (rotate, slide) with every
+    # impact. 2 ms = twice the 1 ms step, MuJoCo's stiffest stable value (and the parts' own).
+    finger_solref: tuple[float, float] = (0.002, 1.0)
 
     def __post_init__(self) -> None:
         require_positive("gripper.force_limit", self.force_limit)
@@ -277,6 +282,10 @@ class GripperConfig:
         d0, d1, w = self.finger_solimp
         if not (0.0 < d0 <= d1 < 1.0 and w > 0.0):
             raise ParameterError(f"gripper.finger_solimp = {self.finger_solimp} needs 0 < dmin <= dmax < 1 and width > 0")
+        if len(self.finger_solref) != 2:
+            raise ParameterError(f"gripper.finger_solref = {self.finger_solref} needs (time constant [s], damping ratio)")
+        require_range("gripper.finger_solref[0]", self.finger_solref[0], 0.0, 1.0, lo_open=True)
+        require_positive("gripper.finger_solref[1]", self.finger_solref[1])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -576,6 +585,7 @@ def add_panda(
                 geom.condim = config.gripper.finger_condim
                 geom.priority = 1  # finger friction wins over the part's
                 geom.solimp = [*config.gripper.finger_solimp, 0.5, 2.0]
+                geom.solref = list(config.gripper.finger_solref)
 
     def set_inertia(body: Any, link: _Link, T_body_link: np.ndarray) -> None:
         # inertia in the body frame at the COM: R I R^T with R = R_body_link R_link_inertial

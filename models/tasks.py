@@ -404,6 +404,9 @@ class ReceptacleSpec:
     yaw: float = 0.0
     size: tuple[float, float, float] = (0.16, 0.07, 0.05)
     hole_depth: float = 0.04
+    #: 45-degree chamfer at each hole's mouth [m]: the mouth's radius is hole radius + chamfer,
+    #: narrowing to the hole radius ``chamfer`` below the top. 0 = a sharp edge.
+    chamfer: float = 0.0
 
     def __post_init__(self) -> None:
         for i, v in enumerate(self.position):
@@ -412,6 +415,7 @@ class ReceptacleSpec:
         for i, v in enumerate(self.size):
             require_positive(f"receptacle.size[{i}]", v)
         require_range("receptacle.hole_depth", self.hole_depth, 0.0, self.size[2], lo_open=True, hi_open=True)
+        require_range("receptacle.chamfer", self.chamfer, 0.0, 0.5 * self.hole_depth, hi_open=True)
 
     @property
     def T_W_receptacle(self) -> np.ndarray:

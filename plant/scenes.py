@@ -9,7 +9,10 @@ whose inner faces are tangent to the hole's circle: the free opening is a regula
 *apothem* is the hole radius, so the stated clearance is the smallest gap anywhere around the
 peg. A peg within the clearance enters; one that is tilted or offset beyond it lands on the
 ring or wedges between the walls (nothing passes through geometry; see
-tests/plant/test_scenes.py for the forces). Fixtures are static (welded to the world).
+tests/plant/test_scenes.py for the forces). The receptacle's holes may have a 45-degree bevel
+at the mouth (``[receptacle] chamfer`` in configs/tasks/insertion.toml, :func:`add_chamfer`), as
+machined receptacles do: an offset within clearance + chamfer slides down the cone into the
+hole, a larger one lands on the flat top. Fixtures are static (welded to the world).
 
 **Grasping** is by friction only: the fingers' pads (condim 6, friction from configs/robot.toml
 ``[gripper]``) squeeze with up to ``force_limit``; no weld is used for any part.
@@ -54,6 +57,7 @@ __all__ = [
     "Scene",
     "add_ring",
     "add_block_with_holes",
+    "add_chamfer",
     "build_arm_scene",
     "build_gearbox_scene",
     "build_insertion_scene",
@@ -172,6 +176,49 @@ def add_ring(
     return geoms
 
 
+def add_chamfer(
+    body: Any,
+    name: str,
+    radius: float,
+    chamfer: float,
+    z_top: float,
+    *,
+    segments: int,
+    friction: float,
+    rgba: Sequence[float],
+    options: SceneOptions,
+    centre: Sequence[float] = (0.0, 0.0),
+) -> list[Any]:
+    """A 45-degree bevel of ``segments`` tilted boxes at a hole's mouth: each box's inner face
+    is the cone from (``radius``, ``z_top - chamfer``) to (``radius + chamfer``, ``z_top``)
+    (radius from the axis, z in the body frame), its thickness ``chamfer / sqrt 2`` fills the
+    triangle between the cone and the ring below / the mouth ring outside it; it never reaches
+    above ``z_top``. Segment k faces the same direction as ring segment k of :func:`add_ring`."""
+    if not (radius > 0.0 and chamfer > 0.0):
+        raise ParameterError(f"chamfer {name!r}: need radius ({radius}) > 0 and chamfer ({chamfer}) > 0")
+    thick = chamfer / math.sqrt(2.0)  # cone face -> the triangle's right-angle corner
+    slope = chamfer * math.sqrt(2.0)  # length of the cone face in a radial section
+    half_t = (radius + chamfer) * math.tan(math.pi / segments)  # polygon side at the mouth
+    rc, zc = radius + 0.75 * chamfer, z_top - 0.75 * chamfer  # face midpoint + thick/2 along the normal
+    geoms = []
+    for k in range(segments):
+        a = 2.0 * math.pi * k / segments
+        e_r = np.array([math.cos(a), math.sin(a), 0.0])
+        e_t = np.array([-math.sin(a), math.cos(a), 0.0])
+        ez = np.array([0.0, 0.0, 1.0])
+        # box axes: x = outward-down face normal, y = tangent, z = up the cone (right-handed)
+        Rk = np.column_stack([(e_r - ez) / math.sqrt(2.0), e_t, (e_r + ez) / math.sqrt(2.0)])
+        g = body.add_geom(
+            name=f"{name}_seg{k}",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.5 * thick, half_t, 0.5 * slope],
+            pos=[centre[0] + rc * e_r[0], centre[1] + rc * e_r[1], zc],
+            quat=G.matrix_to_quat(Rk).tolist(),
+        )
+        geoms.append(_env_geom(g, friction, rgba, options))
+    return geoms
+
+
 def add_block_with_holes(
     body: Any,
     name: str,
@@ -182,12 +229,15 @@ def add_block_with_holes(
     friction: float,
     rgba: Sequence[float],
     options: SceneOptions,
+    chamfer: float = 0.0,
 ) -> None:
     """A block (``size`` x, y, z; bottom centre at the body origin) with blind vertical holes
     ``(x, y, radius)`` of ``depth`` from its top: a bottom slab, a ring per hole inside a
     square of half-side ``s`` (limited by neighbours and the block's edges), and boxes filling
-    the rest of the top layer."""
+    the rest of the top layer. ``chamfer`` > 0 [m] bevels each mouth at 45 degrees
+    (:func:`add_chamfer`): the ring's top ``chamfer`` of height opens to ``radius + chamfer``."""
     sx, sy, sz = (float(v) for v in size)
+    require_range(f"{name}: chamfer", chamfer, 0.0, 0.5 * depth, hi_open=True)
     hx, hy = sx / 2, sy / 2
     slab = sz - depth
     g = body.add_geom(name=f"{name}_slab", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, slab / 2], pos=[0, 0, slab / 2])
@@ -199,13 +249,20 @@ def add_block_with_holes(
         for j, (x2, y2, _r2) in enumerate(holes):
             if j != i:
                 s = min(s, 0.5 * max(abs(x - x2), abs(y - y2)))
-        if s <= r + 1e-4:
-            raise ParameterError(f"{name}: hole {i} at ({x}, {y}) radius {r} leaves no wall (half-square {s:.4f})")
+        if s <= r + chamfer + 1e-4:
+            raise ParameterError(f"{name}: hole {i} at ({x}, {y}) radius {r} (chamfer {chamfer}) leaves no wall (half-square {s:.4f})")
         squares.append((x - s, x + s, y - s, y + s))
         add_ring(
-            body, f"{name}_hole{i}", r, s, slab, depth,
+            body, f"{name}_hole{i}", r, s, slab, depth - chamfer,
             segments=options.ring_segments, friction=friction, rgba=rgba, options=options, centre=(x, y),
         )
+        if chamfer > 0.0:
+            add_ring(
+                body, f"{name}_hole{i}_mouth", r + chamfer, s, slab + depth - chamfer, chamfer,
+                segments=options.ring_segments, friction=friction, rgba=rgba, options=options, centre=(x, y),
+            )
+            add_chamfer(body, f"{name}_hole{i}_chamfer", r, chamfer, slab + depth, segments=options.ring_segments,
+                        friction=friction, rgba=rgba, options=options, centre=(x, y))
     # fill the top layer outside the squares with a grid of boxes (merged along x per row)
     xs = sorted({-hx, hx, *(q[0] for q in squares), *(q[1] for q in squares)})
     ys = sorted({-hy, hy, *(q[2] for q in squares), *(q[3] for q in squares)})
@@ -644,7 +701,8 @@ def build_insertion_scene(
     rc = task.receptacle
     body = spec.worldbody.add_body(name="receptacle", pos=list(rc.position), quat=G.matrix_to_quat(rc.T_W_receptacle[:3, :3]).tolist())
     holes = [(p.hole[0], p.hole[1], task.hole_radius(p.name)) for p in task.pegs]
-    add_block_with_holes(body, "receptacle", rc.size, holes, rc.hole_depth, friction=task.friction, rgba=_PART_RGBA["fixture"], options=options)
+    add_block_with_holes(body, "receptacle", rc.size, holes, rc.hole_depth, friction=task.friction, rgba=_PART_RGBA["fixture"], options=options,
+                         chamfer=rc.chamfer)
     arm_q = None
     finger = robot.gripper.max_width / 2
     ctrl = robot.gripper.max_width

@@ -210,3 +210,11 @@ def test_other_bad_inputs(tmp_path) -> None:
         T.InsertionTask.from_config(_write(tmp_path, "overlap", data))
     with pytest.raises(ParameterError, match="task"):
         T.load_task("juggling")
+
+
+@pytest.mark.parametrize("value", [-0.001, 0.02, float("nan")])
+def test_chamfer_outside_zero_to_half_the_hole_depth_is_refused(tmp_path, value: float) -> None:
+    data = _insertion_data()
+    data["receptacle"]["chamfer"] = value
+    with pytest.raises(ParameterError, match=r"receptacle.chamfer.*\[0, 0.02\)"):
+        T.InsertionTask.from_config(_write(tmp_path, "ch", data))

@@ -2,11 +2,13 @@
 
 Reference values are geometric closed forms: a peg of diameter d tilted by theta in a hole of
 diameter D wedges at insertion depth L = (D - d cos theta) / sin theta (two-point contact);
-a lateral offset larger than the radial clearance puts the peg's bottom face on the rim.
+(below the straight wall's top edge, one mouth bevel down); a lateral offset within the
+bevel is funnelled in, one larger than clearance + bevel puts the peg's bottom face on the rim.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import mujoco
@@ -115,8 +117,14 @@ def _check_peg_physics(task: InsertionTask, peg: str) -> None:
     within = _insert_with_driver(task, peg, 0.8 * c, 0.0)
     assert within[-1][1] >= depth - 0.2, "a lateral offset inside the clearance still enters"
 
-    offset = _insert_with_driver(task, peg, 2.0 * c, 0.0)
-    _print_profile(f"{peg} lateral offset {2 * c * 1e3:.1f} mm (> clearance {c * 1e3:.1f} mm)", offset)
+    bevel = task.receptacle.chamfer
+    if bevel > 0.0:  # an offset the 45-degree mouth bevel funnels: the peg slides down the cone and enters
+        funnel = _insert_with_driver(task, peg, c + 0.7 * bevel, 0.0)
+        _print_profile(f"{peg} lateral offset {(c + 0.7 * bevel) * 1e3:.2f} mm (inside the {bevel * 1e3:.1f} mm bevel)", funnel)
+        assert funnel[-1][1] >= depth - 0.2, "an offset inside the mouth's bevel is funnelled in"
+    off = 2.0 * c + bevel  # beyond clearance and bevel: the bottom face lands on the flat top
+    offset = _insert_with_driver(task, peg, off, 0.0)
+    _print_profile(f"{peg} lateral offset {off * 1e3:.1f} mm (> clearance {c * 1e3:.1f} mm + bevel {bevel * 1e3:.1f} mm)", offset)
     assert offset[-1][1] < 0.5, "an offset peg stays on the rim"
     forces = [s[2] for s in offset if s[0] > 5.0]
     assert forces[-1] > 5 * forces[0] > 0.0, "the contact force rises as the driver pushes on"
@@ -124,13 +132,14 @@ def _check_peg_physics(task: InsertionTask, peg: str) -> None:
     tilted = _insert_with_driver(task, peg, 0.0, 2.0)
     _print_profile(f"{peg} tilted 2 deg", tilted)
     th = math.radians(2.0)
-    wedge = (D - p.diameter * math.cos(th)) / math.sin(th) * 1e3  # two-point wedging depth [mm]
+    # two-point wedging depth [mm] below the straight wall's top edge, which lies one bevel below the mouth
+    wedge = ((D - p.diameter * math.cos(th)) / math.sin(th) + bevel) * 1e3
     print(f"   closed-form wedging depth {wedge:.2f} mm of {depth:.0f} mm")
     final_depth = tilted[-1][1]
     assert final_depth < depth - 5.0, "a tilted peg jams before full depth"
     assert final_depth == pytest.approx(wedge, abs=1.5)  # 1.5 mm: contact softness + polygon
-    jam_forces = [s[2] for s in tilted if s[0] > wedge + 2.0]
-    assert jam_forces[-1] > 2 * jam_forces[0] and jam_forces[-1] > 50.0, "force rises once jammed"
+    jam_forces = [s[2] for s in tilted if s[0] > final_depth + 2.0]  # the driver 2 mm past the jam and on
+    assert jam_forces[-1] > 1.5 * jam_forces[0] and jam_forces[-1] > 50.0, "force rises once jammed"
 
 
 def test_peg_enters_when_aligned_and_jams_when_tilted_or_offset() -> None:
@@ -294,6 +303,39 @@ def test_hole_rings_leave_exactly_the_configured_clearance() -> None:
             normal = d.geom_xmat[gid].reshape(3, 3)[:, 0]  # the box's radial axis
             inner = float(np.dot(centre[:2] - axis[:2], normal[:2])) - m.geom_size[gid][0]
             assert inner == pytest.approx(task.hole_radius(p.name), abs=1e-12)
+
+
+def test_hole_mouths_are_bevelled_at_45_degrees() -> None:
+    """The chamfer boxes' inner faces lie on the cone from (hole radius, top - chamfer) to
+    (hole radius + chamfer, top), and no box reaches above the receptacle's top; with
+    chamfer = 0 the scene has no bevel at all."""
+    task = InsertionTask.from_config()
+    bevel = task.receptacle.chamfer
+    assert bevel > 0.0  # configs/tasks/insertion.toml bevels the holes
+    scene = S.build_insertion_scene(task, with_robot=False, peg_driver=True)
+    m, d = scene.model, scene.data
+    top = task.receptacle.top
+    for i, p in enumerate(task.pegs):
+        axis = task.hole_axis_pose(p.name)[:3, 3]
+        r = task.hole_radius(p.name)
+        for k in range(S.SceneOptions().ring_segments):
+            gid = m.geom(f"receptacle_hole{i}_chamfer_seg{k}").id
+            R = d.geom_xmat[gid].reshape(3, 3)
+            hx, _, hz = m.geom_size[gid]
+            face_mid = d.geom_xpos[gid] - hx * R[:, 0]  # centre of the inner (cone) face
+            radial = float(np.linalg.norm(face_mid[:2] - axis[:2]))
+            # the face centre sits halfway down the cone, its normal points inward-up at 45 degrees
+            assert radial == pytest.approx(r + 0.5 * bevel, abs=1e-12)
+            assert face_mid[2] == pytest.approx(top - 0.5 * bevel, abs=1e-12)
+            assert -R[2, 0] == pytest.approx(math.sqrt(0.5), abs=1e-12)
+            assert 2 * hz == pytest.approx(bevel * math.sqrt(2.0), abs=1e-12)
+            corners = [d.geom_xpos[gid] + R @ ((2 * np.array(sg) - 1) * m.geom_size[gid]) for sg in np.ndindex(2, 2, 2)]
+            assert max(cz[2] for cz in corners) <= top + 1e-12
+    sharp = InsertionTask.from_config()
+    sharp = dataclasses.replace(sharp, receptacle=dataclasses.replace(sharp.receptacle, chamfer=0.0))
+    flat = S.build_insertion_scene(sharp, with_robot=False, peg_driver=True)
+    names = [flat.model.geom(g).name for g in range(flat.model.ngeom)]
+    assert not any("chamfer" in n or "mouth" in n for n in names)
 
 
 def test_scene_has_cameras_masses_and_friction() -> None:

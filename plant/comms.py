@@ -1770,7 +1770,10 @@ class Endpoint:
         self.session = time.time_ns() if session is None else int(session)
         if not 1 <= self.session <= MAX_COUNTER:
             raise ParameterError(f"session = {self.session} must be in [1, 2**63 - 1]")
-        self._seq = 0
+        # one sequence counter per destination: a receiver's loss and replay accounting sees
+        # every number its sender used for it (a shared counter over several destinations
+        # left gaps each receiver counted as loss)
+        self._seq: dict[tuple[str, int], int] = {}
         self._transport: Transport = (
             transport
             if transport is not None
@@ -1895,10 +1898,12 @@ class Endpoint:
                 if now - out.last_sent < out.min_interval - 0.5 / self.config.link.send_rate_hz:
                     continue
                 out.last_sent = now
-            self._seq += 1
-            frame = Frame(self.name, self.session, self._seq, self._wall(), out.message)
-            data = encode(frame, self._key, max_packet_bytes=self.config.link.max_packet_bytes, validate=False)
+            sent_at = self._wall()
             for dest in out.destinations:
+                seq = self._seq.get(dest, 0) + 1
+                self._seq[dest] = seq
+                frame = Frame(self.name, self.session, seq, sent_at, out.message)
+                data = encode(frame, self._key, max_packet_bytes=self.config.link.max_packet_bytes, validate=False)
                 try:
                     self._transport.send(data, dest)
                     self._stats["sent"] += 1

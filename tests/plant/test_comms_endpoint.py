@@ -308,3 +308,32 @@ def test_close_is_idempotent_and_joins_threads():
         with pytest.raises(RuntimeError, match="closed"):
             a.start()
         assert a.wait_for("avatar", "avatar_state", timeout=0.01) is None
+
+
+def test_each_destination_sees_gapless_sequence_numbers():
+    """A sender with two peers and different message types for each (haptic_state to one,
+    device_status to the other) numbers its frames per destination: on a lossless link each
+    receiver counts zero loss. (With one shared counter each receiver saw every other number
+    and reported ~50 % loss.)"""
+    ta, tb, tc = (UdpTransport("127.0.0.1", 0) for _ in range(3))
+    made: list[Endpoint] = []
+    try:
+        cfg_a = EndpointConfig("haptic", "haptic", (PeerSpec("avatar", "avatar", *tb.address), PeerSpec("arm", "arm", *tc.address)))
+        cfg_b = EndpointConfig("avatar", "avatar", (PeerSpec("haptic", "haptic", *ta.address),))
+        cfg_c = EndpointConfig("arm", "arm", (PeerSpec("haptic", "haptic", *ta.address),))
+        a, b, c = (Endpoint(cfg, key=KEY, transport=t) for cfg, t in ((cfg_a, ta), (cfg_b, tb), (cfg_c, tc)))
+        made += [a, b, c]
+        a.publish(haptic_msg(1), to=["avatar"])
+        a.publish(Message("device_status", DeviceType.haptic, DeviceState.engaged, 0.0,
+                          dict(faults=frozenset(), connected=frozenset(), at_origin=False, at_home=False, central_seq_seen=0)),
+                  to=["arm"])
+        assert wait_until(lambda: b.peer_status("haptic").accepted >= 50 and c.peer_status("haptic").accepted >= 50)
+        for receiver in (b, c):
+            st = receiver.peer_status("haptic")
+            assert st.loss_fraction == 0.0 and st.recent_loss_fraction == 0.0, st
+        assert b.latest("haptic", "device_status") is None and c.latest("haptic", "haptic_state") is None
+    finally:
+        for e in made:
+            e.close()
+        for t in (ta, tb, tc):
+            t.close()

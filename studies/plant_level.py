@@ -83,7 +83,7 @@ def run_plant_trial(job: TrialJob, context: StudyContext, duration: float) -> di
     from teleonudge.plant.runtime import LockstepRuntime, TrialSpec as PlantTrialSpec
 
     from .modes import ModeGate
-    from .recommenders import make_recommender
+    from .recommenders import context_from_runtime, make_recommender
 
     spec, traits = job.spec, job.traits
     if spec.task != "insertion":
@@ -95,14 +95,18 @@ def run_plant_trial(job: TrialJob, context: StudyContext, duration: float) -> di
     rng_participant = np.random.default_rng(streams[0])
     rng_recommender = np.random.default_rng(streams[1])
     period = 1.0 / NudgeConfig.from_config(context.runtime_config or None).decision_rate_hz
-    inner = make_recommender(job.recommender, rng_recommender, settings=context.recommenders, base=fixed) \
-        if mode.uses_recommender else None
-    gate = ModeGate(mode, inner, fixed, modes.helper, CueCatalogue.default(), period)
     out = Path(job.out)
     seed = int(np.random.SeedSequence(spec.seed).generate_state(1)[0] >> 1)
-    rt = LockstepRuntime(PlantTrialSpec(task="insertion", recommender=gate, recommender_name=job.arm or job.recommender,
+    rt = LockstepRuntime(PlantTrialSpec(task="insertion", recommender=None, recommender_name=job.arm or job.recommender,
                                         operator="follower", duration=min(duration, spec.time_limit), seed=seed, out=out,
                                         initial_assist=fixed, config_path=context.runtime_config or None))
+    inner = None
+    if mode.uses_recommender:
+        # a Stackelberg leader reasons through this trial's follower model (the model-matched
+        # internal model of the plant's follower driver, read before the participant wraps it)
+        rctx = context_from_runtime(rt.follower_model(), "insertion") if job.recommender.startswith("stackelberg") else None
+        inner = make_recommender(job.recommender, rng_recommender, context=rctx, settings=context.recommenders, base=fixed)
+    rt.host(ModeGate(mode, inner, fixed, modes.helper, CueCatalogue.default(), period), job.arm or job.recommender)
     cond = trial_condition(traits, spec.index, rt.operator.period, context.learning)
     rt.operator = PlantParticipant(rt.operator, traits, cond.operator, rng_participant)
     summary = rt.run()

@@ -26,8 +26,6 @@ sweeps.
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import inspect
 from pathlib import Path
 from typing import Any
 
@@ -35,8 +33,8 @@ import numpy as np
 
 from teleonudge.models.config import ConfigError, ParameterError
 
-__all__ = ["RECOMMENDERS", "STUDY_RECOMMENDERS", "RecommenderSettings", "RecommenderContext", "make_recommender",
-           "leader_available"]
+__all__ = ["RECOMMENDERS", "STUDY_RECOMMENDERS", "RecommenderSettings", "RecommenderContext", "context_from_runtime",
+           "make_recommender"]
 
 #: Every accepted name (``stackelberg`` is ``stackelberg_discrete``).
 RECOMMENDERS: tuple[str, ...] = ("none", "bandit", "heuristic", "stackelberg", "stackelberg_discrete", "stackelberg_bilevel")
@@ -72,6 +70,16 @@ class RecommenderContext:
     target_offset: float = 0.0  # model target above the snapshot's target TCP pose [m]
 
 
+def context_from_runtime(follower_model: dict[str, Any], task: str) -> RecommenderContext:
+    """The leader's context from a plant runtime's ``LockstepRuntime.follower_model()`` dict
+    (the trial's follower operator's internal model and frames)."""
+    fm = follower_model
+    return RecommenderContext(task=task, follower_params=fm["params"], observation_params=fm["observation_params"],
+                              gains=fm["gains"], operator_params=fm["operator_params"],
+                              decision_period=fm["decision_period"], base_position=tuple(fm["base_position"]),
+                              tool_offset=fm["tool_offset"], target_offset=fm["target_offset"])
+
+
 class ModelFrameLeader:
     """A Stackelberg leader fed snapshots in the model's tool-point convention: snapshots carry
     the TCP (``ee_position``) and the coordinator's target TCP pose, the model moves a tool point
@@ -96,30 +104,12 @@ class ModelFrameLeader:
         self.leader.observe(outcome)
 
 
-def _leader_factory() -> tuple[Any, str | None]:
-    """(factory, None) or (None, why it is unavailable)."""
-    try:
-        mod = importlib.import_module("teleonudge.leader.recommender")
-    except ImportError as exc:
-        return None, ("the Stackelberg leader is not available yet: teleonudge.leader has no recommender module "
-                      f"(the leader of issue 5 is still being written): {exc}")
-    factory = getattr(mod, "make_recommender", None)
-    if factory is None:
-        return None, "teleonudge.leader.recommender has no make_recommender(...) factory"
-    return factory, None
-
-
-def leader_available(name: str = "stackelberg") -> str | None:
-    """None if the Stackelberg leader ``name`` can be built, else why not."""
-    return _leader_factory()[1]
-
-
 def make_recommender(name: str, rng: np.random.Generator, *, prior: str | None = None,
                      context: RecommenderContext | None = None, settings: RecommenderSettings | None = None,
                      base: Any = None) -> Any:
     """The recommender called ``name`` (None for "none"), seeded by ``rng``. ``prior`` (or
     ``settings.bandit_prior``) initialises the bandit; ``context`` tells a Stackelberg leader its
-    follower model (passed on to the leader's factory as far as its signature accepts); ``base``
+    follower model (required for the leaders: a leader without one is refused); ``base``
     (an AssistParams) is the parameter set the recommender falls back to (default: assist.toml
     [base]) — it should be the trial's fixed set, so that a fallback does not flip parameters."""
     if name not in RECOMMENDERS:
@@ -137,38 +127,18 @@ def make_recommender(name: str, rng: np.random.Generator, *, prior: str | None =
         if name == "heuristic":
             return HeuristicPolicy(config, rng, base=base)
         return BanditRecommender(config, rng, base=base, prior=prior or settings.bandit_prior or None)
-    factory, why = _leader_factory()
-    if factory is None and context is not None and context.gains is not None:
-        return _build_leader(name, context, settings, base)
-    if factory is None:
-        raise ConfigError(f"recommender {name!r}: {why}")
-    kind = "bilevel" if name == "stackelberg_bilevel" else "discrete"
-    offered: dict[str, Any] = {"rng": rng, "kind": kind}
-    if context is not None:
-        offered.update(task=context.task, follower_params=context.follower_params,
-                       observation_params=context.observation_params, gains=context.gains,
-                       operator_params=context.operator_params, decision_period=context.decision_period)
-    if settings.leader_config:
-        offered["config"] = settings.leader_config
-    if base is not None:
-        offered["base"] = base
-    params = inspect.signature(factory).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        return factory(**offered)
-    accepted = {k: v for k, v in offered.items() if k in params}
-    if kind == "bilevel" and "kind" not in params:
-        raise ConfigError("teleonudge.leader.recommender.make_recommender does not accept kind='bilevel'")
-    return factory(**accepted)
+    if context is None or context.gains is None:
+        raise ConfigError(f"recommender {name!r}: the Stackelberg leader reasons through a follower model; pass a "
+                          "RecommenderContext with the follower's params and gains (plant: LockstepRuntime.follower_model())")
+    return _build_leader(name, context, settings, base)
 
 
 def _build_leader(name: str, context: RecommenderContext, settings: RecommenderSettings, base: Any) -> Any:
     """The leader room's StackelbergLeader (or BilevelLeader) on the context's follower model,
     with the snapshot frame of the trial (``[leader.snapshot]`` base position)."""
-    try:
-        from teleonudge.leader.config import LeaderConfig
-        from teleonudge.leader.stackelberg import StackelbergLeader
-    except ImportError as exc:
-        raise ConfigError(f"recommender {name!r}: the Stackelberg leader cannot be imported: {exc}") from exc
+    from teleonudge.leader.config import LeaderConfig
+    from teleonudge.leader.stackelberg import StackelbergLeader
+
     cfg = LeaderConfig.from_config(settings.leader_config) if settings.leader_config else LeaderConfig.default()
     cfg = dataclasses.replace(cfg, snapshot=dataclasses.replace(cfg.snapshot, base_position=tuple(context.base_position)))
     leader = StackelbergLeader(context.follower_params, context.gains, cfg, operator=context.operator_params,

@@ -34,16 +34,35 @@ def test_schedules_meet_the_constraints_for_1000_seeds():
     a row, a training trial first, consecutive task blocks, distinct seeds — for 1000 seeds; and
     the task order is randomised (both orders occur, about half each over participants)."""
     first_task = Counter()
+    first_mode = Counter()
+    modes = set(THESIS.modes)
     for seed in range(1000):
         s = make_schedule(THESIS, seed)
         problems = validate_schedule(s)
         assert not problems, f"seed {seed}: {problems[:3]}"
         assert len(s.trials) == 10 * 31
+        # the constraints checked directly as well (not only through validate_schedule)
         for p in s.participants:
-            first_task[s.task_order(p)[0]] += 1
+            trials = s.for_participant(p)
+            assert trials[0].training and not any(t.training for t in trials[1:])
+            tasks = [t.task for t in trials[1:]]
+            first_task[tasks[0]] += 1
+            assert tasks == [tasks[0]] * len([t for t in tasks if t == tasks[0]]) + \
+                [tasks[-1]] * len([t for t in tasks if t == tasks[-1]])  # two blocks
+            gear = [t for t in trials if t.task == "gearbox"]
+            ins = [t for t in trials if t.task == "insertion"]
+            assert Counter(t.mode for t in gear) == {m: 2 for m in modes}
+            assert Counter((t.mode, t.peg) for t in ins) == {(m, g): 1 for m in modes for g in THESIS.insertion.pegs}
+            for block in (gear, ins):
+                assert all(a.mode != b.mode for a, b in zip(block, block[1:]))
+                assert {t.time_limit for t in block} == {300.0 if block is gear else 180.0}
+            first_mode[gear[0].mode] += 1
     # 10000 participants: the count of gearbox-first is Binomial(10000, 1/2): 5000 +- 50 (1 sd);
     # 5 sd = 250 keeps a correct implementation from failing by chance
     assert abs(first_task["gearbox"] - 5000) < 250
+    # the mode order is randomised: each mode opens the gearbox block ~1/6 of the time
+    # (Binomial(10000, 1/6): 1667 +- 37; 5 sd = 186)
+    assert set(first_mode) == modes and all(abs(c - 10000 / 6) < 186 for c in first_mode.values()), first_mode
 
 
 def test_same_seed_same_schedule_and_seeds_depend_on_position_only():

@@ -1,0 +1,48 @@
+"""Recommenders by name: the Stackelberg leaders are built on a follower model (refused without
+one), and a plant-level trial in a recommender mode runs the leader on the trial's own follower
+model (the runtime's ``follower_model()``), logging its decisions."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from teleonudge.models.config import ConfigError
+from teleonudge.studies.recommenders import make_recommender
+
+
+@pytest.mark.parametrize("name", ["stackelberg", "stackelberg_discrete", "stackelberg_bilevel"])
+def test_a_leader_without_a_follower_model_is_refused(name):
+    with pytest.raises(ConfigError, match="follower model"):
+        make_recommender(name, np.random.default_rng(0))
+
+
+def test_unknown_recommender_is_refused():
+    from teleonudge.models.config import ParameterError
+
+    with pytest.raises(ParameterError, match="recommender"):
+        make_recommender("oracle", np.random.default_rng(0))
+
+
+@pytest.mark.slow
+def test_plant_level_trial_runs_the_leader_on_its_follower_model(tmp_path):
+    from teleonudge.plant.logs import read_trial_logs
+    from teleonudge.studies.participants import model_matched
+    from teleonudge.studies.plant_level import run_plant_trial
+    from teleonudge.studies.protocol import TrialSpec
+    from teleonudge.studies.study import StudyConfig
+    from teleonudge.studies.trial import TrialJob
+
+    spec = TrialSpec("P01", 1, "insertion", "full", 180.0, 11, peg="peg_medium")
+    job = TrialJob(spec, model_matched("P01"), "stackelberg_discrete", str(tmp_path / "t"), arm="stackelberg_discrete")
+    s = run_plant_trial(job, StudyConfig().context(), 6.0)
+    assert s["fidelity"] == "plant" and s["decisions"] > 0
+    recs = read_trial_logs(tmp_path / "t")["recommender"]
+    start = next(r for r in recs if r["kind"] == "trial")
+    assert start["recommender"] == "stackelberg_discrete"
+    sources = {r["nudge"]["source"] for r in recs if r["kind"] == "decision" and isinstance(r.get("nudge"), dict)}
+    assert sources and all("stackelberg" in str(x) for x in sources), sources
+    side = json.loads((tmp_path / "t" / "trial.json").read_text())
+    assert side["recommender"] == "stackelberg_discrete" and side["mode"] == "full"

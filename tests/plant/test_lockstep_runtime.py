@@ -55,26 +55,19 @@ def test_follower_inserts_over_seeds(tmp_path, seed):
     _insertion(tmp_path, "none", seed)
 
 
-@pytest.mark.slow  # each leader decision costs ~0.5 s of CPU: the trial takes minutes
+@pytest.mark.slow  # a leader decision costs ~10 ms of CPU at 2 Hz; the trial's physics dominates
 def test_follower_inserts_the_peg_with_the_stackelberg_leader(tmp_path):
-    try:
-        from teleonudge.leader.stackelberg import StackelbergLeader  # noqa: F401
-    except ImportError as exc:  # pragma: no cover - the leader room is being written in parallel
-        pytest.skip(f"Stackelberg leader not importable yet: {exc}")
     out = _insertion(tmp_path, "stackelberg")
     assert out["decisions"] > 0
 
 
-def test_stackelberg_reports_when_unavailable():
+def test_stackelberg_without_a_follower_model_is_refused():
     from teleonudge.models.config import ConfigError
     from teleonudge.studies.recommenders import make_recommender
 
-    try:
-        rec = make_recommender("stackelberg", np.random.default_rng(0))
-    except ConfigError as exc:
-        assert "stackelberg" in str(exc)
-    else:  # pragma: no cover - once the leader exists
-        assert hasattr(rec, "decide")
+    # the leader reasons through the trial's follower model: without one there is nothing to build
+    with pytest.raises(ConfigError, match="recommender 'stackelberg'.*follower model"):
+        make_recommender("stackelberg", np.random.default_rng(0))
 
 
 def _scripted(tmp_path: Path, name: str, seed: int = 5, fused: bool | None = None) -> Path:

@@ -54,6 +54,7 @@ __all__ = [
     "damping",
     "head_torque",
     "HeadController",
+    "fit_to_joints",
 ]
 
 
@@ -121,6 +122,30 @@ class HeadParams:
     def upper(self) -> np.ndarray:
         """Upper joint bounds ``[pan, tilt]`` [rad]."""
         return np.array([self.pan_limits[1], self.tilt_limits[1]])
+
+
+def fit_to_joints(params: HeadParams, inertia: Any, joint_ranges: Any, torque_limits: Any) -> HeadParams:
+    """``params`` with the joint-side ``inertia`` (2,) [kg m^2] of the plant's head (so the
+    derived damping D = 2 zeta sqrt(K I) has the configured ratio on the real joints), after
+    checking that the controller's angle bounds lie inside the joints' ``joint_ranges``
+    ((2, 2) [rad], rows pan, tilt) and its torque bounds within the drives' ``torque_limits``
+    (2,) [N m]: a controller that commands past the hardware is refused, naming the field."""
+    inertia = _pair("plant head inertia", list(np.asarray(inertia, dtype=float).ravel()) if isinstance(inertia, np.ndarray) else inertia)
+    for i, v in enumerate(inertia):
+        require_positive(f"plant head inertia[{i}]", v)
+    ranges = np.asarray(joint_ranges, dtype=float)
+    limits = np.asarray(torque_limits, dtype=float)
+    if ranges.shape != (2, 2) or limits.shape != (2,) or not (np.isfinite(ranges).all() and np.isfinite(limits).all()):
+        raise ParameterError(f"plant head joint ranges {ranges.tolist()} / torque limits {limits.tolist()} must be finite, shapes (2, 2) / (2,)")
+    for i, name in enumerate(("pan_limits", "tilt_limits")):
+        lo, hi = getattr(params, name)
+        if lo < ranges[i, 0] or hi > ranges[i, 1]:
+            raise ParameterError(f"head {name} = ({lo}, {hi}) [rad] exceed the plant's joint range "
+                                 f"({ranges[i, 0]}, {ranges[i, 1]}) [rad]")
+        if params.torque_limit[i] > limits[i]:
+            raise ParameterError(f"head torque_limit[{i}] = {params.torque_limit[i]} [N m] exceeds the plant's drive "
+                                 f"limit {limits[i]} [N m]")
+    return dataclasses.replace(params, inertia=inertia)
 
 
 # --------------------------------------------------------------------------------------------

@@ -437,7 +437,7 @@ class AvatarDevice(LiveDevice):
                  key: bytes | None = None, endpoint: Any = None, overwrite: bool = False) -> None:
         from teleonudge.models.robot import RobotConfig
 
-        from .head import HeadController, HeadParams
+        from .head import HeadController, HeadParams, fit_to_joints
         from .runtime import RuntimeConfig
 
         s = config.avatar
@@ -508,7 +508,10 @@ class AvatarDevice(LiveDevice):
         self._data_div_head = max(1, int(round(s.rates.data_rate_hz / s.head_rate_hz)))
         self._data_div_log = max(1, int(round(s.rates.data_rate_hz / s.log_rate_hz)))
         self._data_tick_n = 0
-        self.head = HeadController(HeadParams.from_config())
+        head = HeadParams.from_config()
+        if scene_plant is not None:  # the simulated head: damping from its model's inertia (hardware: the config's)
+            head = fit_to_joints(head, *scene_plant.head_joint_model())
+        self.head = HeadController(head)
         self._head_cmd: Any = None
         self._hmd = (0.0, 0.0)
         self._clipped = 0

@@ -16,6 +16,7 @@ benchmarks/plant.py) without changing what the arm and the active peg do.
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any, NamedTuple
 
@@ -178,6 +179,23 @@ class MujocoPlant:
         if tau.shape != (2,) or not np.isfinite(tau).all():
             raise ParameterError("head torque must be 2 finite values (pan, tilt) [N m]")
         self.data.ctrl[self._head_act] = tau
+
+    def head_joint_model(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The head's joint-side inertia (2,) [kg m^2] at the current configuration (diagonal of
+        the joint-space mass matrix, armature included: what each drive accelerates), joint
+        ranges (2, 2) [rad] and drive torque limits (2,) [N m], from the MuJoCo model."""
+        if not self._head_vadr.size:
+            raise ParameterError("this mount has no pan-tilt head")
+        m = self.model
+        d = copy.copy(self.data)  # a scratch copy: the plant's own data (and its warm start) stay untouched
+        mujoco.mj_forward(m, d)
+        M = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, M)
+        inertia = np.array([M[i, i] for i in self._head_vadr])
+        ranges = np.array([m.jnt_range[m.joint(n).id] for n in HEAD_JOINTS], dtype=float)
+        limits = np.array([m.actuator_forcerange[a][1] if m.actuator_forcelimited[a] else m.actuator_ctrlrange[a][1]
+                           for a in self._head_act], dtype=float)
+        return inertia, ranges, limits
 
     def head_camera_position(self) -> np.ndarray:
         return self.data.cam_xpos[self._camera_id].copy()

@@ -305,3 +305,52 @@ def test_constant_load_steady_error_is_load_over_stiffness():
     ts, qs, cmds = _simulate(c, [0.0, -0.15], 1.5, load=(0.0, -0.3), hmd=(0.0, 0.0))
     e_tilt = -0.15 - qs[-1, 1]
     assert e_tilt == pytest.approx(0.3 / 30.0, rel=1e-6)  # 0.01 rad < e_s: linear regime
+
+
+# --------------------------------------------------------------------------------------------
+# the controller fitted to the plant's head
+# --------------------------------------------------------------------------------------------
+
+
+def test_plant_head_inertia_is_the_mass_matrix_diagonal_and_fits_the_controller():
+    """MujocoPlant.head_joint_model(): the pan inertia is the tilt assembly swung about the pan
+    axis (parallel-axis: far above the config's 0.012 kg m^2), compared with an independent
+    finite-difference of MuJoCo's inverse dynamics (tau = M qdd at rest, gravity removed)."""
+    import copy
+
+    import mujoco
+
+    from teleonudge.plant.head import fit_to_joints
+    from teleonudge.plant.mujoco_plant import MujocoPlant
+    from teleonudge.plant.scenes import HEAD_JOINTS, build_insertion_scene
+
+    plant = MujocoPlant(build_insertion_scene(), np.random.default_rng(0))
+    inertia, ranges, limits = plant.head_joint_model()
+    m = plant.model
+    for k, name in enumerate(HEAD_JOINTS):
+        d = copy.copy(plant.data)
+        d.qvel[:] = 0.0
+        dof = m.jnt_dofadr[m.joint(name).id]
+        mujoco.mj_inverse(m, d)
+        bias = d.qfrc_inverse[dof]
+        d.qacc[:] = 0.0
+        d.qacc[dof] = 1.0  # 1 rad/s^2 on this joint alone
+        mujoco.mj_inverse(m, d)
+        assert inertia[k] == pytest.approx(d.qfrc_inverse[dof] - bias, rel=1e-9)
+    assert inertia[0] > 5 * P.inertia[0]  # why the plant's inertia, not the config's, must set the damping
+    fitted = fit_to_joints(P, inertia, ranges, limits)
+    assert fitted.inertia == tuple(inertia) and fitted.stiffness == P.stiffness
+    k = np.array(P.stiffness)
+    np.testing.assert_allclose(damping(fitted, k) / (2.0 * np.sqrt(k * inertia)), P.damping_ratio, rtol=1e-12)
+
+
+def test_controller_bounds_beyond_the_plant_are_refused():
+    from teleonudge.plant.head import fit_to_joints
+
+    ranges = [[-1.57, 1.57], [-1.2, 0.5]]
+    with pytest.raises(ParameterError, match=r"tilt_limits = \(-0.9, 0.45\).*exceed the plant's joint range"):
+        fit_to_joints(P, [0.17, 0.014], [[-1.57, 1.57], [-0.5, 0.5]], [4.0, 4.0])
+    with pytest.raises(ParameterError, match=r"torque_limit\[1\] = 3.0 .*exceeds the plant's drive limit 2.0"):
+        fit_to_joints(P, [0.17, 0.014], ranges, [4.0, 2.0])
+    with pytest.raises(ParameterError, match=r"plant head inertia\[1\]"):
+        fit_to_joints(P, [0.17, 0.0], ranges, [4.0, 4.0])

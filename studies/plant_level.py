@@ -60,13 +60,28 @@ class PlantParticipant:
             self._actual = obs.assist
         return obs._replace(cues=frozenset(self._noticed), assist=self._perceived)
 
+    def _own_follower(self) -> None:
+        """The driver's follower as the participant's :class:`~teleonudge.studies.trial._Follower`
+        (its forward model over the reaction delay). With a delay the follower runs its numpy
+        path: the compiled EKF kernel fuses the update and the command in one call and would
+        bypass the forward model (a 60 ms delay then makes the follower's gains oscillate and the
+        peg never reaches the hole). Checked at every step, since the driver makes a fresh
+        follower after a clutch."""
+        fo = self.driver.follower
+        if fo is not None and type(fo) is not _Follower:
+            fo.__class__ = _Follower
+            if fo.reaction_steps:
+                fo.compiled = None
+
     def reset(self, obs: Any) -> None:
         self.driver.reset(self._filtered(obs))
-        # the same follower with the participant's forward model over its reaction delay
-        self.driver.follower.__class__ = _Follower
+        self._own_follower()
 
     def act(self, obs: Any) -> np.ndarray:
-        return self.driver.act(self._filtered(obs))
+        self._own_follower()
+        u = self.driver.act(self._filtered(obs))
+        self._own_follower()
+        return u
 
     @property
     def done(self) -> bool:
@@ -126,19 +141,35 @@ def run_plant_trial(job: TrialJob, context: StudyContext, duration: float) -> di
 
 
 def plant_sample_jobs(config: Any, people: tuple[ParticipantTraits, ...]) -> list[TrialJob]:
-    """The first ``config.plant.trials`` insertion trials (schedule order) in the sample's modes,
-    cycling through the arms."""
+    """``config.plant.trials`` scheduled insertion trials, taken in schedule order and in turn
+    from each of the sample's modes (so that every mode of ``[plant].modes`` is sampled); a
+    trial in a mode with a recommender is run once per arm (paired, as at model level), one in
+    a mode without one once (arm ``shared``)."""
+    from .modes import load_modes
     from .protocol import make_schedule
+    from .study import SHARED_ARM
 
     if "insertion" not in config.plant.tasks:
         raise ConfigError("plant.tasks must include 'insertion' (the task the plant runtime runs)")
+    modes = load_modes(config.modes or None)
+    unknown = [m for m in config.plant.modes if m not in modes.modes]
+    if unknown:
+        raise ConfigError(f"plant.modes {unknown} are not feedback modes; allowed: {list(modes.order)}")
     traits = {p.participant_id: p for p in people}
     schedule = make_schedule(config.protocol, config.seed, list(traits))
-    picks = [t for t in schedule.trials if t.task == "insertion" and t.mode in config.plant.modes]
+    queues = [[t for t in schedule.trials if t.task == "insertion" and not t.training and t.mode == m]
+              for m in config.plant.modes]
+    picks = []
+    while len(picks) < config.plant.trials and any(queues):
+        for q in queues:
+            if q and len(picks) < config.plant.trials:
+                picks.append(q.pop(0))
     jobs = []
-    for i, spec in enumerate(picks[: config.plant.trials]):
-        arm = config.arms[i % len(config.arms)]
-        jobs.append(TrialJob(spec, traits[spec.participant], arm, "", arm=arm))
+    for spec in picks:
+        if modes[spec.mode].uses_recommender:
+            jobs += [TrialJob(spec, traits[spec.participant], arm, "", arm=arm) for arm in config.arms]
+        else:
+            jobs.append(TrialJob(spec, traits[spec.participant], "none", "", arm=SHARED_ARM))
     return jobs
 
 

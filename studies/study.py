@@ -47,7 +47,7 @@ SHARED_ARM = "shared"
 class PlantSample:
     """Plant-level trials (lockstep MuJoCo runtime) run next to the model-level study."""
 
-    trials: int = 0  # how many (0 = none)
+    trials: int = 0  # scheduled insertion trials drawn (0 = none); one in a recommender mode runs once per arm
     tasks: tuple[str, ...] = ("insertion",)
     modes: tuple[str, ...] = ("base", "full")
     duration: float = 30.0  # [s] longest simulated duration of a plant trial

@@ -46,3 +46,35 @@ def test_plant_level_trial_runs_the_leader_on_its_follower_model(tmp_path):
     assert sources and all("stackelberg" in str(x) for x in sources), sources
     side = json.loads((tmp_path / "t" / "trial.json").read_text())
     assert side["recommender"] == "stackelberg_discrete" and side["mode"] == "full"
+
+
+def test_plant_sample_covers_every_sample_mode_and_pairs_the_arms():
+    from teleonudge.studies.plant_level import plant_sample_jobs
+    from teleonudge.studies.study import load_study_config, study_participants
+
+    cfg = load_study_config("studies/quick")
+    jobs = plant_sample_jobs(cfg, study_participants(cfg))
+    specs = {j.spec.trial_id: j.spec for j in jobs}
+    assert sorted(s.mode for s in specs.values()) == ["base", "full"]  # one scheduled trial per sample mode
+    by_mode = {m: sorted(j.arm for j in jobs if j.spec.mode == m) for m in ("base", "full")}
+    assert by_mode == {"base": ["shared"], "full": sorted(cfg.arms)}  # the recommender trial once per arm
+    assert all(s.task == "insertion" and not s.training for s in specs.values())
+
+
+@pytest.mark.slow
+def test_plant_participant_with_a_reaction_delay_completes_the_insertion(tmp_path):
+    """The participant's forward model over its reaction delay acts at plant level too: with a
+    60 ms delay (the compiled EKF path, which bypasses it, made the gains oscillate: no contact
+    in 20 s) the model-matched participant still inserts the peg."""
+    import dataclasses
+
+    from teleonudge.studies.participants import model_matched
+    from teleonudge.studies.plant_level import run_plant_trial
+    from teleonudge.studies.protocol import TrialSpec
+    from teleonudge.studies.study import StudyConfig
+    from teleonudge.studies.trial import TrialJob
+
+    traits = dataclasses.replace(model_matched("P01"), reaction_delay=0.06)
+    spec = TrialSpec("P01", 1, "insertion", "base", 180.0, 300, peg="peg_medium")
+    s = run_plant_trial(TrialJob(spec, traits, "none", str(tmp_path / "t"), arm="shared"), StudyConfig().context(), 30.0)
+    assert s["success"], s

@@ -162,14 +162,15 @@ class BeliefEKF:
         self.mean_prior, self.cov_prior = mean.copy(), cov.copy()
         self.mean_post, self.cov_post = mean.copy(), cov.copy()
         self.last_update: UpdateResult | None = None
-        self._q_theta: np.ndarray | None = None
+        self._q_theta: bytes | None = None
         self._q: np.ndarray | None = None
 
     def process_noise(self) -> np.ndarray:
         """Q at the current theta (cached while theta is unchanged)."""
-        if self._q is None or not np.array_equal(self._q_theta, self.theta):
+        key = self.theta.tobytes()
+        if self._q is None or key != self._q_theta:
             self._q = self.model.process_noise_cov(self.theta)
-            self._q_theta = self.theta.copy()
+            self._q_theta = key
         return self._q
 
     def predict(self, u: np.ndarray) -> None:
@@ -216,3 +217,375 @@ class BeliefEKF:
     def snapshot(self) -> dict[str, Any]:
         """Current belief as plain arrays (for logs)."""
         return {"mean": self.mean.copy(), "cov": self.cov.copy()}
+
+
+# ------------------------------------------------------------------------------------------
+# compiled EKF step (the plant's follower: one call per operator step)
+# ------------------------------------------------------------------------------------------
+#
+# BeliefEKF.update/predict cost ~300 us per operator step on this machine class, nearly all of
+# it interpreter and numpy per-call overhead on 24 x 24 matrices: six CasADi evaluations through
+# Python, ~30 small numpy operations, a LAPACK solve. The kernels below do the same arithmetic
+# in compiled loops (numba) and evaluate the models' CasADi functions as generated C called
+# from inside the kernel, so one operator step is two calls from Python. They agree with the
+# numpy path to round-off (different summation orders, Cholesky instead of LU solves; tested
+# to 1e-12 in tests/follower/test_follower_compiled_ekf.py). Exact zeros of the Jacobians
+# (the delay registers' shift rows, unobserved states) are skipped: adding 0 * x changes no bit.
+
+try:  # pragma: no cover - environment-dependent
+    import os as _os
+
+    if _os.environ.get("TELEONUDGE_NO_JIT"):
+        raise ImportError("disabled by TELEONUDGE_NO_JIT")
+    import numba as _numba
+    from llvmlite import ir as _ir
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def _call_casadi(typingctx, fptr, arg, res, iw, w):  # type: ignore[no-untyped-def]
+        """Call a CasADi-generated ``int f(const double** arg, double** res, casadi_int* iw,
+        double* w, int mem)`` by address (all arguments int64 addresses)."""
+        from numba import types
+
+        sig = types.int32(types.int64, types.int64, types.int64, types.int64, types.int64)
+
+        def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+            fp, a, r, i, ww = args
+            p8 = _ir.IntType(8).as_pointer()
+            fnty = _ir.FunctionType(_ir.IntType(32), [p8, p8, p8, p8, _ir.IntType(32)])
+            f = builder.inttoptr(fp, fnty.as_pointer())
+            return builder.call(f, [builder.inttoptr(a, p8), builder.inttoptr(r, p8), builder.inttoptr(i, p8),
+                                    builder.inttoptr(ww, p8), _ir.Constant(_ir.IntType(32), 0)])
+
+        return sig, codegen
+
+    _njit = _numba.njit(cache=True, nogil=True)
+except ImportError:  # pragma: no cover
+    _numba = None
+
+# the five functions, in this order (rows of CompiledModelFunctions.addresses)
+_F_H, _F_C, _F_R, _F_STEP, _F_JAC = range(5)
+
+
+class CompiledModelFunctions:
+    """h, C = dh/dx, diag R (observation model) and f_d, A = df_d/dx (teleoperation model) as
+    one C library (CasADi code generation; densified outputs, column-major), with the buffers
+    their arguments point to: inputs x, u, theta, phi are shared by all five. Built with
+    :meth:`create`; None when numba or a C compiler is unavailable (``TELEONUDGE_JIT=0``,
+    ``TELEONUDGE_NO_JIT``). The library is cached on disk like :func:`~teleonudge.models.symbolic.compile_function`'s."""
+
+    def __init__(self, lib: Any, names: list[str], model: TeleopModel, observation: ObservationModel, outs: list[int]) -> None:
+        import ctypes
+
+        self._lib = lib
+        self.x = np.zeros(model.nx)
+        self.u = np.zeros(model.nu)
+        self.theta = np.zeros(model.ntheta)
+        self.phi = np.zeros(observation.nphi)
+        self.out = [np.zeros(n) for n in outs]
+        inputs = {_F_H: (self.x, self.theta), _F_C: (self.x, self.theta), _F_R: (self.x, self.theta, self.phi),
+                  _F_STEP: (self.x, self.u, self.theta), _F_JAC: (self.x, self.u, self.theta)}
+        self._keep: list[np.ndarray] = []
+        rows = []
+        for k, name in enumerate(names):
+            sz = [ctypes.c_longlong() for _ in range(4)]
+            getattr(lib, f"{name}_work")(*[ctypes.byref(s) for s in sz])
+            n_arg, n_res, n_iw, n_w = (max(int(s.value), 1) for s in sz)
+            arg = np.zeros(max(n_arg, len(inputs[k])), dtype=np.int64)
+            for i, buf in enumerate(inputs[k]):
+                arg[i] = buf.ctypes.data
+            res = np.zeros(n_res, dtype=np.int64)
+            res[0] = self.out[k].ctypes.data
+            iw = np.zeros(n_iw, dtype=np.int64)
+            w = np.zeros(n_w)
+            self._keep += [arg, res, iw, w]
+            fn = ctypes.cast(getattr(lib, name), ctypes.c_void_p).value
+            rows.append([fn, arg.ctypes.data, res.ctypes.data, iw.ctypes.data, w.ctypes.data])
+        self.addresses = np.array(rows, dtype=np.int64)
+
+    @classmethod
+    def create(cls, model: TeleopModel, observation: ObservationModel) -> CompiledModelFunctions | None:
+        if _numba is None:
+            return None
+        import ctypes
+        import hashlib
+        import subprocess
+        import tempfile
+        import warnings
+        from pathlib import Path
+
+        import casadi as ca
+
+        from teleonudge.models.symbolic import _cache_dir, _compiler
+
+        cc = _compiler()
+        if cc is None:
+            return None
+        fns = [observation.h, observation.h_jacobian, observation.r_diag, model.f_discrete, model.f_state_jacobian]
+        names = ["tn_ekf_h", "tn_ekf_c", "tn_ekf_r", "tn_ekf_f", "tn_ekf_a"]
+        dense, outs = [], []
+        for f, name in zip(fns, names):
+            ins = f.sx_in()
+            o = ca.densify(f.call(ins)[0])
+            dense.append(ca.Function(name, ins, [o]))
+            outs.append(int(o.numel()))
+        flags = ["-O1", "-fPIC", "-shared"]  # as compile_function: no fast-math, the VM's operation order
+        try:
+            with tempfile.TemporaryDirectory() as tmp:
+                cg = ca.CodeGenerator("tn_ekf.c", {"with_header": False})
+                for f in dense:
+                    cg.add(f)
+                cg.generate(str(Path(tmp)) + _os.sep)
+                src = Path(tmp) / "tn_ekf.c"
+                key = hashlib.sha256(src.read_bytes() + cc.encode() + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()[:24]
+                cache = _cache_dir()
+                lib_path = cache / f"tn_ekf_{key}.so"
+                if not lib_path.is_file():
+                    cache.mkdir(parents=True, exist_ok=True)
+                    tmp_lib = Path(tempfile.mkstemp(dir=cache, suffix=".so.tmp")[1])
+                    try:
+                        subprocess.run([cc, *flags, str(src), "-o", str(tmp_lib), "-lm"], check=True, capture_output=True, timeout=600)
+                        _os.replace(tmp_lib, lib_path)
+                    finally:
+                        if tmp_lib.exists():
+                            tmp_lib.unlink()
+            lib = ctypes.CDLL(str(lib_path))
+        except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+            warnings.warn(f"could not compile the EKF's model functions ({exc}); using the numpy path", stacklevel=2)
+            return None
+        return cls(lib, names, model, observation, outs)
+
+
+if _numba is not None:
+
+    @_njit
+    def _eval_fn(addr, k):  # pragma: no cover - compiled
+        _call_casadi(addr[k, 0], addr[k, 1], addr[k, 2], addr[k, 3], addr[k, 4])
+
+    @_njit
+    def compiled_noise_var(addr, xb, thb, phib, r_out, mean, theta, phi):  # pragma: no cover - compiled
+        """diag R(mean, theta, phi) (ny,) into a fresh array (also loads theta and phi)."""
+        for i in range(mean.shape[0]):
+            xb[i] = mean[i]
+        for i in range(theta.shape[0]):
+            thb[i] = theta[i]
+        for i in range(phi.shape[0]):
+            phib[i] = phi[i]
+        _eval_fn(addr, 2)
+        return r_out.copy()
+
+    @_njit
+    def compiled_update_command(addr, xb, thb, phib, h_out, c_out, r_out, mean, cov, y, r_in, have_r, theta, phi,
+                                x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force):  # pragma: no cover
+        """:func:`ekf_update` (Joseph form) with R, h, C from the compiled functions at ``mean``,
+        then FollowerOperator.command on the posterior. Returns (status, mean_post, cov_post,
+        innovation, S, K, nis, log_likelihood, u_cmd, alpha); status 1 = y not finite, 2 = S not
+        positive definite (nothing else is valid then)."""
+        nx = mean.shape[0]
+        ny = y.shape[0]
+        for i in range(ny):
+            if not np.isfinite(y[i]):
+                return 1, mean, cov, y, cov, cov, 0.0, 0.0, u_ref, 1.0
+        for i in range(nx):
+            xb[i] = mean[i]
+        for i in range(theta.shape[0]):
+            thb[i] = theta[i]
+        for i in range(phi.shape[0]):
+            phib[i] = phi[i]
+        if have_r:
+            r = r_in.copy()
+        else:
+            _eval_fn(addr, 2)
+            r = r_out.copy()
+        _eval_fn(addr, 0)
+        _eval_fn(addr, 1)
+        c = np.empty((ny, nx))
+        for j in range(nx):
+            for i in range(ny):
+                c[i, j] = c_out[i + j * ny]
+        innov = np.empty(ny)
+        for i in range(ny):
+            innov[i] = y[i] - h_out[i]
+        # nonzero columns of each row of C (C is sparse: a few states are observed)
+        c_nz = np.empty((ny, nx), dtype=np.int64)
+        c_nn = np.zeros(ny, dtype=np.int64)
+        for i in range(ny):
+            for k in range(nx):
+                if c[i, k] != 0.0:
+                    c_nz[i, c_nn[i]] = k
+                    c_nn[i] += 1
+        cp = np.zeros((ny, nx))  # C P
+        for i in range(ny):
+            for t in range(c_nn[i]):
+                k = c_nz[i, t]
+                cik = c[i, k]
+                for j in range(nx):
+                    cp[i, j] += cik * cov[k, j]
+        s = np.empty((ny, ny))  # C P C^T + R
+        for i in range(ny):
+            for j in range(ny):
+                acc = 0.0
+                for t in range(c_nn[j]):
+                    k = c_nz[j, t]
+                    acc += cp[i, k] * c[j, k]
+                s[i, j] = acc
+            s[i, i] += r[i]
+        chol = np.zeros((ny, ny))
+        for j in range(ny):
+            d = s[j, j]
+            for k in range(j):
+                d -= chol[j, k] * chol[j, k]
+            if not d > 0.0:
+                return 2, mean, cov, y, cov, cov, 0.0, 0.0, u_ref, 1.0
+            ljj = math.sqrt(d)
+            chol[j, j] = ljj
+            for i in range(j + 1, ny):
+                v = s[i, j]
+                for k in range(j):
+                    v -= chol[i, k] * chol[j, k]
+                chol[i, j] = v / ljj
+        # W = S^-1 [C P | innovation] by the two triangular solves, all columns at once
+        wmat = np.empty((ny, nx + 1))
+        for i in range(ny):
+            for j in range(nx):
+                wmat[i, j] = cp[i, j]
+            wmat[i, nx] = innov[i]
+        for i in range(ny):
+            for k in range(i):
+                lik = chol[i, k]
+                for col in range(nx + 1):
+                    wmat[i, col] -= lik * wmat[k, col]
+            lii = chol[i, i]
+            for col in range(nx + 1):
+                wmat[i, col] = wmat[i, col] / lii
+        for i in range(ny - 1, -1, -1):
+            for k in range(i + 1, ny):
+                lki = chol[k, i]
+                for col in range(nx + 1):
+                    wmat[i, col] -= lki * wmat[k, col]
+            lii = chol[i, i]
+            for col in range(nx + 1):
+                wmat[i, col] = wmat[i, col] / lii
+        gain = np.empty((nx, ny))
+        for i in range(ny):
+            for j in range(nx):
+                gain[j, i] = wmat[i, j]
+        ikc = np.zeros((nx, nx))  # I - K C (identity but for the observed columns)
+        for a in range(nx):
+            for i in range(ny):
+                g = gain[a, i]
+                for t in range(c_nn[i]):
+                    b = c_nz[i, t]
+                    ikc[a, b] -= g * c[i, b]
+            ikc[a, a] += 1.0
+        k_nz = np.empty((nx, nx), dtype=np.int64)
+        k_nn = np.zeros(nx, dtype=np.int64)
+        for a in range(nx):
+            for b in range(nx):
+                if ikc[a, b] != 0.0:
+                    k_nz[a, k_nn[a]] = b
+                    k_nn[a] += 1
+        tmp = np.zeros((nx, nx))  # (I - K C) P
+        for a in range(nx):
+            for t in range(k_nn[a]):
+                k = k_nz[a, t]
+                v = ikc[a, k]
+                for b in range(nx):
+                    tmp[a, b] += v * cov[k, b]
+        gr = np.empty((nx, ny))  # K R
+        for a in range(nx):
+            for i in range(ny):
+                gr[a, i] = gain[a, i] * r[i]
+        post = np.empty((nx, nx))
+        for a in range(nx):
+            for b in range(nx):
+                acc = 0.0
+                for t in range(k_nn[b]):
+                    k = k_nz[b, t]
+                    acc += tmp[a, k] * ikc[b, k]
+                acc2 = 0.0
+                for i in range(ny):
+                    acc2 += gr[a, i] * gain[b, i]
+                post[a, b] = acc + acc2
+        cov_post = np.empty((nx, nx))
+        for a in range(nx):
+            for b in range(nx):
+                cov_post[a, b] = 0.5 * (post[a, b] + post[b, a])
+        mean_post = np.empty(nx)
+        for a in range(nx):
+            acc = 0.0
+            for i in range(ny):
+                acc += gain[a, i] * innov[i]
+            mean_post[a] = mean[a] + acc
+        nis = 0.0
+        logdet = 0.0
+        for i in range(ny):
+            nis += innov[i] * wmat[i, nx]
+            logdet += math.log(chol[i, i])
+        loglik = -0.5 * (nis + 2.0 * logdet + ny * _LOG_2PI)
+        # command: u_ref - alpha K (mu - x_ref), clipped (eq. 4.12; lqg.UncertaintyScaling)
+        alpha = 1.0
+        if scaling:
+            var = 0.0
+            for i in range(rp_lo, rp_hi):
+                var += cov_post[i, i]
+            var = var / (rp_hi - rp_lo)
+            alpha = 1.0 / (1.0 + kappa * max(var, 0.0) / sigma_ref**2)
+        nu = u_ref.shape[0]
+        u = np.empty(nu)
+        for i in range(nu):
+            acc = 0.0
+            for j in range(nx):
+                acc += gain_k[i, j] * (mean_post[j] - x_ref[j])
+            u[i] = min(max(u_ref[i] - alpha * acc, -max_force), max_force)
+        return 0, mean_post, cov_post, innov, s, gain, nis, loglik, u, alpha
+
+    @_njit
+    def compiled_predict(addr, xb, ub, thb, f_out, a_out, mean, cov, u, theta, q, noise, noise_std, noise_fraction):  # pragma: no cover
+        """:func:`ekf_predict` with f_d and A from the compiled functions at (mean, u, theta),
+        and the motor noise of FollowerOperator.act: returns (mean_prior, cov_prior,
+        u + (noise_std + noise_fraction |u|) noise)."""
+        nx = mean.shape[0]
+        for i in range(nx):
+            xb[i] = mean[i]
+        for i in range(u.shape[0]):
+            ub[i] = u[i]
+        for i in range(theta.shape[0]):
+            thb[i] = theta[i]
+        _eval_fn(addr, 4)
+        _eval_fn(addr, 3)
+        a = np.empty((nx, nx))
+        for j in range(nx):
+            for i in range(nx):
+                a[i, j] = a_out[i + j * nx]
+        a_nz = np.empty((nx, nx), dtype=np.int64)  # nonzero columns per row (shift registers, axis blocks)
+        a_nn = np.zeros(nx, dtype=np.int64)
+        for i in range(nx):
+            for k in range(nx):
+                if a[i, k] != 0.0:
+                    a_nz[i, a_nn[i]] = k
+                    a_nn[i] += 1
+        tmp = np.zeros((nx, nx))  # A P
+        for i in range(nx):
+            for t in range(a_nn[i]):
+                k = a_nz[i, t]
+                v = a[i, k]
+                for j in range(nx):
+                    tmp[i, j] += v * cov[k, j]
+        p = np.empty((nx, nx))
+        for i in range(nx):
+            for j in range(nx):
+                acc = 0.0
+                for t in range(a_nn[j]):
+                    k = a_nz[j, t]
+                    acc += tmp[i, k] * a[j, k]
+                p[i, j] = acc + q[i, j]
+        cov_prior = np.empty((nx, nx))
+        for i in range(nx):
+            for j in range(nx):
+                cov_prior[i, j] = 0.5 * (p[i, j] + p[j, i])
+        mean_prior = f_out[:nx].copy()
+        applied = np.empty(u.shape[0])
+        for i in range(u.shape[0]):
+            applied[i] = u[i] + (noise_std + noise_fraction * abs(u[i])) * noise[i]
+        return mean_prior, cov_prior, applied

@@ -19,7 +19,7 @@ from teleonudge.models.config import ParameterError, build, load_toml, require_n
 from teleonudge.models.observation import ObservationModel
 from teleonudge.models.teleop import TeleopModel
 
-from .ekf import BeliefEKF
+from .ekf import BeliefEKF, CompiledModelFunctions, UpdateResult
 from .lqg import GainSet, TaskPhases, design_model, phase_reference
 
 __all__ = ["OperatorParams", "GroundTruthPhases", "FollowerOperator"]
@@ -116,6 +116,7 @@ class FollowerOperator:
         x0: np.ndarray,
         theta: np.ndarray,
         phi: np.ndarray | None = None,
+        compiled: CompiledModelFunctions | None = None,
     ) -> None:
         if gains.params.fingerprint() != model.params.fingerprint():
             diffs = gains.params.differences(model.params)
@@ -139,6 +140,10 @@ class FollowerOperator:
         self._pending: collections.deque[np.ndarray] = collections.deque([hold] * self.reaction_steps)
         self.last_command = hold
         self.last_alpha = 1.0
+        #: the compiled EKF step (:class:`~teleonudge.follower.ekf.CompiledModelFunctions` of
+        #: this model and observation model; None: the numpy reference path). Same numbers to round-off.
+        self.compiled = compiled
+        self._rp = model.layout["robot_position"]
 
     def _prior_cov(self) -> np.ndarray:
         lay, p = self.model.layout, self.params
@@ -173,9 +178,15 @@ class FollowerOperator:
             self._ref_key = key
         return self._ref
 
-    def act(self, y: np.ndarray, theta: np.ndarray, phi: np.ndarray, phase: str, target: np.ndarray) -> np.ndarray:
+    def act(self, y: np.ndarray, theta: np.ndarray, phi: np.ndarray, phase: str, target: np.ndarray,
+            noise_var: np.ndarray | None = None) -> np.ndarray:
         """One control step: fuse y, choose the force, apply it after the reaction delay with
-        motor noise, and predict the belief with the executed (intended) force."""
+        motor noise, and predict the belief with the executed (intended) force.
+
+        ``noise_var``: diag R (ny,) at the current belief mean, theta and phi if the caller has
+        it already (the plant's driver samples its observation noise from it); else computed."""
+        if self.compiled is not None:
+            return self._act_compiled(y, theta, phi, phase, target, noise_var)
         self.belief.theta = np.asarray(theta, dtype=float).copy()
         self.belief.phi = np.asarray(phi, dtype=float).copy()
         self.belief.update(y)
@@ -188,5 +199,49 @@ class FollowerOperator:
         std = self.params.motor_noise_std + self.params.motor_noise_fraction * np.abs(u_exec)
         u_applied = u_exec + std * self.rng.standard_normal(u_exec.shape)
         self.belief.predict(u_exec)  # efference copy: the operator knows what it meant to do
+        self.last_command = u_exec
+        return u_applied
+
+    def _act_compiled(self, y: np.ndarray, theta: np.ndarray, phi: np.ndarray, phase: str, target: np.ndarray,
+                      noise_var: np.ndarray | None) -> np.ndarray:
+        """:meth:`act` through the compiled kernels of :mod:`~teleonudge.follower.ekf` (the same
+        steps, in the same order, with the same random draws)."""
+        from .ekf import compiled_predict, compiled_update_command
+
+        b, F, p = self.belief, self.compiled, self.params
+        th = np.array(theta, dtype=float)
+        ph = np.array(phi, dtype=float)
+        b.theta, b.phi = th, ph
+        y = np.asarray(y, dtype=float)
+        if y.shape != (self.observation.ny,):
+            raise ParameterError(f"observation must have {self.observation.ny} entries, got {y.shape}")
+        thc = th.copy()
+        thc[4:] = target
+        x_ref, u_ref, k = self._reference(phase, thc)
+        have_r = noise_var is not None
+        unc = self.gains.phases.uncertainty
+        status, mean, cov, innov, s, gain, nis, loglik, u_cmd, alpha = compiled_update_command(
+            F.addresses, F.x, F.theta, F.phi, F.out[0], F.out[1], F.out[2], b.mean, b.cov, y,
+            np.asarray(noise_var, dtype=float) if have_r else y, have_r, th, ph, x_ref, u_ref, k, self._rp.start, self._rp.stop,
+            float(unc.kappa), float(unc.sigma_ref), bool(p.uncertainty_scaling), float(p.max_force))
+        if status == 1:
+            bad = [self.observation.row_names()[i] for i in np.nonzero(~np.isfinite(y))[0]]
+            raise ParameterError(f"observation has non-finite entries: {bad}")
+        if status == 2:
+            raise ParameterError("innovation covariance S = C P C^T + R is not positive definite (check R)")
+        b.mean, b.cov = mean, cov
+        b.mean_post, b.cov_post = mean, cov
+        b.last_update = UpdateResult(mean, cov, innov, s, gain, float(nis), float(loglik))
+        self.last_alpha = float(alpha)
+        if self.reaction_steps:
+            self._pending.append(u_cmd)
+            u_exec = self._pending.popleft()
+        else:
+            u_exec = u_cmd
+        noise = self.rng.standard_normal(u_exec.shape)
+        b.mean, b.cov, u_applied = compiled_predict(F.addresses, F.x, F.u, F.theta, F.out[3], F.out[4], mean, cov,
+                                                    np.asarray(u_exec, dtype=float), th, b.process_noise(), noise,
+                                                    float(p.motor_noise_std), float(p.motor_noise_fraction))
+        b.mean_prior, b.cov_prior = b.mean, b.cov
         self.last_command = u_exec
         return u_applied

@@ -265,7 +265,8 @@ class FollowerDriver:
     RETRY_AFTER = 1.0
 
     def __init__(self, params: Any, phases: Any, gains: Any, operator_params: Any, rng: np.random.Generator,
-                 observation_params: Any = None, clutch: ClutchHabit | None = None, handle_mass: float = 0.5) -> None:
+                 observation_params: Any = None, clutch: ClutchHabit | None = None, handle_mass: float = 0.5,
+                 compiled: bool = True) -> None:
         from teleonudge.follower.operator import GroundTruthPhases
         from teleonudge.models.observation import ObservationModel
         from teleonudge.models.teleop import TeleopModel
@@ -290,6 +291,10 @@ class FollowerDriver:
         self.lever = params.contact.lever_arm
         self.eps = self.obs_model.params.distance_smoothing
         self.last_force = np.zeros(3)
+        #: the follower's EKF step as compiled kernels (follower/ekf.py; same numbers to round-off);
+        #: False, or no numba / C compiler: the numpy reference path
+        self.compiled = bool(compiled)
+        self._functions: Any = None
         #: pick-and-place: the gripper command (True = squeeze)
         self.grip_closed = False
         #: the clutch button (ClutchHabit)
@@ -326,6 +331,7 @@ class FollowerDriver:
                                                                               "distance", "alignment_linear", "force_warning",
                                                                               "torque_warning")] != [3, 3, 3, 1, 2, 1, 1]:
             raise ParameterError(f"observation rows {widths} are not the 3-DoF layout this driver builds")
+        self._warm_up()
 
     def _frame(self, obs: OperatorObservation) -> np.ndarray:
         """R_BH R_WH^T (cached per R_WH)."""
@@ -363,6 +369,32 @@ class FollowerDriver:
             return {k: self.to_model(obs, np.asarray(v, dtype=float)) for k, v in obs.targets.items()}
         return self.to_model(obs, obs.target if obs.target is not None else obs.tool_true)
 
+    def _warm_up(self) -> None:
+        """Build the compiled functions and load the kernels now (tens of ms), not at the first
+        engagement inside a running loop: one throwaway step at rest with its own generator."""
+        from teleonudge.follower.operator import FollowerOperator
+
+        F = self._compiled_functions()
+        if F is None:
+            return
+        from teleonudge.follower.ekf import compiled_noise_var
+
+        th = self.model.theta(AssistParams.base(), np.zeros(self.model.n))
+        phi = self._phi(frozenset())
+        x0 = self.model.rest_state(th)
+        fo = FollowerOperator(self.model, self.obs_model, self.gains, self.operator_params, np.random.default_rng(0), x0, th, phi,
+                              compiled=F)
+        r = compiled_noise_var(F.addresses, F.x, F.theta, F.phi, F.out[2], fo.belief.mean, th, phi)
+        fo.act(self.obs_model.observe(x0, th), th, phi, self.phases.names[0], th[4:], noise_var=r)
+
+    def _compiled_functions(self) -> Any:
+        """The compiled model functions of the follower's EKF (built once), or None."""
+        if self.compiled and self._functions is None:
+            from teleonudge.follower.ekf import CompiledModelFunctions
+
+            self._functions = CompiledModelFunctions.create(self.model, self.obs_model) or False
+        return self._functions or None
+
     def reset(self, obs: OperatorObservation) -> None:
         from teleonudge.follower.operator import FollowerOperator
 
@@ -372,7 +404,7 @@ class FollowerDriver:
         th = self.theta(obs, goal)
         x0 = self.model.rest_state(th, obs.handle_position - obs.handle_origin)
         self.follower = FollowerOperator(self.model, self.obs_model, self.gains, self.operator_params, self.rng, x0, th,
-                                         self._phi(frozenset(obs.cues)))
+                                         self._phi(frozenset(obs.cues)), compiled=self._compiled_functions())
         self.part = obs.part
         self.part_done = False
         self._released_at = None
@@ -478,7 +510,7 @@ class FollowerDriver:
         th = self.theta(obs, goal)
         x0 = self.model.rest_state(th, obs.handle_position - obs.handle_origin)
         self.follower = FollowerOperator(self.model, self.obs_model, self.gains, self.operator_params, self.rng, x0, th,
-                                         self._phi(frozenset(obs.cues)))
+                                         self._phi(frozenset(obs.cues)), compiled=self._compiled_functions())
 
     def _clutch_step(self, obs: OperatorObservation, robot_m: np.ndarray, targets: Any, phase: str) -> np.ndarray | None:
         """The clutch habit: the hand's force while clutching, else None (the follower acts)."""
@@ -518,9 +550,16 @@ class FollowerDriver:
         th = self.theta(obs, goal)
         phi = self._phi(frozenset(obs.cues))
         y = self.observation_vector(obs, goal)
-        std = np.sqrt(self.obs_model.noise_var(self.follower.belief.mean, th, phi))
-        y = y + std * self.rng.standard_normal(y.shape)
-        u = self.follower.act(y, th, phi, phase, goal)
+        fo = self.follower
+        F = fo.compiled
+        if F is not None:
+            from teleonudge.follower.ekf import compiled_noise_var
+
+            r = compiled_noise_var(F.addresses, F.x, F.theta, F.phi, F.out[2], fo.belief.mean, th, phi)
+        else:
+            r = self.obs_model.noise_var(fo.belief.mean, th, phi)
+        y = y + np.sqrt(r) * self.rng.standard_normal(y.shape)
+        u = fo.act(y, th, phi, phase, goal, noise_var=r)
         self.last_force = np.asarray(u, dtype=float)
         out = np.zeros(6)
         out[:3] = self.last_force

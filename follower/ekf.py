@@ -589,3 +589,18 @@ if _numba is not None:
         for i in range(u.shape[0]):
             applied[i] = u[i] + (noise_std + noise_fraction * abs(u[i])) * noise[i]
         return mean_prior, cov_prior, applied
+
+    @_njit
+    def compiled_step(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, a_out, mean, cov, y, r_in, have_r, theta, phi,
+                      x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, q, noise, noise_std,
+                      noise_fraction):  # pragma: no cover - compiled
+        """:func:`compiled_update_command` then :func:`compiled_predict` with the command itself
+        (no reaction delay), in one call. Returns (status, mean_post, cov_post, innovation, S,
+        K, nis, log_likelihood, u_cmd, alpha, mean_prior, cov_prior, u_applied)."""
+        status, mp, cp, innov, s, gain, nis, loglik, u, alpha = compiled_update_command(
+            addr, xb, thb, phib, h_out, c_out, r_out, mean, cov, y, r_in, have_r, theta, phi, x_ref, u_ref, gain_k,
+            rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force)
+        if status != 0:
+            return status, mp, cp, innov, s, gain, nis, loglik, u, alpha, mp, cp, u
+        m1, c1, applied = compiled_predict(addr, xb, ub, thb, f_out, a_out, mp, cp, u, theta, q, noise, noise_std, noise_fraction)
+        return status, mp, cp, innov, s, gain, nis, loglik, u, alpha, m1, c1, applied

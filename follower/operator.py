@@ -185,7 +185,7 @@ class FollowerOperator:
 
         ``noise_var``: diag R (ny,) at the current belief mean, theta and phi if the caller has
         it already (the plant's driver samples its observation noise from it); else computed."""
-        if self.compiled is not None:
+        if self.compiled is not None and type(self).command is FollowerOperator.command:  # a subclass's own command: numpy path
             return self._act_compiled(y, theta, phi, phase, target, noise_var)
         self.belief.theta = np.asarray(theta, dtype=float).copy()
         self.belief.phi = np.asarray(phi, dtype=float).copy()
@@ -206,7 +206,7 @@ class FollowerOperator:
                       noise_var: np.ndarray | None) -> np.ndarray:
         """:meth:`act` through the compiled kernels of :mod:`~teleonudge.follower.ekf` (the same
         steps, in the same order, with the same random draws)."""
-        from .ekf import compiled_predict, compiled_update_command
+        from .ekf import compiled_predict, compiled_step, compiled_update_command
 
         b, F, p = self.belief, self.compiled, self.params
         th = np.array(theta, dtype=float)
@@ -220,28 +220,37 @@ class FollowerOperator:
         x_ref, u_ref, k = self._reference(phase, thc)
         have_r = noise_var is not None
         unc = self.gains.phases.uncertainty
-        status, mean, cov, innov, s, gain, nis, loglik, u_cmd, alpha = compiled_update_command(
-            F.addresses, F.x, F.theta, F.phi, F.out[0], F.out[1], F.out[2], b.mean, b.cov, y,
-            np.asarray(noise_var, dtype=float) if have_r else y, have_r, th, ph, x_ref, u_ref, k, self._rp.start, self._rp.stop,
-            float(unc.kappa), float(unc.sigma_ref), bool(p.uncertainty_scaling), float(p.max_force))
+        r_arg = np.asarray(noise_var, dtype=float) if have_r else y
+        common = (float(unc.kappa), float(unc.sigma_ref), bool(p.uncertainty_scaling), float(p.max_force))
+        if not self.reaction_steps:
+            # one call: the motor noise is the next draw after the caller's, as in the numpy path
+            noise = self.rng.standard_normal(self.model.nu)
+            (status, mean, cov, innov, s, gain, nis, loglik, u_cmd, alpha, mean_prior, cov_prior,
+             u_applied) = compiled_step(F.addresses, F.x, F.u, F.theta, F.phi, F.out[0], F.out[1], F.out[2], F.out[3], F.out[4],
+                                        b.mean, b.cov, y, r_arg, have_r, th, ph, x_ref, u_ref, k, self._rp.start, self._rp.stop,
+                                        *common, b.process_noise(), noise, float(p.motor_noise_std), float(p.motor_noise_fraction))
+        else:
+            status, mean, cov, innov, s, gain, nis, loglik, u_cmd, alpha = compiled_update_command(
+                F.addresses, F.x, F.theta, F.phi, F.out[0], F.out[1], F.out[2], b.mean, b.cov, y, r_arg, have_r, th, ph,
+                x_ref, u_ref, k, self._rp.start, self._rp.stop, *common)
         if status == 1:
             bad = [self.observation.row_names()[i] for i in np.nonzero(~np.isfinite(y))[0]]
             raise ParameterError(f"observation has non-finite entries: {bad}")
         if status == 2:
             raise ParameterError("innovation covariance S = C P C^T + R is not positive definite (check R)")
-        b.mean, b.cov = mean, cov
         b.mean_post, b.cov_post = mean, cov
         b.last_update = UpdateResult(mean, cov, innov, s, gain, float(nis), float(loglik))
         self.last_alpha = float(alpha)
-        if self.reaction_steps:
+        if not self.reaction_steps:
+            u_exec = u_cmd
+            b.mean, b.cov = mean_prior, cov_prior
+        else:
             self._pending.append(u_cmd)
             u_exec = self._pending.popleft()
-        else:
-            u_exec = u_cmd
-        noise = self.rng.standard_normal(u_exec.shape)
-        b.mean, b.cov, u_applied = compiled_predict(F.addresses, F.x, F.u, F.theta, F.out[3], F.out[4], mean, cov,
-                                                    np.asarray(u_exec, dtype=float), th, b.process_noise(), noise,
-                                                    float(p.motor_noise_std), float(p.motor_noise_fraction))
+            noise = self.rng.standard_normal(u_exec.shape)
+            b.mean, b.cov, u_applied = compiled_predict(F.addresses, F.x, F.u, F.theta, F.out[3], F.out[4], mean, cov,
+                                                        np.asarray(u_exec, dtype=float), th, b.process_noise(), noise,
+                                                        float(p.motor_noise_std), float(p.motor_noise_fraction))
         b.mean_prior, b.cov_prior = b.mean, b.cov
         self.last_command = u_exec
         return u_applied

@@ -51,6 +51,8 @@ import numpy as np
 from teleonudge.models.config import ParameterError, require_positive
 from teleonudge.models.vocabulary import AssistParams, Cue
 
+from ._jit import njit
+
 __all__ = ["OperatorObservation", "Operator", "ScriptedOperator", "FollowerDriver", "ClutchHabit", "operator_model_params",
            "plant_phases"]
 
@@ -326,6 +328,8 @@ class FollowerDriver:
         self._P = self.R_BH.T @ self.R_BH  # contact_force row: R_BH^T R_BH f_h (the model's axes)
         self._rows = tuple(b[n].start for n in ("handle_position", "robot_visual", "contact_force", "distance",
                                                   "alignment_linear", "force_warning", "torque_warning"))
+        self._rows_arr = np.array(self._rows, dtype=np.int64)
+        self.p_BH = np.ascontiguousarray(self.p_BH, dtype=float)
         widths = {n: b[n].stop - b[n].start for n in b}
         if sum(widths.values()) != self.obs_model.ny or [widths[n] for n in ("handle_position", "robot_visual", "contact_force",
                                                                               "distance", "alignment_linear", "force_warning",
@@ -549,21 +553,59 @@ class FollowerDriver:
         goal = self.truth.target_for(phase, targets)
         th = self.theta(obs, goal)
         phi = self._phi(frozenset(obs.cues))
-        y = self.observation_vector(obs, goal)
         fo = self.follower
         F = fo.compiled
         if F is not None:
             from teleonudge.follower.ekf import compiled_noise_var
 
             r = compiled_noise_var(F.addresses, F.x, F.theta, F.phi, F.out[2], fo.belief.mean, th, phi)
+            y = _noisy_observation(obs.handle_position, obs.handle_origin, obs.tool_seen, obs.tool_origin, self._frame(obs),
+                                   self.p_BH, goal, obs.contact_wrench, obs.R_WH, self._P, self._rows_arr, self.lever, self.eps,
+                                   r, self.rng.standard_normal(self.obs_model.ny))
         else:
+            y = self.observation_vector(obs, goal)
             r = self.obs_model.noise_var(fo.belief.mean, th, phi)
-        y = y + np.sqrt(r) * self.rng.standard_normal(y.shape)
+            y = y + np.sqrt(r) * self.rng.standard_normal(y.shape)
         u = fo.act(y, th, phi, phase, goal, noise_var=r)
         self.last_force = np.asarray(u, dtype=float)
         out = np.zeros(6)
         out[:3] = self.last_force
         return out
+
+
+@njit
+def _noisy_observation(hp, ho, tool_seen, tool_origin, M, p_BH, target_m, wrench, R_WH, P, rows, lever, eps, r, z):  # pragma: no cover
+    """:meth:`FollowerDriver.observation_vector` plus the noise sqrt(r) z, in one compiled call
+    (the same rows and formulas; matrix-vector products as plain loops)."""
+    rel = np.empty(3)
+    f_h = np.empty(3)
+    for i in range(3):
+        acc = 0.0
+        for j in range(3):
+            acc += M[i, j] * (tool_seen[j] - tool_origin[j])
+        rel[i] = acc + p_BH[i] - target_m[i]
+        acc = 0.0
+        for j in range(3):
+            acc += R_WH[j, i] * wrench[j]
+        f_h[i] = acc
+    y = np.empty(r.shape[0])
+    for i in range(3):
+        acc = 0.0
+        for j in range(3):
+            acc += P[i, j] * f_h[j]
+        y[rows[0] + i] = hp[i] - ho[i]
+        y[rows[1] + i] = rel[i]
+        y[rows[2] + i] = acc
+    r0, r1, r2 = rel[0], rel[1], rel[2]
+    f0, f1, f2 = f_h[0], f_h[1], f_h[2]
+    y[rows[3]] = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2 + eps**2)
+    y[rows[4]] = r0
+    y[rows[4] + 1] = r1
+    y[rows[5]] = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2 + 1e-6)
+    y[rows[6]] = lever * math.sqrt(f0 * f0 + f1 * f1 + 1e-6)
+    for i in range(r.shape[0]):
+        y[i] = y[i] + math.sqrt(r[i]) * z[i]
+    return y
 
 
 def waypoint_path(points: Sequence[Sequence[float]], **options: Any) -> ScriptedPath:

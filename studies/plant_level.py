@@ -30,7 +30,7 @@ from teleonudge.models.vocabulary import AssistParams, Cue, CueCatalogue
 from .participants import ParticipantTraits, perceive_assist, trial_condition
 from .trial import StudyContext, TrialJob, _fixed_parameters, _Follower
 
-__all__ = ["PlantParticipant", "run_plant_trial", "plant_sample_jobs", "run_plant_sample"]
+__all__ = ["PlantParticipant", "HeldToNextDistribution", "run_plant_trial", "plant_sample_jobs", "run_plant_sample"]
 
 
 class PlantParticipant:
@@ -92,6 +92,30 @@ class PlantParticipant:
         return self.driver.phase
 
 
+class HeldToNextDistribution:
+    """A recommender whose nudges last ``hold`` (half a distribution period) longer. The lockstep runtime
+    distributes before it decides on a shared tick, so a nudge of one decision period expires
+    at the distribution that precedes its successor, and the base parameters were in force for
+    one distribution period after every decision (the insertion helper blinked off 0.1 s in
+    every 0.5 s and the peg jammed at the hole mouth). Held half a period longer, the previous
+    nudge stays in force until the next one is distributed and has expired by then, so no two
+    nudges are ever live at the same distribution (model level decides first: no gap there)."""
+
+    def __init__(self, inner: Any, hold: float) -> None:
+        self.inner = inner
+        self.hold = float(hold)  # [s]
+        self.source = getattr(inner, "source", "")
+
+    def decide(self, snapshot: Any) -> Any:
+        nudge = self.inner.decide(snapshot)
+        if nudge is None or not nudge.duration:
+            return nudge
+        return dataclasses.replace(nudge, duration=float(nudge.duration) + self.hold)
+
+    def observe(self, outcome: Any) -> None:
+        self.inner.observe(outcome)
+
+
 def run_plant_trial(job: TrialJob, context: StudyContext, duration: float) -> dict[str, Any]:
     """One plant-level trial of ``job`` (insertion) into ``job.out``; returns the summary."""
     from teleonudge.plant.nudge import NudgeConfig
@@ -109,7 +133,8 @@ def run_plant_trial(job: TrialJob, context: StudyContext, duration: float) -> di
     streams = np.random.SeedSequence(spec.seed).spawn(3)
     rng_participant = np.random.default_rng(streams[0])
     rng_recommender = np.random.default_rng(streams[1])
-    period = 1.0 / NudgeConfig.from_config(context.runtime_config or None).decision_rate_hz
+    nudge_config = NudgeConfig.from_config(context.runtime_config or None)
+    period = 1.0 / nudge_config.decision_rate_hz
     out = Path(job.out)
     seed = int(np.random.SeedSequence(spec.seed).generate_state(1)[0] >> 1)
     rt = LockstepRuntime(PlantTrialSpec(task="insertion", recommender=None, recommender_name=job.arm or job.recommender,
@@ -121,7 +146,8 @@ def run_plant_trial(job: TrialJob, context: StudyContext, duration: float) -> di
         # internal model of the plant's follower driver, read before the participant wraps it)
         rctx = context_from_runtime(rt.follower_model(), "insertion") if job.recommender.startswith("stackelberg") else None
         inner = make_recommender(job.recommender, rng_recommender, context=rctx, settings=context.recommenders, base=fixed)
-    rt.host(ModeGate(mode, inner, fixed, modes.helper, CueCatalogue.default(), period), job.arm or job.recommender)
+    gate = ModeGate(mode, inner, fixed, modes.helper, CueCatalogue.default(), period)
+    rt.host(HeldToNextDistribution(gate, 0.5 / nudge_config.distribution_rate_hz), job.arm or job.recommender)
     cond = trial_condition(traits, spec.index, rt.operator.period, context.learning)
     rt.operator = PlantParticipant(rt.operator, traits, cond.operator, rng_participant)
     summary = rt.run()

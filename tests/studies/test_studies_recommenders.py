@@ -46,6 +46,11 @@ def test_plant_level_trial_runs_the_leader_on_its_follower_model(tmp_path):
     assert sources and all("stackelberg" in str(x) for x in sources), sources
     side = json.loads((tmp_path / "t" / "trial.json").read_text())
     assert side["recommender"] == "stackelberg_discrete" and side["mode"] == "full"
+    # every nudge stays in force until its successor is distributed: the parameters change at
+    # most once per decision (the runtime distributes before it decides, so unheld nudges
+    # lapsed to the base set for 0.1 s after every decision: two changes per decision)
+    changes = [r for r in recs if r["kind"] == "parameters" and r.get("reason") == "distributed"]
+    assert len(changes) <= s["decisions"] + 1, (len(changes), s["decisions"])
 
 
 def test_plant_sample_covers_every_sample_mode_and_pairs_the_arms():

@@ -509,7 +509,7 @@ class AvatarDevice(LiveDevice):
         self._data_div_log = max(1, int(round(s.rates.data_rate_hz / s.log_rate_hz)))
         self._data_tick_n = 0
         head = HeadParams.from_config()
-        if scene_plant is not None:  # the simulated head: damping from its model's inertia (hardware: the config's)
+        if scene_plant is not None and scene_plant.scene.head_qadr.size:  # the simulated head: damping from its model's inertia (hardware: the config's)
             head = fit_to_joints(head, *scene_plant.head_joint_model())
         self.head = HeadController(head)
         self._head_cmd: Any = None

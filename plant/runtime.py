@@ -236,7 +236,7 @@ class LockstepRuntime:
         from teleonudge.models.params import TeleopParams
         from teleonudge.models.robot import RobotConfig
 
-        from .head import HeadController, HeadParams
+        from .head import HeadController, HeadParams, fit_to_joints
         from .mujoco_plant import MujocoPlant
         from .state_machines import DEVICES, Device, DeviceInputs, DeviceStateMachine, GlobalState, Supervisor, SupervisorConfig
 
@@ -304,7 +304,9 @@ class LockstepRuntime:
                          GlobalState.home: MODE_HANDSHAKE, GlobalState.engaged: MODE_ENGAGED, GlobalState.pause: MODE_PAUSE}
         self._connected = (True, True, True)
         # head
-        self.head = HeadController(HeadParams.from_config())
+        # damping from the simulated head's own joint-side inertia; bounds checked against its joints
+        head = HeadParams.from_config()
+        self.head = HeadController(fit_to_joints(head, *self.plant.head_joint_model()) if self.scene.head_qadr.size else head)
         self._head_cmd: Any = None
         self._hmd = (0.0, 0.0)
         # coordination and nudging

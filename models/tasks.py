@@ -37,6 +37,10 @@ from .robot import FINGERTIP_BELOW_TCP, MountConfig, RobotConfig
 PAD_CLEARANCE = 0.0015
 #: Least pad contact height [m] on a gear hub.
 MIN_HUB_CONTACT = 0.004
+#: Height [m] of the Panda hand's palm (its collision hull's lowest point near the TCP axis)
+#: above the TCP: a part's top must stay below it when grasped (measured in the MuJoCo model:
+#: a shaft grasped 0.04 below its top touched the hull at 0.038 above the TCP).
+PALM_ABOVE_TCP = 0.038
 
 __all__ = [
     "BasePlate",
@@ -146,6 +150,10 @@ class BasePlate:
     size: tuple[float, float, float] = (0.16, 0.10, 0.025)
     seat_depth: float = 0.018
     seat_clearance: float = 0.0008
+    #: 45-degree lead-in chamfer at each seat's mouth [m] (printed seats are countersunk): the
+    #: mouth's radius is seat radius + chamfer, narrowing to the seat radius ``chamfer`` below
+    #: the plate's top. 0 = a sharp edge.
+    seat_chamfer: float = 0.0
 
     def __post_init__(self) -> None:
         for i, v in enumerate(self.position):
@@ -156,6 +164,7 @@ class BasePlate:
         require_range("base_plate.seat_depth", self.seat_depth, 0.0, self.size[2], lo_open=True, hi_open=True)
         if not self.seat_clearance > 0.0:
             raise ParameterError(f"base_plate: field 'seat_clearance' = {self.seat_clearance} must be > 0")
+        require_range("base_plate.seat_chamfer", self.seat_chamfer, 0.0, 0.5 * self.seat_depth, hi_open=True)
 
     @property
     def T_W_plate(self) -> np.ndarray:
@@ -283,6 +292,17 @@ class GearboxTask:
         a, b = self.shafts
         if np.linalg.norm(np.subtract(a.seat, b.seat)) < self.seat_radius(a.name) + self.seat_radius(b.name) + 0.003:
             raise ParameterError(f"gearbox: seats of {a.name!r} and {b.name!r} overlap (field 'seat')")
+        if not self.grasp_from_top < PALM_ABOVE_TCP - PAD_CLEARANCE:
+            raise ParameterError(f"gearbox: field 'grasp_from_top' = {self.grasp_from_top} must be < {PALM_ABOVE_TCP - PAD_CLEARANCE:.4f} "
+                                 "(the shaft's top would hit the hand's palm)")
+        for s in self.shafts:
+            pad_bottom = s.length - self.grasp_from_top - FINGERTIP_BELOW_TCP  # above the shaft's bottom
+            if pad_bottom < self.holders.height + PAD_CLEARANCE:
+                raise ParameterError(f"gearbox: part {s.name!r}: grasping it {self.grasp_from_top} below its top puts the pads into its "
+                                     f"holder (field 'grasp_from_top'; pads {pad_bottom:.4f} above the bottom, holder {self.holders.height})")
+            if pad_bottom - self.base_plate.seat_depth < PAD_CLEARANCE:
+                raise ParameterError(f"gearbox: part {s.name!r}: grasping it {self.grasp_from_top} below its top puts the pads into the "
+                                     "base plate at the place (field 'grasp_from_top')")
         _check_acyclic("gearbox", "interlock_order", self.predecessors())
         for part in names:
             _check_workspace("gearbox", part, "pick", self.pick_position(part), self.workspace)

@@ -13,7 +13,15 @@ At every :meth:`TaskCoordinator.update` (10 Hz, the distribution rate) the coord
    suggestion** when it is admissible but differs from k* by more than ``suggestion_threshold``
    metres of plan cost (planner suboptimality);
 4. **updates the placed set** from task events (a completed insertion, a part released at its
-   place pose seen by perception) and re-plans.
+   place pose seen by perception) and re-plans;
+5. (pick and place) **sets lost parts aside**: a part perceived off the table (below its top by
+   more than ``lost_below_table``), with its pick pose outside the robot's reachable workspace
+   box, or tipped over (its axis more than ``lost_tilt_deg`` from vertical: a top-down pick
+   cannot grasp it) is *lost* — never a candidate, never the target, logged once as "part X lost
+   (...): experimenter must restore it" (thesis 5.1.2/5.1.3: the experimenter repositions
+   dropped parts); once perceived graspable again it is restored. When parts remain but none is
+   admissible and not lost, :attr:`CoordinatorState.end_reason` says why (the runtime may end
+   the trial on it).
 
 Tasks: ``insertion`` — candidates are the holes of the receptacle (the operator "intends" the
 hole it moves towards); the admissible one is the hole of the peg in the gripper; the target
@@ -61,9 +69,15 @@ class CoordinatorConfig:
     place_tolerance: float = 0.01  # [m] a part this close to its place pose counts as placed
     insertion_depth: float = 0.015  # [m] peg tip this far below the hole mouth = inserted
     insertion_lateral: float = 0.003  # [m] ... and this close to the hole axis
+    lost_below_table: float = 0.02  # [m] a part's frame this far below the table top fell off it
+    lost_tilt_deg: float = 45.0  # [deg] a part tipped further than this cannot be picked top-down
+    workspace_margin: float = 0.0  # [m] pick poses must lie this far inside the reachable box
 
     def __post_init__(self) -> None:
         require_nonnegative("dwell_time", self.dwell_time)
+        require_positive("lost_below_table", self.lost_below_table)
+        require_range("lost_tilt_deg", self.lost_tilt_deg, 0.0, 180.0, lo_open=True)
+        require_nonnegative("workspace_margin", self.workspace_margin)
         require_positive("max_entropy", self.max_entropy)
         require_range("min_confidence", self.min_confidence, 0.0, 1.0)
         require_nonnegative("suggestion_threshold", self.suggestion_threshold)
@@ -100,12 +114,19 @@ class CoordinatorState:
     placed_changed: bool = False
     pick_tool: np.ndarray | None = None  # (3,) TCP at the target part's pick pose (pick and place)
     place_tool: np.ndarray | None = None  # (3,) TCP at the target part's place pose
+    lost: dict[str, str] = dataclasses.field(default_factory=dict)  # part -> why (fell, out of reach, tipped)
+    lost_changed: bool = False
+    end_reason: str | None = None  # parts remain but none can be worked on (all lost or blocked by lost ones)
 
 
 class TaskCoordinator:
     """See the module docstring. ``task`` is a task model of :mod:`teleonudge.models.tasks`."""
 
-    def __init__(self, task: Any, config: CoordinatorConfig | None = None, intent_config: Any = None, layout: Any = None) -> None:
+    def __init__(self, task: Any, config: CoordinatorConfig | None = None, intent_config: Any = None, layout: Any = None,
+                 workspace: Any = None, log: Any = None) -> None:
+        """``workspace``: the robot mount whose reachable box (``in_workspace``) pick poses must
+        lie in (default: the task's, else configs/robot.toml's active mount); ``log``: an
+        object with ``note(t, text, **fields)`` (the recommender log) for lost / restored parts."""
         from teleonudge.follower.intent import IntentConfig, IntentFilter
 
         self.task = task
@@ -130,6 +151,15 @@ class TaskCoordinator:
             self._grasp_offset = task.grasp_height(task.active_peg)
         elif self.kind == "training":
             self._slots = task.place_positions()
+        if workspace is None:
+            workspace = getattr(task, "workspace", None)
+        if workspace is None:
+            from teleonudge.models.robot import RobotConfig
+
+            workspace = RobotConfig.default().active_mount
+        self.workspace = workspace
+        self.log = log
+        self._cos_lost_tilt = math.cos(math.radians(self.config.lost_tilt_deg))
 
     # -- task geometry -------------------------------------------------------------------------
     def _insertion_targets(self) -> dict[str, np.ndarray]:
@@ -202,18 +232,26 @@ class TaskCoordinator:
         st.placed = frozenset(placed)
         st.grasped = grasped
         remaining = [p for p in self.task.parts if p not in placed]
+        st.lost_changed = self._update_lost(t, object_poses, grasped, placed) if self.kind != "insertion" else False
+        lost = st.lost
+        st.end_reason = None
         if self.kind == "insertion":
             candidates = self._insertion_targets()
             admissible = {grasped or self.task.active_peg} - placed
             planner_next = next(iter(admissible), None)
             sequence = (planner_next,) if planner_next else ()
         else:
-            candidates = {k: self.pick_tool_position(k, object_poses.get(k)) for k in remaining}
+            candidates = {k: self.pick_tool_position(k, object_poses.get(k)) for k in remaining if k not in lost}
             planner = self._get_planner()
-            admissible = set(planner.admissible(placed))
+            admissible = set(planner.admissible(placed)) - set(lost)
             plan = planner.plan(tool_position, placed) if remaining else None
+            sequence = tuple(p for p in plan.sequence if p not in lost) if plan else ()
             planner_next = plan.next_part if plan else None
-            sequence = plan.sequence if plan else ()
+            if planner_next in lost:  # the plan's next part is lost: the next admissible one it lists
+                planner_next = next((p for p in sequence if p in admissible), None)
+            if remaining and not admissible and grasped is None:
+                st.end_reason = (f"no admissible part left: {', '.join(f'{k} ({v})' for k, v in sorted(lost.items()))} "
+                                 "lost, experimenter must restore")
         est = self.intent.update(tool_position, tool_velocity, candidates) if candidates else None
         st.intent = {str(k): float(v) for k, v in (est.posterior.items() if est else ())}
         st.intent_target = str(est.target) if est and est.target is not None else None
@@ -238,8 +276,9 @@ class TaskCoordinator:
             self._candidate, self._candidate_since = candidate, t
         if st.target is None or (candidate != st.target and t - self._candidate_since >= self.config.dwell_time):
             st.target = candidate
-        if st.target is not None and st.target in placed:
-            st.target = candidate if candidate not in placed else None
+        if st.target is not None and (st.target in placed or st.target in lost):
+            # placed or lost: move on at once (a lost part is never chased)
+            st.target = candidate if candidate not in placed and candidate not in lost else None
         if st.target is not None:
             st.target_pose, st.target_tool = self.target_pose_of(st.target, grasped)
         else:
@@ -274,6 +313,51 @@ class TaskCoordinator:
                 place = {p: self.place_tool_position(p) for p in parts}
                 self._planner = SequencePlanner(parts, pick, place, {})
         return self._planner
+
+    def lost_reason(self, part: str, pose: Any) -> str | None:
+        """Why ``part`` at the perceived ``pose`` ((7,) x, y, z, qw, qx, qy, qz or 4x4) cannot be
+        worked on — ``"fell off the table"``, ``"out of reach"`` (pick pose outside the reachable
+        box) or ``"tipped over"`` — or None (pick-and-place tasks; module docstring, step 5)."""
+        a = np.asarray(pose, dtype=float)
+        if a.shape == (4, 4):
+            p, cz = a[:3, 3], float(a[2, 2])
+        else:
+            p = a[:3]
+            w, x, y, z = (float(v) for v in a[3:7])
+            n = w * w + x * x + y * y + z * z
+            cz = 1.0 - 2.0 * (x * x + y * y) / n if n > 0.0 else 1.0  # R[2, 2] of the quaternion
+        if not np.all(np.isfinite(p)):
+            return "pose not finite"
+        if p[2] < -self.config.lost_below_table:
+            return "fell off the table"
+        if not self.workspace.in_workspace(self.pick_tool_position(part, a), self.config.workspace_margin):
+            return "out of reach"
+        if cz < self._cos_lost_tilt:
+            return "tipped over"
+        return None
+
+    def _update_lost(self, t: float, object_poses: Mapping[str, np.ndarray], grasped: str | None, placed: set[str]) -> bool:
+        """Mark / restore lost parts from the perceived poses (unseen parts keep their status);
+        returns whether the lost set changed."""
+        lost = self.state.lost
+        changed = False
+        for name, pose in object_poses.items():
+            if name not in self.task.parts:
+                continue
+            why = None if name == grasped or name in placed else self.lost_reason(name, pose)
+            if why is not None and lost.get(name) != why:
+                changed = True
+                if name not in lost and self.log is not None:
+                    a = np.asarray(pose, dtype=float)
+                    where = (a[:3, 3] if a.shape == (4, 4) else a[:3]).round(3).tolist()
+                    self.log.note(t, f"part {name} lost ({why}): experimenter must restore it", part=name, reason=why, position=where)
+                lost[name] = why
+            elif why is None and name in lost:
+                changed = True
+                del lost[name]
+                if self.log is not None:
+                    self.log.note(t, f"part {name} restored", part=name)
+        return changed
 
     def is_placed(self, part: str, pose: Any) -> bool:
         """Whether ``part`` at the perceived ``pose`` ((7,) or 4x4, its bottom-centre frame)

@@ -650,7 +650,8 @@ def build_gearbox_scene(
     bp = task.base_plate
     plate = spec.worldbody.add_body(name="base_plate", pos=list(bp.position), quat=G.matrix_to_quat(bp.T_W_plate[:3, :3]).tolist())
     holes = [(s.seat[0], s.seat[1], task.seat_radius(s.name)) for s in task.shafts]
-    add_block_with_holes(plate, "base_plate", bp.size, holes, bp.seat_depth, friction=task.friction, rgba=_PART_RGBA["fixture"], options=options)
+    add_block_with_holes(plate, "base_plate", bp.size, holes, bp.seat_depth, friction=task.friction, rgba=_PART_RGBA["fixture"], options=options,
+                         chamfer=bp.seat_chamfer)
     for s in task.shafts:
         _add_holder(spec, f"{s.name}_holder", layout.xy(s.name), s.diameter, task.holders, task.friction, options)
         _add_shaft(spec, s.name, layout.pose(s.name, 0.0), s.diameter, s.length, s.mass, task.friction, options, _PART_RGBA["shaft"])

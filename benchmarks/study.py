@@ -13,6 +13,10 @@ executor's speed-up.
 - ``ray_speedup_2``: the same small study through the Ray executor with 2 workers vs 1 worker
   (Ray started before timing).
 
+Wall-clock figures depend on what else the machine runs: the JSON carries the 1/5/15-minute
+load averages at the start and the end, and the model- and plant-level rates per CPU second
+of this process (``*_rtf_cpu``) next to the wall-clock ones.
+
     python benchmarks/study.py [--quick] [--engine exact|batched]
 
 The last line is one JSON object with the figures.
@@ -72,11 +76,11 @@ def model_level(engine: str, quick: bool, scratch: Path) -> dict:
     ex = LocalExecutor(workers=0, progress=False)
     warm = [dataclasses.replace(j, arm=f"warm-{j.arm}") for j in jobs[:: max(1, len(people))]]
     ex.run(scratch / "warm", warm, ctx, engine=engine, batch_size=len(jobs))  # compiled code loaded, caches filled
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = ex.run(root, jobs, ctx, engine=engine, batch_size=len(jobs))
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     sim = sum(r["simulated_time"] for r in res.values())
-    return {"trials": len(jobs), "simulated_s": sim, "wall_s": wall, "rtf": sim / wall}
+    return {"trials": len(jobs), "simulated_s": sim, "wall_s": wall, "cpu_s": cpu, "rtf": sim / wall, "rtf_cpu": sim / cpu}
 
 
 def follower_peer(quick: bool) -> dict:
@@ -108,15 +112,17 @@ def plant_level(quick: bool, scratch: Path) -> dict:
     from teleonudge.studies.protocol import TrialSpec
     from teleonudge.studies.trial import StudyContext, TrialJob
 
-    sim = wall = 0.0
+    sim = wall = cpu = 0.0
     n = 1 if quick else 2
     for s in range(n):
         spec = TrialSpec("P", 1, "insertion", "base", 180.0, 300 + s, peg="peg_medium")
         out = scratch / f"plant{s}"
+        c0 = time.process_time()
         r = run_plant_trial(TrialJob(spec, model_matched("P"), "none", str(out)), StudyContext(), 10.0 if quick else 20.0)
+        cpu += time.process_time() - c0
         sim += r["simulated_time"]
         wall += r["wall_time"]
-    return {"trials": n, "simulated_s": sim, "wall_s": wall, "rtf": sim / wall}
+    return {"trials": n, "simulated_s": sim, "wall_s": wall, "rtf": sim / wall, "rtf_cpu": sim / cpu}
 
 
 def ray_speedup(quick: bool, scratch: Path) -> dict:
@@ -160,15 +166,17 @@ def main(argv: list[str] | None = None) -> dict:
         except ImportError:
             engine = "exact"
     scratch = Path(tempfile.mkdtemp(prefix="teleonudge-bench-study-"))
+    load_start = [round(v, 2) for v in os.getloadavg()]
     try:
         ml = model_level(engine, args.quick, scratch)
         print(f"model level ({engine}): {ml['trials']} trials, {ml['simulated_s']:.1f} s simulated in {ml['wall_s']:.1f} s "
-              f"-> {ml['rtf']:.1f} trial-s per wall-s (one core)", file=sys.stderr)
+              f"-> {ml['rtf']:.1f} trial-s per wall-s (one core; {ml['rtf_cpu']:.1f} per CPU-s)", file=sys.stderr)
         peer = follower_peer(args.quick)
         print(f"peer simulate_follower: {peer['simulated_s']:.1f} s simulated in {peer['wall_s']:.1f} s -> {peer['rtf']:.1f}",
               file=sys.stderr)
         pl = plant_level(args.quick, scratch)
-        print(f"plant level: {pl['simulated_s']:.1f} s simulated in {pl['wall_s']:.1f} s -> {pl['rtf']:.2f}", file=sys.stderr)
+        print(f"plant level: {pl['simulated_s']:.1f} s simulated in {pl['wall_s']:.1f} s -> {pl['rtf']:.2f} "
+              f"({pl['rtf_cpu']:.2f} per CPU-s)", file=sys.stderr)
         try:
             rs = ray_speedup(args.quick, scratch)
             print(f"ray: {rs['trials']} trials, 1 worker {rs['wall_1']:.1f} s, 2 workers {rs['wall_2']:.1f} s -> "
@@ -182,7 +190,9 @@ def main(argv: list[str] | None = None) -> dict:
     out = {"benchmark": "study",
            "figures": {"model_level_rtf": round(ml["rtf"], 2), "plant_level_rtf": round(pl["rtf"], 3),
                        "ray_speedup_2": None if speed is None else round(speed, 3),
-                       "model_level_engine": engine, "peer_follower_rtf": round(peer["rtf"], 2)},
+                       "model_level_engine": engine, "peer_follower_rtf": round(peer["rtf"], 2),
+                       "model_level_rtf_cpu": round(ml["rtf_cpu"], 2), "plant_level_rtf_cpu": round(pl["rtf_cpu"], 3),
+                       "load_average_start": load_start, "load_average_end": [round(v, 2) for v in os.getloadavg()]},
            "peer": "teleonudge.follower.simulate.simulate_follower (plain closed loop, same insertion, same process)",
            "versions": _versions()}
     print(json.dumps(out))

@@ -115,33 +115,35 @@ class BatchFunction:
             lib = _build(function)
             if lib is not None:
                 fn = getattr(lib, f"{function.name()}_batch")
-                dp = ctypes.POINTER(ctypes.c_double)
-                fn.argtypes = [ctypes.c_int] + [dp, ctypes.c_int] * (len(self.in_sizes) + len(self.out_sizes))
+                # raw addresses (c_void_p from ints): converting each array through
+                # ndarray.ctypes.data_as cost more than the C loop for small batches
+                fn.argtypes = [ctypes.c_int] + [ctypes.c_void_p, ctypes.c_int] * (len(self.in_sizes) + len(self.out_sizes))
                 fn.restype = ctypes.c_int
                 self._fn = fn
         self.compiled = self._fn is not None
 
     def __call__(self, *inputs: np.ndarray) -> tuple[np.ndarray, ...]:
-        b = max(np.atleast_2d(a).shape[0] for a in inputs)
         args = []
+        rows = []
         for a, n in zip(inputs, self.in_sizes):
-            a = np.asarray(a, dtype=np.float64)
+            a = np.ascontiguousarray(a, dtype=np.float64)
             if a.ndim == 1:
-                args.append((np.ascontiguousarray(a), 0))  # shared by every row (stride 0)
+                args.append((a, 0))  # shared by every row (stride 0)
             else:
-                args.append((np.ascontiguousarray(a), n))
+                args.append((a, n))
+                rows.append(a.shape[0])
+        b = max(rows) if rows else 1
         outs = [np.empty((b, m)) for m in self.out_sizes]
         if self._fn is None:
             fm = self.function.map(b)
             res = fm(*[a if s == 0 else a.T for a, s in args])
             res = res if isinstance(res, (list, tuple)) else [res]
             return tuple(np.asarray(r).reshape(m, b).T.copy() for r, m in zip(res, self.out_sizes))
-        dp = ctypes.POINTER(ctypes.c_double)
         call: list = [b]
         for a, s in args:
-            call += [a.ctypes.data_as(dp), s]
+            call += [a.ctypes.data, s]  # the arrays stay referenced in args/outs during the call
         for o, m in zip(outs, self.out_sizes):
-            call += [o.ctypes.data_as(dp), m]
+            call += [o.ctypes.data, m]
         self._fn(*call)
         return tuple(outs)
 

@@ -119,11 +119,14 @@ def test_a_different_study_in_the_same_directory_is_refused(tmp_path):
 
 
 @pytest.mark.slow
-def test_killed_study_process_restarts_and_matches(tmp_path, teleonudge_cmd):
+@pytest.mark.parametrize("engine", ["exact", "batched"])
+def test_killed_study_process_restarts_and_matches(tmp_path, teleonudge_cmd, engine):
     """SIGKILL a running `teleonudge study` after its second finished trial, restart it, and
-    compare with an uninterrupted run (same seed)."""
+    compare with an uninterrupted run (same seed); batched: units of two trials, so the kill
+    lands between units and the restart regroups the pending trials."""
     conf = tmp_path / "tiny.toml"
-    conf.write_text('name = "tiny"\nseed = 5\nparticipants = 2\narms = ["bandit", "heuristic"]\nmismatch = 0.3\n'
+    conf.write_text(f'name = "tiny"\nseed = 5\nparticipants = 2\nengine = "{engine}"\nbatch_size = 2\n'
+                    'arms = ["bandit", "heuristic"]\nmismatch = 0.3\n'
                     '[protocol]\nparticipants = 2\ntasks = ["insertion"]\nmodes = ["base", "full"]\n'
                     '[protocol.insertion]\npegs = ["peg_medium"]\n[protocol.training]\nenabled = false\n')
     out = tmp_path / "killed"
@@ -138,8 +141,12 @@ def test_killed_study_process_restarts_and_matches(tmp_path, teleonudge_cmd):
         proc.wait()
     finished = {p: p.stat().st_mtime_ns for p in out.glob("results/*/*.json")}
     assert 2 <= len(finished) < 6
+    logs = {f: f.stat().st_mtime_ns for p in finished for f in (out / json.loads(p.read_text())["log_dir"]).iterdir()}
+    assert len(logs) >= 4 * len(finished)
     subprocess.run(cmd, check=True, capture_output=True, timeout=600)
-    assert {p: p.stat().st_mtime_ns for p in finished} == finished
+    assert {p: p.stat().st_mtime_ns for p in finished} == finished  # finished trials not re-run:
+    assert {f: f.stat().st_mtime_ns for f in logs} == logs  # neither their results nor their logs rewritten
+    assert len(list(out.glob("results/*/*.json"))) == 6
     ref = tmp_path / "ref"
     ref_cmd = [*teleonudge_cmd, "study", "--config", str(conf), "--out", str(ref), "--workers", "2", "--no-progress",
                "--no-analyze"]
@@ -149,15 +156,28 @@ def test_killed_study_process_restarts_and_matches(tmp_path, teleonudge_cmd):
 
 @pytest.mark.slow
 def test_ray_with_two_workers_gives_the_local_results(tmp_path):
+    """The same study on a local 2-CPU Ray cluster and on the local executor run in this process
+    (a different process, order and concurrency): identical logs and results, with the exact
+    engine and with the batched one — there also with a different batch composition (Ray: one
+    trial per unit, local: all of a group in one unit), so identity cannot come from sharing
+    the batches."""
     pytest.importorskip("ray")
+    import ray
+
     from teleonudge.studies.executors import RayExecutor
 
-    cfg = tiny_study()
-    local = tmp_path / "local"
-    run_study(cfg, local, LocalExecutor(workers=2, progress=False), analyze=False)
+    exact = tiny_study()
+    batched = dataclasses.replace(tiny_study(), engine="batched", batch_size=64)
+    run_study(exact, tmp_path / "local_exact", LocalExecutor(workers=0, progress=False), analyze=False)
+    run_study(batched, tmp_path / "local_batched", LocalExecutor(workers=0, progress=False), analyze=False)
     ray_ex = RayExecutor(workers=2, progress=False)
     try:
-        run_study(cfg, tmp_path / "ray", ray_ex, analyze=False)
+        run_study(exact, tmp_path / "ray_exact", ray_ex, analyze=False)
+        run_study(dataclasses.replace(batched, batch_size=1), tmp_path / "ray_batched", ray_ex, analyze=False)
+        assert ray.is_initialized() and ray.cluster_resources().get("CPU") == 2.0  # really a 2-worker Ray cluster
     finally:
         ray_ex.shutdown()
-    assert digest(local) == digest(tmp_path / "ray")
+    for engine in ("exact", "batched"):
+        local, on_ray = digest(tmp_path / f"local_{engine}"), digest(tmp_path / f"ray_{engine}")
+        assert len(local) >= 12 and local == on_ray, engine  # 6 trials: logs and results
+    assert digest(tmp_path / "local_exact") != digest(tmp_path / "local_batched")  # two engines, two results

@@ -72,12 +72,18 @@ class CoordinatorConfig:
     lost_below_table: float = 0.02  # [m] a part's frame this far below the table top fell off it
     lost_tilt_deg: float = 45.0  # [deg] a part tipped further than this cannot be picked top-down
     workspace_margin: float = 0.0  # [m] pick poses must lie this far inside the reachable box
+    #: [s] a part must be seen at its place pose, not held, this long to count as placed: a finger
+    #: that loses contact for a tick while the shaft slides down the seat's chamfer must not
+    #: make it "placed" (the runtime then stops treating it as held, the target moves on and the
+    #: closed gripper drags it out of its seat)
+    place_confirm_time: float = 0.3
 
     def __post_init__(self) -> None:
         require_nonnegative("dwell_time", self.dwell_time)
         require_positive("lost_below_table", self.lost_below_table)
         require_range("lost_tilt_deg", self.lost_tilt_deg, 0.0, 180.0, lo_open=True)
         require_nonnegative("workspace_margin", self.workspace_margin)
+        require_nonnegative("place_confirm_time", self.place_confirm_time)
         require_positive("max_entropy", self.max_entropy)
         require_range("min_confidence", self.min_confidence, 0.0, 1.0)
         require_nonnegative("suggestion_threshold", self.suggestion_threshold)
@@ -160,6 +166,7 @@ class TaskCoordinator:
         self.workspace = workspace
         self.log = log
         self._cos_lost_tilt = math.cos(math.radians(self.config.lost_tilt_deg))
+        self._at_place_since: dict[str, float] = {}  # part -> since when it is seen at its place, not held
 
     # -- task geometry -------------------------------------------------------------------------
     def _insertion_targets(self) -> dict[str, np.ndarray]:
@@ -226,8 +233,15 @@ class TaskCoordinator:
         if self.kind != "insertion":
             # perception is the truth for what it sees: a part seen at its place is placed, one
             # seen elsewhere (knocked out, carried away) is not; unseen parts keep their status
-            seen_placed = self._placed_from_perception(object_poses, grasped)
+            at_place = self._placed_from_perception(object_poses, grasped)
             seen = {n for n in object_poses if n in self.task.parts}
+            for n in list(self._at_place_since):
+                if n not in at_place and n in seen | ({grasped} if grasped else set()):
+                    del self._at_place_since[n]  # seen elsewhere or held again: start over
+            for n in at_place:
+                self._at_place_since.setdefault(n, t)
+            hold = self.config.place_confirm_time
+            seen_placed = {n for n in at_place if n in st.placed or t - self._at_place_since[n] >= hold - 1e-9}
             placed = (placed - (seen - seen_placed) - ({grasped} if grasped else set())) | seen_placed
         st.placed = frozenset(placed)
         st.grasped = grasped

@@ -20,7 +20,7 @@ from teleonudge.plant.coordinator import CoordinatorConfig, TaskCoordinator
 from teleonudge.plant.operators import plant_phases
 
 CFG = CoordinatorConfig(dwell_time=0.5, max_entropy=0.6, min_confidence=0.7, suggestion_threshold=0.05,
-                        place_tolerance=0.01)
+                        place_tolerance=0.01, place_confirm_time=0.0)  # placement geometry here; its debounce: test_gearbox_lost_parts.py
 ZERO = np.zeros(3)
 
 

@@ -140,3 +140,22 @@ def test_shaft_grasp_height_is_checked_against_the_palm_and_the_holders(task: Ge
         dataclasses.replace(task, grasp_from_top=0.04)  # the top of the shaft hits the hand (seen in MuJoCo)
     with pytest.raises(ParameterError, match="holder"):
         dataclasses.replace(task, grasp_from_top=0.03, holders=dataclasses.replace(task.holders, height=0.05))
+
+
+def test_a_placement_needs_the_part_seen_there_unheld_for_the_confirm_time(task: GearboxTask) -> None:
+    """A finger that drops contact for one update while the shaft slides into its seat must not
+    make it placed (seed 1: the target moved on and the closed gripper pulled the shaft out)."""
+    co = TaskCoordinator(task, CFG)  # place_confirm_time 0.3 s (the default)
+    assert CFG.place_confirm_time == pytest.approx(0.3)
+    poses = _upright(task)
+    seat = task.place_pose("shaft_small")[:3, 3]
+    poses["shaft_small"] = _pose7(seat + [0.0, 0.0, 0.004])  # within place_tolerance, still sliding down
+    st = co.update(0.0, X0, ZERO, poses, "shaft_small")
+    st = co.update(0.1, X0, ZERO, poses, None)  # one finger off for an update
+    assert "shaft_small" not in st.placed
+    st = co.update(0.2, X0, ZERO, poses, "shaft_small")  # held again: the clock starts over
+    st = co.update(0.3, X0, ZERO, poses, None)
+    st = co.update(0.5, X0, ZERO, poses, None)
+    assert "shaft_small" not in st.placed  # 0.2 s unheld < 0.3 s
+    st = co.update(0.6, X0, ZERO, poses, None)
+    assert "shaft_small" in st.placed and st.placed_changed

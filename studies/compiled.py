@@ -33,7 +33,11 @@ _LIBS: dict[str, ctypes.CDLL] = {}
 
 
 def compiler_available() -> str | None:
-    """The C compiler to use (``$CC``, cc, gcc or clang), or None."""
+    """The C compiler to use (``$CC``, cc, gcc or clang), or None — also with
+    ``TELEONUDGE_JIT=0``, which turns off compiled CasADi code everywhere (models/symbolic.py);
+    the fallback evaluates the same Function, same numbers."""
+    if os.environ.get("TELEONUDGE_JIT", "1").strip().lower() in ("0", "off", "false", "no"):
+        return None
     for cc in (os.environ.get("CC"), "cc", "gcc", "clang"):
         if cc and shutil.which(cc):
             return cc

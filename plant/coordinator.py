@@ -123,6 +123,7 @@ class CoordinatorState:
     lost: dict[str, str] = dataclasses.field(default_factory=dict)  # part -> why (fell, out of reach, tipped)
     lost_changed: bool = False
     end_reason: str | None = None  # parts remain but none can be worked on (all lost or blocked by lost ones)
+    held_at_place: bool = False  # the held part is perceived at its place pose (seated: release it)
 
 
 class TaskCoordinator:
@@ -245,6 +246,8 @@ class TaskCoordinator:
             placed = (placed - (seen - seen_placed) - ({grasped} if grasped else set())) | seen_placed
         st.placed = frozenset(placed)
         st.grasped = grasped
+        st.held_at_place = bool(self.kind != "insertion" and grasped is not None and grasped in object_poses
+                                and self.is_placed(grasped, object_poses[grasped]))
         remaining = [p for p in self.task.parts if p not in placed]
         st.lost_changed = self._update_lost(t, object_poses, grasped, placed) if self.kind != "insertion" else False
         lost = st.lost

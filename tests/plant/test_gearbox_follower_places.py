@@ -13,10 +13,11 @@ import pytest
 from teleonudge.plant.runtime import LockstepRuntime, TrialSpec
 from teleonudge.plant.teleop import A_MAX_CONTACT
 
-#: [N] largest external force at the TCP until the shaft is placed. The arm presses the shaft
-#: down the chamfer into the seat with its impedance spring; in the failing runs the arm jammed
-#: against the scene at 1-1.7 kN (7.8 kN peak). Measured ~50 N on seeds 0-2 (see the report).
-MAX_CONTACT = 100.0
+#: [N] largest external-force estimate at the TCP until the shaft is placed: a guard against
+#: the arm jamming on the scene (the failing runs: 1-1.7 kN sustained, 7.8 kN peak), not a
+#: tight bound. Measured 140 N for seed 0 (a short peak while the arm presses the shaft down
+#: the chamfer with its impedance spring; sustained pressing is 5-15 N).
+MAX_CONTACT = 200.0
 LIMIT = 90.0  # [s] simulated; the shaft was placed at ~17 s (seed 0)
 
 

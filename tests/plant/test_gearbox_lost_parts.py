@@ -159,3 +159,14 @@ def test_a_placement_needs_the_part_seen_there_unheld_for_the_confirm_time(task:
     assert "shaft_small" not in st.placed  # 0.2 s unheld < 0.3 s
     st = co.update(0.6, X0, ZERO, poses, None)
     assert "shaft_small" in st.placed and st.placed_changed
+
+
+def test_held_at_place_says_when_the_held_shaft_is_seated(task: GearboxTask) -> None:
+    co = TaskCoordinator(task, CFG)
+    poses = _upright(task)
+    seat = task.place_pose("shaft_small")[:3, 3]
+    poses["shaft_small"] = _pose7(seat + [0.0, 0.0, 0.03])  # still above the seat
+    assert not co.update(0.0, X0, ZERO, poses, "shaft_small").held_at_place
+    poses["shaft_small"] = _pose7(seat + [0.0, 0.0, 0.001])  # seated, still held
+    st = co.update(0.1, X0, ZERO, poses, "shaft_small")
+    assert st.held_at_place and "shaft_small" not in st.placed  # placed only once released

@@ -52,6 +52,7 @@ operator wrench when it is known, the handle's workspace margin) and ``console_r
 from __future__ import annotations
 
 import dataclasses
+import gc
 import logging
 import math
 import os
@@ -92,6 +93,7 @@ from .state_machines import Device, DeviceInputs, DeviceStateMachine, GlobalStat
 
 __all__ = [
     "live_schemas",
+    "freeze_startup_heap",
     "DeviceRates",
     "AvatarSettings",
     "HapticSettings",
@@ -482,6 +484,18 @@ class RateStats:
         }
 
 
+def freeze_startup_heap() -> int:
+    """Collect once, then move every object alive now (models, compiled functions, scenes,
+    imported modules: ~150k objects) to the interpreter's permanent generation, so the cyclic
+    garbage collector's full (generation-2) passes only scan what the loops allocate later.
+    Why: a full pass over the start-up heap holds the GIL for ~100 ms here, longer than the
+    50 ms teleoperation watchdog, and it fires at unpredictable times in a long-running device
+    process. Call it right before the periodic threads start. Returns the frozen object count."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 def set_realtime(priority: int, who: str) -> bool:
     """Give the calling thread SCHED_FIFO ``priority`` (Linux; needs the privilege). Returns
     whether it worked (it logs why not)."""
@@ -742,6 +756,7 @@ class LiveDevice:
     def start(self) -> None:
         self.note("device started", endpoint=self.name, address=list(self.endpoint.address), session=self.endpoint.session)
         self.threads = self.make_threads()
+        self.frozen_objects = freeze_startup_heap()
         for th in self.threads:
             th.start()
 

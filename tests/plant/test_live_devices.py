@@ -352,3 +352,21 @@ def test_central_supervises_commands_once_and_runs_a_trial(tmp_path):
     kinds = {r["kind"] for r in read_recommender_log(tmp_path / "recommender.jsonl")}
     assert {"trial", "transition", "decision", "target", "cue", "note"} <= kinds
     assert (tmp_path / "summary.json").is_file()
+
+
+def test_startup_heap_is_frozen_out_of_full_collections():
+    """Device processes freeze their start-up heap before the loops start: a full collection
+    then no longer traverses it (gc.get_stats counts what each pass collected; the frozen
+    objects are reported by get_freeze_count and are not tracked in any generation)."""
+    import gc
+
+    from teleonudge.plant.live import freeze_startup_heap
+
+    keep = [[i] for i in range(20_000)]  # long-lived start-up objects
+    try:
+        frozen = freeze_startup_heap()
+        assert frozen >= len(keep) and gc.get_freeze_count() == frozen
+        assert sum(gc.get_count()) < 1000  # nothing left in the young generations right after
+        assert not any(gc.is_tracked(o) and any(o is x for x in gc.get_objects(2)) for o in keep[:3])
+    finally:
+        gc.unfreeze()

@@ -26,6 +26,7 @@ sweeps.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,9 @@ class RecommenderSettings:
     bandit_config: str = "bandit"  # BanditConfig source
     bandit_prior: str = ""  # prior file (``teleonudge bandit prior``); "" = uninformative start
     leader_config: str = ""  # leader config source ("" = the leader's packaged default)
+    # keep the leaders' wall-clock timings (timing_ms, solve_ms) in the decision diagnostics;
+    # off: the logs of a seeded trial are byte-identical across runs, executors and machines
+    log_timing: bool = False
 
     def __post_init__(self) -> None:
         if self.bandit_prior and not Path(self.bandit_prior).is_file():
@@ -80,16 +84,30 @@ def context_from_runtime(follower_model: dict[str, Any], task: str) -> Recommend
                               tool_offset=fm["tool_offset"], target_offset=fm["target_offset"])
 
 
+#: Diagnostics keys of the leaders that hold wall-clock durations [ms].
+WALL_CLOCK_KEYS: frozenset[str] = frozenset({"timing_ms", "solve_ms"})
+
+
+def _without_wall_clock(value: Any) -> Any:
+    """``value`` (nested mappings and lists) without the :data:`WALL_CLOCK_KEYS` entries."""
+    if isinstance(value, Mapping):
+        return {k: _without_wall_clock(v) for k, v in value.items() if k not in WALL_CLOCK_KEYS}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_without_wall_clock(v) for v in value)
+    return value
+
+
 class ModelFrameLeader:
     """A Stackelberg leader fed snapshots in the model's tool-point convention: snapshots carry
     the TCP (``ee_position``) and the coordinator's target TCP pose, the model moves a tool point
     (the peg tip in the insertion task) towards a phase target (the hole mouth); the adapter
     shifts both along z of {W} before the leader maps {W} to its model frame."""
 
-    def __init__(self, leader: Any, tool_offset: float, target_offset: float) -> None:
+    def __init__(self, leader: Any, tool_offset: float, target_offset: float, log_timing: bool = False) -> None:
         self.leader = leader
         self.tool_offset = float(tool_offset)
         self.target_offset = float(target_offset)
+        self.log_timing = bool(log_timing)
         self.source = getattr(leader, "source", "stackelberg")
 
     def decide(self, snapshot: Any) -> Any:
@@ -98,7 +116,10 @@ class ModelFrameLeader:
         if tp is not None:
             tp = np.array(tp, dtype=float)
             tp[2] += self.target_offset
-        return self.leader.decide(dataclasses.replace(snapshot, ee_position=ee, target_pose=tp))
+        nudge = self.leader.decide(dataclasses.replace(snapshot, ee_position=ee, target_pose=tp))
+        if self.log_timing:
+            return nudge
+        return dataclasses.replace(nudge, diagnostics=_without_wall_clock(nudge.diagnostics))
 
     def observe(self, outcome: Any) -> None:
         self.leader.observe(outcome)
@@ -147,4 +168,4 @@ def _build_leader(name: str, context: RecommenderContext, settings: RecommenderS
         from teleonudge.leader.bilevel import BilevelLeader
 
         leader = BilevelLeader(leader)
-    return ModelFrameLeader(leader, context.tool_offset, context.target_offset)
+    return ModelFrameLeader(leader, context.tool_offset, context.target_offset, settings.log_timing)

@@ -26,12 +26,13 @@ from teleonudge.studies.trial import TrialJob, run_model_trial
 
 
 def tiny_study(**kw) -> StudyConfig:
-    """Insertion only, one peg, modes base (shared) and full (per arm): 3 trials per participant."""
+    """Insertion only, one peg, modes base (shared) and full (per arm: the bandit and the
+    Stackelberg leader): 3 trials per participant."""
     base = ProtocolConfig.load()
     proto = dataclasses.replace(base, participants=kw.pop("participants", 2), tasks=("insertion",), modes=("base", "full"),
                                 training=dataclasses.replace(base.training, enabled=False),
                                 insertion=dataclasses.replace(base.insertion, pegs=("peg_medium",)))
-    return StudyConfig(name="tiny", seed=kw.pop("seed", 5), participants=proto.participants, arms=("bandit", "heuristic"),
+    return StudyConfig(name="tiny", seed=kw.pop("seed", 5), participants=proto.participants, arms=("bandit", "stackelberg_discrete"),
                        mismatch=kw.pop("mismatch", 0.3), protocol=proto, **kw)
 
 
@@ -126,7 +127,7 @@ def test_killed_study_process_restarts_and_matches(tmp_path, teleonudge_cmd, eng
     lands between units and the restart regroups the pending trials."""
     conf = tmp_path / "tiny.toml"
     conf.write_text(f'name = "tiny"\nseed = 5\nparticipants = 2\nengine = "{engine}"\nbatch_size = 2\n'
-                    'arms = ["bandit", "heuristic"]\nmismatch = 0.3\n'
+                    'arms = ["bandit", "stackelberg_discrete"]\nmismatch = 0.3\n'
                     '[protocol]\nparticipants = 2\ntasks = ["insertion"]\nmodes = ["base", "full"]\n'
                     '[protocol.insertion]\npegs = ["peg_medium"]\n[protocol.training]\nenabled = false\n')
     out = tmp_path / "killed"

@@ -83,3 +83,12 @@ def test_plant_participant_with_a_reaction_delay_completes_the_insertion(tmp_pat
     spec = TrialSpec("P01", 1, "insertion", "base", 180.0, 300, peg="peg_medium")
     s = run_plant_trial(TrialJob(spec, traits, "none", str(tmp_path / "t"), arm="shared"), StudyConfig().context(), 30.0)
     assert s["success"], s
+
+
+def test_wall_clock_diagnostics_are_dropped_unless_asked_for():
+    from teleonudge.studies.recommenders import WALL_CLOCK_KEYS, _without_wall_clock
+
+    diag = {"timing_ms": {"total": 3.0}, "best": 0, "inner": {"solve_ms": 1.5, "cost": 2.0},
+            "candidates": [{"cost": 1.0, "timing_ms": 0.1}]}
+    assert _without_wall_clock(diag) == {"best": 0, "inner": {"cost": 2.0}, "candidates": [{"cost": 1.0}]}
+    assert WALL_CLOCK_KEYS == {"timing_ms", "solve_ms"}

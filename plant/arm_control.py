@@ -105,6 +105,9 @@ class ImpedanceConfig:
     singular_damping: float = 1e-2  # lambda [m] of the damped pseudo-inverse
     pose_error: str = "se3"  # "se3" or "decoupled"
     nominal_posture: tuple[float, ...] | None = None  # q_0 [rad]; None: the robot mount's
+    # the commanded TCP position is clamped to the mount's workspace box (configs/robot.toml)
+    # grown by this margin sideways and upwards [m]; never below the box's floor (the table)
+    workspace_margin: float = 0.05
 
     def __post_init__(self) -> None:
         for name in ("translational_stiffness", "rotational_stiffness", "apparent_mass", "apparent_inertia",
@@ -116,6 +119,7 @@ class ImpedanceConfig:
         object.__setattr__(self, "null_stiffness", _seven("null_stiffness", tuple(self.null_stiffness)))
         object.__setattr__(self, "null_inertia", _seven("null_inertia", tuple(self.null_inertia)))
         require_choice("pose_error", self.pose_error, ("se3", "decoupled"))
+        require_range("workspace_margin", self.workspace_margin, 0.0, 0.5)
         if self.nominal_posture is not None:
             object.__setattr__(self, "nominal_posture", tuple(float(v) for v in self.nominal_posture))
             if len(self.nominal_posture) != 7:
@@ -138,6 +142,8 @@ class ImpedanceGains:
     null_damping: np.ndarray  # (7,) [N m s/rad]
     torque_limits: np.ndarray  # (7,) [N m]
     packed: np.ndarray  # (N_GAINS,)
+    workspace_lower: np.ndarray  # (3,) [m] in {W}: the safe box of the commanded TCP position
+    workspace_upper: np.ndarray  # (3,) [m]
 
     @classmethod
     def from_config(cls, config: ImpedanceConfig | None = None, robot: RobotConfig | None = None) -> ImpedanceGains:
@@ -160,8 +166,13 @@ class ImpedanceGains:
         for a in (q0, kn, dn, packed):
             a.setflags(write=False)
         limits = np.array(robot.torque_limits, dtype=float)
-        limits.setflags(write=False)
-        return cls(config, q0, kn, dn, limits, packed)
+        mount = robot.active_mount
+        grow = np.array([1.0, 1.0, 0.0]) * config.workspace_margin
+        lower = np.asarray(mount.workspace_min, dtype=float) - grow
+        upper = np.asarray(mount.workspace_max, dtype=float) + config.workspace_margin
+        for a in (limits, lower, upper):
+            a.setflags(write=False)
+        return cls(config, q0, kn, dn, limits, packed, lower, upper)
 
     @property
     def stiffness(self) -> np.ndarray:

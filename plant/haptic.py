@@ -57,6 +57,7 @@ __all__ = [
     "insertion_nudge_wrench",
     "limit_wrench",
     "map_to_robot",
+    "clamp_to_box",
     "map_to_handle",
     "HapticRenderer",
 ]
@@ -176,6 +177,17 @@ def mat3_chain(A, ta, B, tb, C, tc, out):  # pragma: no cover - compiled
                 c = C[j, k] if tc else C[k, j]
                 s += T[i, k] * c
             out[i, j] = s
+
+
+@njit
+def clamp_to_box(p, lower, upper):  # pragma: no cover - compiled
+    """Clamp the position ``p`` (3,) [m] into the box [``lower``, ``upper``] in place (the
+    arm's safe workspace: whatever the handle does, the command stays inside)."""
+    for i in range(3):
+        if p[i] < lower[i]:
+            p[i] = lower[i]
+        elif p[i] > upper[i]:
+            p[i] = upper[i]
 
 
 @njit

@@ -56,7 +56,7 @@ from .arm_control import (
     quat_from_matrix,
 )
 from .comms import DeviceType, Message
-from .haptic import map_to_robot
+from .haptic import clamp_to_box, map_to_robot
 from .live import LiveConfig, LiveDevice, LogClock
 from .state_machines import Device, DeviceInputs, GlobalState, LocalState
 from .teleop import MODE_ENGAGED, MODE_HANDSHAKE, MODE_HOLD, MODE_PAUSE
@@ -74,8 +74,8 @@ __all__ = [
 
 # ctl layout of the avatar loop
 (A_MODE, A_CLUTCH, A_CLUTCH_PREV, A_SWS, A_DT, A_FILTER, A_LIN_STEP, A_ANG_STEP, A_PAYLOAD, _A1, _A2, A_ANCHOR, A_TARE,
- A_HAVE_SP) = range(14)
-N_ACTL = 14
+ A_HAVE_SP, A_WS_MIN, _A3, _A4, A_WS_MAX, _A5, _A6) = range(20)
+N_ACTL = 20
 # mapping layout (as teleop): p_h0 (3) | q_h0 (4) | p_r0 (3) | q_r0 (4)
 M_PH0, M_QH0, M_PR0, M_QR0 = 0, 3, 7, 10
 # counters
@@ -183,6 +183,7 @@ def avatar_control_step(q, qd, tau_ext, p, R, J, grav, arm_gains, q0, k_null, d_
                          ctl[A_SWS], pc, Rc)
             qc = np.empty(4)
             quat_from_matrix(Rc, qc)
+            clamp_to_box(pc, ctl[A_WS_MIN:A_WS_MIN + 3], ctl[A_WS_MAX:A_WS_MAX + 3])  # the arm's safe box
             for i in range(3):
                 cmd[i] = pc[i]
             dot = qc[0] * cmd[3] + qc[1] * cmd[4] + qc[2] * cmd[5] + qc[3] * cmd[6]
@@ -290,6 +291,8 @@ class AvatarController:
         c[A_LIN_STEP] = gains.config.max_linear_speed * dt
         c[A_ANG_STEP] = gains.config.max_angular_speed * dt
         c[A_PAYLOAD:A_PAYLOAD + 3] = payload_weight  # weight of the held part [N]
+        c[A_WS_MIN:A_WS_MIN + 3] = gains.workspace_lower  # the commanded TCP's safe box [m] in {W}
+        c[A_WS_MAX:A_WS_MAX + 3] = gains.workspace_upper
         T = backend.hold_pose()
         q = np.empty(4)
         quat_from_matrix(np.ascontiguousarray(T[:3, :3]), q)

@@ -76,6 +76,7 @@ class OperatorObservation(NamedTuple):
     part: str | None = None  # the part the targets belong to (the coordinator's active target)
     grasped: bool = False  # a part is held in the gripper (both fingers on it)
     handle_margin: float = 1.0  # [-] 1 at the device centre, 0 at its workspace limit
+    part_at_place: bool = False  # the held part is seen at its place pose (the coordinator's held_at_place)
 
 
 class Operator(Protocol):
@@ -495,7 +496,10 @@ class FollowerDriver:
                 self.grip_closed = True  # squeeze; stay until both fingers hold the part
             return cur, targets
         if cur == self._place:
-            if self._reached(cur, robot_m, targets) and obs.grasped:
+            # release when the part is seen seated, or at the place reference (what the operator
+            # sees in the video: a shaft bottomed out in its seat stops the hand short of the
+            # reference when it sat higher in the pads than planned)
+            if obs.grasped and (obs.part_at_place or self._reached(cur, robot_m, targets)):
                 self.grip_closed = False  # release, then retreat
                 self._retreat_targets = dict(targets)
                 truth.update(robot_m, targets, obs.t)

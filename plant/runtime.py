@@ -310,13 +310,15 @@ class LockstepRuntime:
         self._head_cmd: Any = None
         self._hmd = (0.0, 0.0)
         # coordination and nudging
-        self.coordinator = TaskCoordinator(self.task, CoordinatorConfig.from_config(src if src and _has(src, "coordinator") else None),
-                                           layout=getattr(self.scene, "layout", None))
         self.logs: Any = None
         if spec.out is not None:
             from .logs import TrialLogs
 
             self.logs = TrialLogs(spec.out, overwrite=spec.overwrite)
+        # lost parts (fell, out of reach, tipped over) are logged by name: the experimenter restores them
+        self.coordinator = TaskCoordinator(self.task, CoordinatorConfig.from_config(src if src and _has(src, "coordinator") else None),
+                                           layout=getattr(self.scene, "layout", None),
+                                           log=self.logs.recommender if self.logs else None)
         # the loop's recorder: sensor-log rows (with fast logs) and the effort / contact accumulators
         self.fast_logs = self.logs is not None and c.fast_logs
         cap = self.div_drain // self.div_log + 2
@@ -479,7 +481,7 @@ class LockstepRuntime:
             tool_origin=self._tool_origin(), target=None if target is None else np.asarray(target, dtype=float),
             contact_wrench=self.core.fb_delayed[7:13].copy(), R_WH=self.R_WH, assist=self.assist, cues=self.cues,
             targets=targets, part=st.target if self.pick_and_place else self.peg, grasped=self.grasped is not None,
-            handle_margin=self._handle_margin())
+            handle_margin=self._handle_margin(), part_at_place=bool(self.pick_and_place and st.held_at_place))
 
     def _handle_margin(self) -> float:
         """1 at the device centre, 0 at its workspace limit (radius or height)."""
@@ -861,6 +863,8 @@ class LockstepRuntime:
                     return "success"
                 if getattr(self.operator, "done", False) and spec.target_override is not None:
                     return "operator done"
+                if self.pick_and_place and self.coordinator.state.end_reason and self.success_at is None:
+                    return self.coordinator.state.end_reason  # every remaining part lost (or blocked by a lost one)
         return None
 
     def run(self) -> dict[str, Any]:

@@ -47,6 +47,7 @@ from .arm_control import (
 from .device import D_P, D_Q, D_STATE, D_V, D_W, DeviceConfig, device_step
 from .haptic import (
     HapticGains,
+    clamp_to_box,
     contact_feedback_wrench,
     coupling_wrench,
     guidance_wrench,
@@ -63,8 +64,8 @@ MODE_HOLD, MODE_HANDSHAKE, MODE_ENGAGED, MODE_PAUSE = 0, 1, 2, 3
 
 # ctl layout (inputs written by the runtime between calls)
 (C_MODE, C_CLUTCH, C_CLUTCH_PREV, C_SG, C_SWS, C_SHAP, C_GINS, C_TARGET_VALID, C_TP, _C1, _C2, C_TQ, _C3, _C4, _C5,
- C_DT, C_FILTER, C_LIN_STEP, C_ANG_STEP, C_PAYLOAD, _C6, _C7) = range(22)
-N_CTL = 22
+ C_DT, C_FILTER, C_LIN_STEP, C_ANG_STEP, C_PAYLOAD, _C6, _C7, C_WS_MIN, _C8, _C9, C_WS_MAX, _C10, _C11) = range(28)
+N_CTL = 28
 # map layout: p_h0 (3) | q_h0 (4) | p_r0 (3) | q_r0 (4)
 M_PH0, M_QH0, M_PR0, M_QR0 = 0, 3, 7, 10
 N_MAP = 14
@@ -229,6 +230,10 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
             map_to_robot(handle[D_P:D_P + 3], R_h, mapping[M_PH0:M_PH0 + 3], R_h0, mapping[M_PR0:M_PR0 + 3], R_r0, R_WH, s_ws, pc, Rc)
             qc = np.empty(4)
             quat_from_matrix(Rc, qc)
+            # the safe workspace box: whatever the handle does, the command (and so the reference
+            # that interpolates towards it, and the mapping re-anchored on it at a clutch release)
+            # stays inside it; the coupling renders the clamped robot, so the operator feels a wall
+            clamp_to_box(pc, ctl[C_WS_MIN:C_WS_MIN + 3], ctl[C_WS_MAX:C_WS_MAX + 3])
             for i in range(3):
                 cmd[i] = pc[i]
             # keep the quaternion on the reference's hemisphere (continuous commands)
@@ -525,6 +530,8 @@ class TeleopCore:
         self.ctl[C_FILTER] = dt / (dt + 1.0 / (2.0 * np.pi * filter_cutoff_hz))
         self.ctl[C_LIN_STEP] = arm_gains.config.max_linear_speed * dt
         self.ctl[C_ANG_STEP] = arm_gains.config.max_angular_speed * dt
+        self.ctl[C_WS_MIN:C_WS_MIN + 3] = arm_gains.workspace_lower  # the safe box of the command
+        self.ctl[C_WS_MAX:C_WS_MAX + 3] = arm_gains.workspace_upper
         self.mapping = np.zeros(N_MAP)
         self.mapping[M_QH0] = 1.0
         self.mapping[M_QR0] = 1.0

@@ -192,3 +192,33 @@ def test_haptic_renders_nothing_without_fresh_feedback():
     for _ in range(n):
         c.tick()
     np.testing.assert_array_equal(c.hap[R_TOTAL], np.zeros(6))
+
+
+def test_avatar_command_stays_in_the_safe_workspace_box(avatar):
+    """A handle pushed far out (10 m at s_ws = 1.5) commands the box's face, not the point: the
+    box is the mount's workspace (configs/robot.toml) grown by workspace_margin sideways and up."""
+    from teleonudge.models.robot import RobotConfig
+
+    ctrl, plant, gains = avatar
+    mount = RobotConfig.default().active_mount
+    m = gains.config.workspace_margin
+    np.testing.assert_allclose(gains.workspace_lower, np.subtract(mount.workspace_min, [m, m, 0.0]), atol=0)
+    np.testing.assert_allclose(gains.workspace_upper, np.add(mount.workspace_max, m), atol=0)
+    b = ctrl.b
+    b.ctl[A_SWS] = 1.5
+    b.ctl[A_MODE] = MODE_ENGAGED
+    b.ctl[A_HAVE_SP] = 1.0
+    b.ctl[A_ANCHOR] = 1.0
+    b.handle[:3] = 0.0
+    b.handle[3:] = [1.0, 0.0, 0.0, 0.0]
+    ctrl.tick()
+    for far, face in (([10.0, 0.0, 0.0], (0, gains.workspace_upper[0])), ([0.0, -10.0, 0.0], (1, gains.workspace_lower[1])),
+                      ([0.0, 0.0, -10.0], (2, gains.workspace_lower[2]))):
+        b.handle[:3] = far
+        ctrl.tick()
+        axis, bound = face
+        assert b.cmd[axis] == bound  # exactly on the face
+        assert np.all(b.cmd[:3] >= gains.workspace_lower) and np.all(b.cmd[:3] <= gains.workspace_upper)
+    b.handle[:3] = 0.0
+    b.ctl[A_MODE] = MODE_HOLD
+    ctrl.tick()

@@ -110,7 +110,14 @@ def _digest(root):
     return out
 
 
-def test_batched_study_resumes_and_matches(tmp_path, tiny):
+@pytest.mark.parametrize("task", ["insertion", pytest.param("gearbox", marks=pytest.mark.slow)])
+def test_batched_study_resumes_and_matches(tmp_path, tiny, task):
+    """Stopped after two trials and resumed == uninterrupted (the gearbox, ~30 s, runs with the
+    slow tests; the insertion keeps the default suite fast)."""
+    if task == "insertion":
+        proto = dataclasses.replace(tiny.protocol, tasks=("insertion",),
+                                    insertion=dataclasses.replace(tiny.protocol.insertion, pegs=("peg_medium",)))
+        tiny = dataclasses.replace(tiny, protocol=proto)
     ex = LocalExecutor(workers=0, progress=False)
     run_study(tiny, tmp_path / "a", ex, analyze=False, max_trials=2)
     run_study(tiny, tmp_path / "a", ex, analyze=False)

@@ -119,6 +119,11 @@ def run_process(name: str, config_path: str | None, out: str | None, epoch: floa
 
     _setup_logging(name, out, log_level)
     config = LiveConfig.load(config_path)
+    unset = [k for k, v in SINGLE_THREADED_NUMERICS.items() if os.environ.get(k) != v]
+    if unset:  # numpy is loaded by now: the thread pools can no longer be pinned from here
+        logging.getLogger(__name__).warning(
+            "%s: %s not set to 1: numerical thread pools may spin and starve the real-time loops; start devices "
+            "through 'teleonudge live' (it sets them) or export them", name, ", ".join(unset))
     configure_interpreter(config)
     proc = build_process(name, config, out=out, clock=LogClock(epoch), overwrite=overwrite)
     install_signal_handlers(proc.request_shutdown)
@@ -155,6 +160,24 @@ def device_command(name: str, config: str | None, out: str, epoch: float, overwr
     return cmd
 
 
+#: thread pools of the numerical libraries, pinned to one thread in the device processes: an
+#: idle OpenBLAS/OpenMP worker spin-waits (sched_yield) for a while after each call, and under
+#: the real-time process policy (``live.process_priority``) it held a core at 100 % and starved
+#: the other devices for a whole 100 ms round-robin quantum -- past the teleop watchdog
+#: (measured: one native thread of the haptic process at 99.9 % CPU, avatar stalls of 100-145 ms)
+SINGLE_THREADED_NUMERICS = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                            "NUMEXPR_NUM_THREADS": "1"}
+
+
+def device_environment(env: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of a device process: ``env`` (default: this process's) with the
+    numerical libraries single-threaded (:data:`SINGLE_THREADED_NUMERICS`) unless set there."""
+    out = dict(os.environ if env is None else env)
+    for k, v in SINGLE_THREADED_NUMERICS.items():
+        out.setdefault(k, v)
+    return out
+
+
 def launch(config: str | None, out: str | Path, *, devices: tuple[str, ...] = DEVICE_CHOICES, timeout: float | None = None,
            overwrite: bool = False, env: dict[str, str] | None = None, on_started: Any = None) -> dict[str, Any]:
     """Start ``devices`` as OS processes, wait (console done, Ctrl-C, ``timeout``, or a
@@ -166,6 +189,7 @@ def launch(config: str | None, out: str | Path, *, devices: tuple[str, ...] = DE
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     epoch = time.time()
+    env = device_environment(env)
     order = [d for d in ("central", "avatar", "haptic", "operator") if d in devices]
     procs: dict[str, subprocess.Popen] = {}
     interrupted = False

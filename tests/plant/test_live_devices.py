@@ -370,3 +370,16 @@ def test_startup_heap_is_frozen_out_of_full_collections():
         assert not any(gc.is_tracked(o) and any(o is x for x in gc.get_objects(2)) for o in keep[:3])
     finally:
         gc.unfreeze()
+
+
+def test_device_processes_get_single_threaded_numerics():
+    """The launcher pins the numerical thread pools of every device process to one thread
+    (an idle OpenBLAS worker spin-waiting under SCHED_RR starved the other devices), without
+    overriding what the user exported."""
+    from teleonudge.plant.live_cli import SINGLE_THREADED_NUMERICS, device_environment
+
+    env = device_environment({"PATH": "/bin", "OMP_NUM_THREADS": "2"})
+    assert env["PATH"] == "/bin" and env["OMP_NUM_THREADS"] == "2"
+    for k, v in SINGLE_THREADED_NUMERICS.items():
+        if k != "OMP_NUM_THREADS":
+            assert env[k] == v == "1"

@@ -94,6 +94,7 @@ from .state_machines import Device, DeviceInputs, DeviceStateMachine, GlobalStat
 __all__ = [
     "live_schemas",
     "freeze_startup_heap",
+    "pin_numeric_threads",
     "DeviceRates",
     "AvatarSettings",
     "HapticSettings",
@@ -496,6 +497,39 @@ def freeze_startup_heap() -> int:
     return gc.get_freeze_count()
 
 
+#: OpenBLAS builds' thread-count setters (numpy's and scipy's wheels bundle their own copies)
+_OPENBLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
+                     "openblas_set_num_threads")
+
+
+def pin_numeric_threads() -> list[str]:
+    """Set every OpenBLAS loaded in this process to one thread (found in /proc/self/maps, set
+    through its own ``*_set_num_threads``); returns the libraries pinned. Why: an idle OpenBLAS
+    worker spin-waits after each call, and under the real-time process policy it held a core at
+    100 % and starved the other devices for a whole 100 ms round-robin quantum. The launcher also
+    exports OPENBLAS/OMP/MKL_NUM_THREADS=1; this covers devices started by hand."""
+    import ctypes
+
+    try:
+        with open("/proc/self/maps") as f:
+            paths = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and ln.split()[-1].startswith("/")})
+    except OSError:  # not Linux: rely on the environment variables
+        return []
+    pinned = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for sym in _OPENBLAS_SETTERS:
+            setter = getattr(lib, sym, None)
+            if setter is not None:
+                setter(1)
+                pinned.append(path)
+                break
+    return pinned
+
+
 def set_realtime(priority: int, who: str) -> bool:
     """Give the calling thread SCHED_FIFO ``priority`` (Linux; needs the privilege). Returns
     whether it worked (it logs why not)."""
@@ -756,6 +790,7 @@ class LiveDevice:
     def start(self) -> None:
         self.note("device started", endpoint=self.name, address=list(self.endpoint.address), session=self.endpoint.session)
         self.threads = self.make_threads()
+        self.pinned_blas = pin_numeric_threads()
         self.frozen_objects = freeze_startup_heap()
         for th in self.threads:
             th.start()

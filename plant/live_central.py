@@ -48,7 +48,7 @@ from teleonudge.models import geometry as G
 from teleonudge.models.vocabulary import AssistParams, Cue, Nudge, Outcome, TaskEvent
 
 from .comms import DeviceType, Message
-from .live import LiveConfig, LogClock, PeriodicLoop, freeze_startup_heap, make_endpoint
+from .live import LiveConfig, LogClock, PeriodicLoop, freeze_startup_heap, make_endpoint, pin_numeric_threads
 from .state_machines import DEVICES, Command, Device, GlobalState, LocalState, Supervisor, SupervisorConfig, TransitionRecord
 
 __all__ = ["LivePerception", "SimulatedLivePerception", "AprilTagLivePerception", "CameraSource", "CentralController"]
@@ -647,6 +647,7 @@ class CentralController:
             PeriodicLoop("central-perception", float(getattr(self.perception, "rate_hz", 15.0)), self.perception_tick,
                          self.stop_event),
         ]
+        self.pinned_blas = pin_numeric_threads()
         self.frozen_objects = freeze_startup_heap()
         for th in self.threads:
             th.start()

@@ -119,8 +119,8 @@ def run_process(name: str, config_path: str | None, out: str | None, epoch: floa
 
     _setup_logging(name, out, log_level)
     config = LiveConfig.load(config_path)
-    unset = [k for k, v in SINGLE_THREADED_NUMERICS.items() if os.environ.get(k) != v]
-    if unset:  # numpy is loaded by now: the thread pools can no longer be pinned from here
+    unset = [k for k, v in SINGLE_THREADED_NUMERICS.items() if os.environ.get(k) != v and not k.startswith("OPENBLAS")]
+    if unset:  # OpenBLAS is pinned at start (pin_numeric_threads); OpenMP/MKL pools only by the environment
         logging.getLogger(__name__).warning(
             "%s: %s not set to 1: numerical thread pools may spin and starve the real-time loops; start devices "
             "through 'teleonudge live' (it sets them) or export them", name, ", ".join(unset))

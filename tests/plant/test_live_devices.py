@@ -5,6 +5,7 @@ device's feedback watchdog, and the central controller's supervisor, commands an
 
 from __future__ import annotations
 
+import os
 import time
 import types
 
@@ -383,3 +384,32 @@ def test_device_processes_get_single_threaded_numerics():
     for k, v in SINGLE_THREADED_NUMERICS.items():
         if k != "OMP_NUM_THREADS":
             assert env[k] == v == "1"
+
+
+def test_openblas_is_pinned_to_one_thread_at_device_start():
+    """Devices started by hand (no launcher environment) pin the OpenBLAS numpy loaded: its
+    own get_num_threads reports 1 afterwards."""
+    import ctypes
+
+    from teleonudge.plant.live import pin_numeric_threads
+
+    def counts(paths):
+        out = {}
+        for path in paths:
+            lib = ctypes.CDLL(path)
+            names = [s.replace("set_", "get_") for s in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                                                          "openblas_set_num_threads64_", "openblas_set_num_threads")]
+            name = next(n for n in names if hasattr(lib, n))
+            out[path] = (getattr(lib, name), getattr(lib, name.replace("get_", "set_")))
+        return out
+
+    np.linalg.inv(np.eye(64) * 2.0)  # the library is loaded and initialised
+    pinned = pin_numeric_threads()
+    assert pinned, "numpy's OpenBLAS was not found in /proc/self/maps"
+    fns = counts(pinned)
+    try:
+        for get, _ in fns.values():
+            assert get() == 1
+    finally:  # leave the test process as it was
+        for _, put in fns.values():
+            put(os.cpu_count() or 1)

@@ -210,6 +210,7 @@ def test_follower_grasps_lifts_and_inserts_a_shaft(tmp_path: Path) -> None:
             lifted |= z > 0.04
             seat_bottom = rt.task.place_pose("shaft_large")[2, 3]
             lowest = min(lowest, z - seat_bottom)
-        assert st.planner_next in ("shaft_large", "shaft_small", None)
+        if not st.placed:  # precedence: nothing but a shaft until one is seated (then its gears may follow)
+            assert st.planner_next in ("shaft_large", "shaft_small", None)
     assert lifted
     assert lowest < 0.005  # within 5 mm of the seat's bottom, i.e. 13 mm deep in an 18 mm seat

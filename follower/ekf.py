@@ -308,19 +308,13 @@ class CompiledModelFunctions:
         if _numba is None:
             return None
         import ctypes
-        import hashlib
         import subprocess
-        import tempfile
         import warnings
-        from pathlib import Path
 
         import casadi as ca
 
-        from teleonudge.models.symbolic import _cache_dir, _compiler
+        from teleonudge.models.symbolic import compile_library
 
-        cc = _compiler()
-        if cc is None:
-            return None
         fns = [observation.h, observation.h_jacobian, observation.r_diag, model.f_discrete, model.f_state_jacobian]
         names = ["tn_ekf_h", "tn_ekf_c", "tn_ekf_r", "tn_ekf_f", "tn_ekf_a"]
         dense, outs = [], []
@@ -329,26 +323,10 @@ class CompiledModelFunctions:
             o = ca.densify(f.call(ins)[0])
             dense.append(ca.Function(name, ins, [o]))
             outs.append(int(o.numel()))
-        flags = ["-O1", "-fPIC", "-shared"]  # as compile_function: no fast-math, the VM's operation order
         try:
-            with tempfile.TemporaryDirectory() as tmp:
-                cg = ca.CodeGenerator("tn_ekf.c", {"with_header": False})
-                for f in dense:
-                    cg.add(f)
-                cg.generate(str(Path(tmp)) + _os.sep)
-                src = Path(tmp) / "tn_ekf.c"
-                key = hashlib.sha256(src.read_bytes() + cc.encode() + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()[:24]
-                cache = _cache_dir()
-                lib_path = cache / f"tn_ekf_{key}.so"
-                if not lib_path.is_file():
-                    cache.mkdir(parents=True, exist_ok=True)
-                    tmp_lib = Path(tempfile.mkstemp(dir=cache, suffix=".so.tmp")[1])
-                    try:
-                        subprocess.run([cc, *flags, str(src), "-o", str(tmp_lib), "-lm"], check=True, capture_output=True, timeout=600)
-                        _os.replace(tmp_lib, lib_path)
-                    finally:
-                        if tmp_lib.exists():
-                            tmp_lib.unlink()
+            lib_path = compile_library(dense, "tn_ekf")  # as compile_function: no fast-math, the VM's operation order
+            if lib_path is None:
+                return None
             lib = ctypes.CDLL(str(lib_path))
         except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
             warnings.warn(f"could not compile the EKF's model functions ({exc}); using the numpy path", stacklevel=2)
@@ -361,6 +339,56 @@ if _numba is not None:
     @_njit
     def _eval_fn(addr, k):  # pragma: no cover - compiled
         _call_casadi(addr[k, 0], addr[k, 1], addr[k, 2], addr[k, 3], addr[k, 4])
+
+    # sparse products: C, I - K C and A have few nonzeros per row (observed states, shift
+    # registers, axis blocks); each product visits only those, in the same order every time
+
+    @_njit
+    def _row_nonzeros(m):  # pragma: no cover - compiled
+        """The nonzero columns of each row of ``m``: (columns (rows, cols), counts (rows,))."""
+        nz = np.empty(m.shape, dtype=np.int64)
+        nn = np.zeros(m.shape[0], dtype=np.int64)
+        for i in range(m.shape[0]):
+            for k in range(m.shape[1]):
+                if m[i, k] != 0.0:
+                    nz[i, nn[i]] = k
+                    nn[i] += 1
+        return nz, nn
+
+    @_njit
+    def _sparse_times(m, nz, nn, dense):  # pragma: no cover - compiled
+        """m @ dense, visiting the nonzeros (nz, nn) of m's rows."""
+        out = np.zeros((m.shape[0], dense.shape[1]))
+        for i in range(m.shape[0]):
+            for t in range(nn[i]):
+                k = nz[i, t]
+                v = m[i, k]
+                for j in range(dense.shape[1]):
+                    out[i, j] += v * dense[k, j]
+        return out
+
+    @_njit
+    def _times_sparse_t(left, m, nz, nn):  # pragma: no cover - compiled
+        """left @ m^T, visiting the nonzeros (nz, nn) of m's rows."""
+        out = np.empty((left.shape[0], m.shape[0]))
+        for i in range(left.shape[0]):
+            for j in range(m.shape[0]):
+                acc = 0.0
+                for t in range(nn[j]):
+                    k = nz[j, t]
+                    acc += left[i, k] * m[j, k]
+                out[i, j] = acc
+        return out
+
+    @_njit
+    def _symmetrised(p):  # pragma: no cover - compiled
+        """(p + p^T) / 2."""
+        n = p.shape[0]
+        out = np.empty((n, n))
+        for i in range(n):
+            for j in range(n):
+                out[i, j] = 0.5 * (p[i, j] + p[j, i])
+        return out
 
     @_njit
     def compiled_noise_var(addr, xb, thb, phib, r_out, mean, theta, phi):  # pragma: no cover - compiled
@@ -406,29 +434,10 @@ if _numba is not None:
         innov = np.empty(ny)
         for i in range(ny):
             innov[i] = y[i] - h_out[i]
-        # nonzero columns of each row of C (C is sparse: a few states are observed)
-        c_nz = np.empty((ny, nx), dtype=np.int64)
-        c_nn = np.zeros(ny, dtype=np.int64)
+        c_nz, c_nn = _row_nonzeros(c)  # C is sparse: a few states are observed
+        cp = _sparse_times(c, c_nz, c_nn, cov)  # C P
+        s = _times_sparse_t(cp, c, c_nz, c_nn)  # C P C^T + R
         for i in range(ny):
-            for k in range(nx):
-                if c[i, k] != 0.0:
-                    c_nz[i, c_nn[i]] = k
-                    c_nn[i] += 1
-        cp = np.zeros((ny, nx))  # C P
-        for i in range(ny):
-            for t in range(c_nn[i]):
-                k = c_nz[i, t]
-                cik = c[i, k]
-                for j in range(nx):
-                    cp[i, j] += cik * cov[k, j]
-        s = np.empty((ny, ny))  # C P C^T + R
-        for i in range(ny):
-            for j in range(ny):
-                acc = 0.0
-                for t in range(c_nn[j]):
-                    k = c_nz[j, t]
-                    acc += cp[i, k] * c[j, k]
-                s[i, j] = acc
             s[i, i] += r[i]
         chol = np.zeros((ny, ny))
         for j in range(ny):
@@ -478,39 +487,20 @@ if _numba is not None:
                     b = c_nz[i, t]
                     ikc[a, b] -= g * c[i, b]
             ikc[a, a] += 1.0
-        k_nz = np.empty((nx, nx), dtype=np.int64)
-        k_nn = np.zeros(nx, dtype=np.int64)
-        for a in range(nx):
-            for b in range(nx):
-                if ikc[a, b] != 0.0:
-                    k_nz[a, k_nn[a]] = b
-                    k_nn[a] += 1
-        tmp = np.zeros((nx, nx))  # (I - K C) P
-        for a in range(nx):
-            for t in range(k_nn[a]):
-                k = k_nz[a, t]
-                v = ikc[a, k]
-                for b in range(nx):
-                    tmp[a, b] += v * cov[k, b]
+        k_nz, k_nn = _row_nonzeros(ikc)
+        # Joseph form: (I - K C) P (I - K C)^T + K R K^T
+        post = _times_sparse_t(_sparse_times(ikc, k_nz, k_nn, cov), ikc, k_nz, k_nn)
         gr = np.empty((nx, ny))  # K R
         for a in range(nx):
             for i in range(ny):
                 gr[a, i] = gain[a, i] * r[i]
-        post = np.empty((nx, nx))
         for a in range(nx):
             for b in range(nx):
-                acc = 0.0
-                for t in range(k_nn[b]):
-                    k = k_nz[b, t]
-                    acc += tmp[a, k] * ikc[b, k]
                 acc2 = 0.0
                 for i in range(ny):
                     acc2 += gr[a, i] * gain[b, i]
-                post[a, b] = acc + acc2
-        cov_post = np.empty((nx, nx))
-        for a in range(nx):
-            for b in range(nx):
-                cov_post[a, b] = 0.5 * (post[a, b] + post[b, a])
+                post[a, b] = post[a, b] + acc2
+        cov_post = _symmetrised(post)
         mean_post = np.empty(nx)
         for a in range(nx):
             acc = 0.0
@@ -558,32 +548,12 @@ if _numba is not None:
         for j in range(nx):
             for i in range(nx):
                 a[i, j] = a_out[i + j * nx]
-        a_nz = np.empty((nx, nx), dtype=np.int64)  # nonzero columns per row (shift registers, axis blocks)
-        a_nn = np.zeros(nx, dtype=np.int64)
-        for i in range(nx):
-            for k in range(nx):
-                if a[i, k] != 0.0:
-                    a_nz[i, a_nn[i]] = k
-                    a_nn[i] += 1
-        tmp = np.zeros((nx, nx))  # A P
-        for i in range(nx):
-            for t in range(a_nn[i]):
-                k = a_nz[i, t]
-                v = a[i, k]
-                for j in range(nx):
-                    tmp[i, j] += v * cov[k, j]
-        p = np.empty((nx, nx))
+        a_nz, a_nn = _row_nonzeros(a)  # shift registers, axis blocks
+        p = _times_sparse_t(_sparse_times(a, a_nz, a_nn, cov), a, a_nz, a_nn)  # A P A^T + Q
         for i in range(nx):
             for j in range(nx):
-                acc = 0.0
-                for t in range(a_nn[j]):
-                    k = a_nz[j, t]
-                    acc += tmp[i, k] * a[j, k]
-                p[i, j] = acc + q[i, j]
-        cov_prior = np.empty((nx, nx))
-        for i in range(nx):
-            for j in range(nx):
-                cov_prior[i, j] = 0.5 * (p[i, j] + p[j, i])
+                p[i, j] = p[i, j] + q[i, j]
+        cov_prior = _symmetrised(p)
         mean_prior = f_out[:nx].copy()
         applied = np.empty(u.shape[0])
         for i in range(u.shape[0]):

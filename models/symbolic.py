@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["Ops", "CasadiOps", "NumpyOps", "expm_taylor", "expm_squarings", "CompiledFunction", "compile_function"]
+__all__ = ["Ops", "CasadiOps", "NumpyOps", "expm_taylor", "expm_squarings", "CompiledFunction", "compile_function",
+           "compile_library", "find_compiler"]
 
 
 class Ops:
@@ -233,8 +234,9 @@ def expm_taylor(ops: Ops, a: Any, squarings: int, order: int = 12, like: Any = N
     return acc
 
 
-def _compiler() -> str | None:
-    """The C compiler for generated code: $CC, else cc/gcc/clang on PATH; None disables."""
+def find_compiler() -> str | None:
+    """The C compiler for generated code: $CC, else cc/gcc/clang on PATH; None when there is none
+    or ``TELEONUDGE_JIT=0`` (which turns compiled CasADi code off everywhere)."""
     import shutil
 
     if os.environ.get("TELEONUDGE_JIT", "1").strip().lower() in ("0", "off", "false", "no"):
@@ -252,45 +254,70 @@ def _cache_dir() -> Path:
     return Path(root) / "casadi"
 
 
-def compile_function(function: ca.Function) -> ca.Function | None:
-    """The same Function as generated C code, compiled once per machine and cached.
+#: no fast-math: generated code performs the virtual machine's operations in its order
+DEFAULT_FLAGS = ("-O1", "-fPIC", "-shared")
 
-    The C source CasADi generates is hashed (SHA-256, with the compiler and flags) to name a
-    shared library under ``$TELEONUDGE_CACHE/casadi`` (default ``~/.cache/teleonudge``); later
-    processes load it without compiling. Returns None — the caller keeps the virtual machine —
-    when no compiler is found, ``TELEONUDGE_JIT=0``, or compilation fails (a warning says why).
-    Compiled and VM evaluation agree to round-off (tests compare them)."""
+
+def compile_library(functions: Sequence[ca.Function], stem: str, *, header: bool = False,
+                    extra_sources: Mapping[str, str] | None = None, flags: Sequence[str] = DEFAULT_FLAGS) -> Path | None:
+    """Generate the C code of ``functions`` into one file ``<stem>.c`` (with ``<stem>.h`` if
+    ``header``), compile it with ``extra_sources`` (file name -> C source, e.g. a loop calling
+    the generated functions) into a shared library, once per machine, and return its path.
+
+    The library is named by the SHA-256 of all sources, the compiler, the flags and the CasADi
+    version under ``$TELEONUDGE_CACHE/casadi`` (default ``~/.cache/teleonudge``); later processes
+    only load it, concurrent ones race harmlessly (atomic rename). Returns None when there is no
+    compiler (:func:`find_compiler`); raises OSError / RuntimeError / SubprocessError when
+    generation or compilation fails (the caller keeps its fallback)."""
     import hashlib
     import subprocess
     import tempfile
-    import warnings
 
-    cc = _compiler()
+    cc = find_compiler()
     if cc is None:
         return None
-    flags = ["-O1", "-fPIC", "-shared"]
+    extra = dict(extra_sources or {})
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator(f"{stem}.c", {"with_header": bool(header)})
+        for f in functions:
+            cg.add(f)
+        cg.generate(str(Path(tmp)) + os.sep)
+        sources = [Path(tmp) / f"{stem}.c"]
+        digest = hashlib.sha256(sources[0].read_bytes())
+        if header:
+            digest.update((Path(tmp) / f"{stem}.h").read_bytes())
+        for fname, text in sorted(extra.items()):
+            (Path(tmp) / fname).write_text(text)
+            sources.append(Path(tmp) / fname)
+            digest.update(fname.encode() + text.encode())
+        digest.update(cc.encode() + " ".join(flags).encode() + ca.__version__.encode())
+        cache = _cache_dir()
+        lib = cache / f"{stem}_{digest.hexdigest()[:24]}.so"
+        if not lib.is_file():
+            cache.mkdir(parents=True, exist_ok=True)
+            tmp_lib = Path(tempfile.mkstemp(dir=cache, suffix=".so.tmp")[1])
+            try:
+                subprocess.run([cc, *flags, *map(str, sources), "-o", str(tmp_lib), "-lm"], check=True, cwd=tmp,
+                               capture_output=True, timeout=600)
+                os.replace(tmp_lib, lib)  # atomic: concurrent processes may race, both are fine
+            finally:
+                if tmp_lib.exists():
+                    tmp_lib.unlink()
+    return lib
+
+
+def compile_function(function: ca.Function) -> ca.Function | None:
+    """The same Function as generated C code, compiled once per machine and cached
+    (:func:`compile_library`). Returns None — the caller keeps the virtual machine — when no
+    compiler is found, ``TELEONUDGE_JIT=0``, or compilation fails (a warning says why).
+    Compiled and VM evaluation agree to round-off (tests compare them)."""
+    import subprocess
+    import warnings
+
     name = function.name()
     try:
-        with tempfile.TemporaryDirectory() as tmp:
-            cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-            cg.add(function)
-            src_path = Path(tmp) / f"{name}.c"
-            cg.generate(str(Path(tmp)) + os.sep)
-            source = src_path.read_bytes()
-            key = hashlib.sha256(source + cc.encode() + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()[:24]
-            cache = _cache_dir()
-            lib = cache / f"{name}_{key}.so"
-            if not lib.is_file():
-                cache.mkdir(parents=True, exist_ok=True)
-                tmp_lib = Path(tempfile.mkstemp(dir=cache, suffix=".so.tmp")[1])
-                try:
-                    subprocess.run([cc, *flags, str(src_path), "-o", str(tmp_lib), "-lm"], check=True,
-                                   capture_output=True, timeout=600)
-                    os.replace(tmp_lib, lib)  # atomic: concurrent processes may race, both are fine
-                finally:
-                    if tmp_lib.exists():
-                        tmp_lib.unlink()
-        return ca.external(name, str(lib))
+        lib = compile_library([function], name)
+        return None if lib is None else ca.external(name, str(lib))
     except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
         warnings.warn(f"could not compile CasADi function {name!r} ({exc}); using the virtual machine", stacklevel=2)
         return None

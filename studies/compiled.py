@@ -16,32 +16,15 @@ theta)`` (robot command, rendered force, contact force, contact potential, holdi
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import shutil
 import subprocess
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
-from .cache import cache_dir
+from teleonudge.models.symbolic import compile_library
 
-__all__ = ["BatchFunction", "BatchStep", "BatchOutputs", "BatchObservation", "compiler_available"]
+__all__ = ["BatchFunction", "BatchStep", "BatchOutputs", "BatchObservation"]
 
 _LIBS: dict[str, ctypes.CDLL] = {}
-
-
-def compiler_available() -> str | None:
-    """The C compiler to use (``$CC``, cc, gcc or clang), or None — also with
-    ``TELEONUDGE_JIT=0``, which turns off compiled CasADi code everywhere (models/symbolic.py);
-    the fallback evaluates the same Function, same numbers."""
-    if os.environ.get("TELEONUDGE_JIT", "1").strip().lower() in ("0", "off", "false", "no"):
-        return None
-    for cc in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        if cc and shutil.which(cc):
-            return cc
-    return None
 
 
 def _wrapper(name: str, n_in: int, n_out: int) -> str:
@@ -69,40 +52,21 @@ def _wrapper(name: str, n_in: int, n_out: int) -> str:
 
 
 def _build(function) -> ctypes.CDLL | None:
-    import casadi as ca
-
-    cc = compiler_available()
-    if cc is None:
-        return None
+    """The Function's generated C plus the batch loop (:func:`_wrapper`) as one shared library,
+    compiled once per machine (:func:`~teleonudge.models.symbolic.compile_library`); None without
+    a compiler or when compilation fails (the caller falls back to the Function's ``map``)."""
     name = function.name()
-    with tempfile.TemporaryDirectory(prefix="teleonudge-cg-") as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)
-        try:
-            g = ca.CodeGenerator(f"{name}.c", {"with_header": True})
-            g.add(function)
-            g.generate()
-        finally:
-            os.chdir(cwd)
-        src = (Path(tmp) / f"{name}.c").read_text()
-        header = (Path(tmp) / f"{name}.h").read_text()
-        wrapper = _wrapper(name, function.n_in(), function.n_out())
-        digest = hashlib.sha256((src + header + wrapper + cc).encode()).hexdigest()[:20]
-        out_dir = cache_dir() / "compiled"
-        out_dir.mkdir(parents=True, exist_ok=True)
-        lib_path = out_dir / f"{name}-{digest}.so"
-        if str(lib_path) in _LIBS:
-            return _LIBS[str(lib_path)]
-        if not lib_path.is_file():
-            (Path(tmp) / "wrap.c").write_text(wrapper)
-            part = out_dir / f".{lib_path.name}.{os.getpid()}.tmp"
-            proc = subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", str(part), f"{name}.c", "wrap.c"], cwd=tmp,
-                                  capture_output=True, text=True)
-            if proc.returncode != 0:
-                return None
-            os.replace(part, lib_path)
-    lib = ctypes.CDLL(str(lib_path))
-    _LIBS[str(lib_path)] = lib
+    wrapper = _wrapper(name, function.n_in(), function.n_out())
+    try:
+        lib_path = compile_library([function], name, header=True, extra_sources={"wrap.c": wrapper},
+                                   flags=("-O2", "-shared", "-fPIC"))
+    except (OSError, RuntimeError, subprocess.SubprocessError):
+        return None
+    if lib_path is None:
+        return None
+    lib = _LIBS.get(str(lib_path))
+    if lib is None:
+        lib = _LIBS[str(lib_path)] = ctypes.CDLL(str(lib_path))
     return lib
 
 

@@ -439,7 +439,7 @@ def test_compiled_code_equals_the_virtual_machine_bit_for_bit(tmp_path, monkeypa
     from teleonudge.models import symbolic
 
     monkeypatch.setenv("TELEONUDGE_CACHE", str(tmp_path))
-    if symbolic._compiler() is None:
+    if symbolic.find_compiler() is None:
         pytest.skip("no C compiler on this machine")
     model = TeleopModel(BASE)  # RK4 with saturating guidance; smaller than the contact model
     rng = np.random.default_rng(12)

@@ -11,7 +11,8 @@ import pytest
 
 from teleonudge.studies import cache
 from teleonudge.studies.batch import counter_normals, run_batch
-from teleonudge.studies.compiled import BatchObservation, BatchOutputs, BatchStep, compiler_available
+from teleonudge.models.symbolic import find_compiler
+from teleonudge.studies.compiled import BatchObservation, BatchOutputs, BatchStep
 from teleonudge.studies.executors import LocalExecutor
 from teleonudge.studies.metrics import trial_metrics
 from teleonudge.studies.participants import draw_participants
@@ -22,7 +23,7 @@ from teleonudge.studies.world import ModelLevelConfig, task_world
 
 
 def test_compiled_functions_equal_casadi_to_the_last_bit():
-    if compiler_available() is None:
+    if find_compiler() is None:
         pytest.skip("no C compiler: the numpy fallback is used")
     w = task_world("insertion", ModelLevelConfig.load(), "peg_medium")
     m = cache.teleop_model(w.params)

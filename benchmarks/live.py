@@ -41,20 +41,9 @@ from pathlib import Path
 import numpy as np
 
 from teleonudge.plant.comms import write_key_file
-from teleonudge.plant.live import PeriodicLoop, write_topology
+from teleonudge.plant.live import PeriodicLoop, free_udp_ports, write_topology
 from teleonudge.plant.live_cli import launch
 
-
-def _free_ports(n: int) -> list[int]:
-    socks = []
-    for _ in range(n):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
 
 
 class PeerProbes:
@@ -116,7 +105,7 @@ def main() -> int:
     duration = args.duration if args.duration is not None else (5.0 if args.quick else 60.0)
     work = Path(tempfile.mkdtemp(prefix="teleonudge_live_bench_"))
     key = write_key_file(work / "comms.key")
-    topo = write_topology(work / "comms.toml", dict(zip(["central", "operator", "haptic", "avatar"], _free_ports(4))), key)
+    topo = write_topology(work / "comms.toml", dict(zip(["central", "operator", "haptic", "avatar"], free_udp_ports(4))), key)
     prio = 10 if args.realtime else 0
     cfg = work / "live.toml"
     cfg.write_text(f'[live]\ncomms = "{topo}"\nprocess_priority = {prio}\n'

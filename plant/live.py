@@ -57,6 +57,7 @@ import logging
 import math
 import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -94,6 +95,7 @@ from .state_machines import Device, DeviceInputs, DeviceStateMachine, GlobalStat
 __all__ = [
     "live_schemas",
     "freeze_startup_heap",
+    "free_udp_ports",
     "pin_numeric_threads",
     "DeviceRates",
     "AvatarSettings",
@@ -354,6 +356,21 @@ class LiveConfig:
         if self.live.key_file:
             ec = dataclasses.replace(ec, auth=dataclasses.replace(ec.auth, key_file=self.live.key_file))
         return ec
+
+
+def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """``n`` distinct UDP ports free on ``host`` right now (bound together, then released), for
+    a loopback topology (:func:`write_topology`) in tests and benchmarks."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            socks.append(s)
+            s.bind((host, 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
 
 
 def write_topology(path: str | Path, ports: Mapping[str, int], key_file: str | Path | None,

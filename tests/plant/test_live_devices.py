@@ -413,3 +413,19 @@ def test_openblas_is_pinned_to_one_thread_at_device_start():
     finally:  # leave the test process as it was
         for _, put in fns.values():
             put(os.cpu_count() or 1)
+
+
+def test_free_udp_ports_are_distinct_and_bindable():
+    import socket
+
+    from teleonudge.plant.live import free_udp_ports
+
+    ports = free_udp_ports(4)
+    assert len(set(ports)) == 4 and all(1024 <= p <= 65535 for p in ports)
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in ports]
+    try:
+        for s, p in zip(socks, ports):
+            s.bind(("127.0.0.1", p))  # released again: a topology can use them
+    finally:
+        for s in socks:
+            s.close()

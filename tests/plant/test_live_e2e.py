@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import threading
 import time
@@ -24,27 +23,16 @@ from pathlib import Path
 import pytest
 
 from teleonudge.plant.comms import write_key_file
-from teleonudge.plant.live import write_topology
+from teleonudge.plant.live import free_udp_ports, write_topology
 from teleonudge.plant.live_cli import device_command, launch
 from teleonudge.plant.logs import ARM_SCHEMA, HAPTIC_SCHEMA, HEAD_SCHEMA, read_recommender_log, read_sensor_log
 
-
-def free_ports(n: int) -> list[int]:
-    socks, ports = [], []
-    for _ in range(n):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        ports.append(s.getsockname()[1])
-        socks.append(s)
-    for s in socks:
-        s.close()
-    return ports
 
 
 def live_config(tmp_path: Path, body: str) -> Path:
     """A live.toml with its own key, topology (free ports) and ``body`` (more TOML tables)."""
     key = write_key_file(tmp_path / "comms.key")
-    topo = write_topology(tmp_path / "comms.toml", dict(zip(["central", "operator", "haptic", "avatar"], free_ports(4))), key)
+    topo = write_topology(tmp_path / "comms.toml", dict(zip(["central", "operator", "haptic", "avatar"], free_udp_ports(4))), key)
     text = f'[live]\ncomms = "{topo}"\nprocess_priority = 10\nshutdown_grace_s = 5.0\n' + body
     p = tmp_path / "live.toml"
     p.write_text(text)

@@ -20,7 +20,7 @@ import pytest
 
 from teleonudge.plant import comms
 from teleonudge.plant.comms import DeviceType, Frame, Reason, Rejection, decode, encode, hostile_packets, random_message
-from teleonudge.plant.live import DEVICE_NAMES, LiveConfig, live_schemas, write_topology
+from teleonudge.plant.live import DEVICE_NAMES, LiveConfig, free_udp_ports, live_schemas, write_topology
 
 SCHEMAS = live_schemas()
 KEY = bytes(range(32))
@@ -34,23 +34,12 @@ SENDS = {
 TYPES = {"central": DeviceType.central, "avatar": DeviceType.avatar, "haptic": DeviceType.haptic, "operator": DeviceType.operator}
 
 
-def _free_ports(n: int) -> list[int]:
-    socks = []
-    for _ in range(n):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
 
 @pytest.fixture(scope="module")
 def topology(tmp_path_factory):
     d = tmp_path_factory.mktemp("fuzz")
     key = comms.write_key_file(d / "k.key")
-    topo = write_topology(d / "comms.toml", dict(zip(DEVICE_NAMES, _free_ports(4))), key)
+    topo = write_topology(d / "comms.toml", dict(zip(DEVICE_NAMES, free_udp_ports(4))), key)
     cfg = d / "live.toml"
     cfg.write_text(f'[live]\ncomms = "{topo}"\n')
     return LiveConfig.load(cfg), comms.load_key(key)

@@ -130,7 +130,7 @@ def fit_to_joints(params: HeadParams, inertia: Any, joint_ranges: Any, torque_li
     checking that the controller's angle bounds lie inside the joints' ``joint_ranges``
     ((2, 2) [rad], rows pan, tilt) and its torque bounds within the drives' ``torque_limits``
     (2,) [N m]: a controller that commands past the hardware is refused, naming the field."""
-    inertia = _pair("plant head inertia", list(np.asarray(inertia, dtype=float).ravel()) if isinstance(inertia, np.ndarray) else inertia)
+    inertia = _pair("plant head inertia", [float(v) for v in np.ravel(inertia)])
     for i, v in enumerate(inertia):
         require_positive(f"plant head inertia[{i}]", v)
     ranges = np.asarray(joint_ranges, dtype=float)

@@ -32,6 +32,8 @@ from teleonudge.models import geometry as G
 from teleonudge.models.config import ParameterError, build, load_toml, require_finite, require_positive, require_range
 from teleonudge.models.robot import CameraConfig, RobotConfig
 
+from ._jit import njit
+
 __all__ = [
     "PerceptionConfig",
     "Detection",
@@ -77,16 +79,104 @@ class PerceptionConfig:
         return build(cls, data.get("perception", {}), f"{source} [perception]")
 
 
+@njit
+def _pose_fault(T):  # pragma: no cover - compiled
+    """0: a valid pose; 1: NaN or infinite entries; 2: the rotation is not orthonormal (|R^T R - I|
+    above 1e-6) or a reflection. Compiled: numpy costs ~30 us per check on a 4x4."""
+    for i in range(4):
+        for j in range(4):
+            if not np.isfinite(T[i, j]):
+                return 1
+    for i in range(3):
+        for j in range(3):
+            s = T[0, i] * T[0, j] + T[1, i] * T[1, j] + T[2, i] * T[2, j]
+            if abs(s - (1.0 if i == j else 0.0)) > 1e-6:
+                return 2
+    det = (T[0, 0] * (T[1, 1] * T[2, 2] - T[1, 2] * T[2, 1]) - T[0, 1] * (T[1, 0] * T[2, 2] - T[1, 2] * T[2, 0])
+           + T[0, 2] * (T[1, 0] * T[2, 1] - T[1, 1] * T[2, 0]))
+    return 2 if det < 0.0 else 0
+
+
 def _pose(T: np.ndarray, field: str) -> np.ndarray:
     T = np.asarray(T, dtype=float)
     if T.shape != (4, 4):
         raise ParameterError(f"{field} must be a 4x4 homogeneous matrix, got shape {T.shape}")
-    if not np.isfinite(T).all():
+    fault = _pose_fault(T)
+    if fault == 1:
         raise ParameterError(f"{field} contains NaN or infinite values")
-    R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+    if fault:
         raise ParameterError(f"{field} rotation is not orthonormal")
     return T
+
+
+# Exact replicas of the geometry helpers the filter uses (models/geometry.py: quat_normalize,
+# matrix_to_quat, quat_slerp, quat_angle, exp_so3), the same numpy / math operations in the
+# same order — bit-for-bit the same results — without the argument coercion and the
+# intermediate calls, which cost more than the arithmetic on 3- and 4-vectors.
+_EPS = 1e-12
+
+
+def _unit_q(q: np.ndarray, field: str = "quaternion") -> np.ndarray:
+    n = math.sqrt(float(q.dot(q)))  # = np.linalg.norm of a 1-D float array
+    if not math.isfinite(n) or n < _EPS:
+        raise ParameterError(f"{field} must be a finite non-zero 4-vector (w, x, y, z), got {q.tolist()}")
+    q = q / n
+    return -q if q[0] < 0.0 else q
+
+
+def _quat_of(R: np.ndarray) -> np.ndarray:
+    """G.matrix_to_quat of a 3x3 float array."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s])
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s])
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s])
+    return _unit_q(q)
+
+
+def _slerp(a: np.ndarray, b: np.ndarray, fraction: float) -> np.ndarray:
+    """G.quat_slerp of two float 4-vectors."""
+    a = _unit_q(a)
+    b = _unit_q(b)
+    d = float(np.dot(a, b))
+    if d < 0.0:
+        b, d = -b, -d
+    if d > 1.0 - 1e-12:
+        return _unit_q(a + fraction * (b - a))
+    theta = math.acos(d)
+    s = math.sin(theta)
+    return _unit_q((math.sin((1.0 - fraction) * theta) * a + math.sin(fraction * theta) * b) / s)
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    """G.quat_angle of two float 4-vectors."""
+    d = abs(float(np.dot(_unit_q(a), _unit_q(b))))
+    return 2.0 * math.acos(min(1.0, d))
+
+
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
+_EYE4 = np.eye(4)
+_EYE4.flags.writeable = False
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    """G.exp_so3 of a float 3-vector."""
+    th2 = float(w @ w)
+    x, y, z = w
+    W = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    if th2 < 1e-16:
+        return _EYE3 + W + 0.5 * W @ W
+    th = math.sqrt(th2)
+    return _EYE3 + (math.sin(th) / th) * W + ((1.0 - math.cos(th)) / th2) * (W @ W)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,16 +212,18 @@ def filter_pose(state: FilterState | None, T_W_meas: np.ndarray, t: float, confi
     published pose follows the filtered one only when it has moved by more than the position
     or angle threshold; the first measurement initialises everything.
     """
+    T_W_meas = np.asarray(T_W_meas, dtype=float)
     p_m = T_W_meas[:3, 3].copy()
-    q_m = G.matrix_to_quat(T_W_meas[:3, :3])
+    q_m = _quat_of(T_W_meas[:3, :3])
     if state is None:
         return FilterState(p_m, q_m, p_m.copy(), q_m.copy(), t, t, 1)
     if t < state.t_detected:
         raise ParameterError(f"detection time t = {t} is earlier than the last one ({state.t_detected})")
     p = state.position + config.position_smoothing * (p_m - state.position)
-    q = G.quat_slerp(state.quaternion, q_m, config.orientation_smoothing)
-    moved = np.linalg.norm(p - state.published_position) > config.position_threshold
-    turned = G.quat_angle(q, state.published_quaternion) > config.angle_threshold
+    q = _slerp(state.quaternion, q_m, config.orientation_smoothing)
+    dp = p - state.published_position
+    moved = math.sqrt(float(dp.dot(dp))) > config.position_threshold  # |dp| as np.linalg.norm
+    turned = _angle(q, state.published_quaternion) > config.angle_threshold
     if moved or turned:
         return FilterState(p, q, p.copy(), q.copy(), t, t, state.detections + 1)
     return FilterState(p, q, state.published_position, state.published_quaternion, t, state.t_updated, state.detections + 1)
@@ -179,6 +271,7 @@ class PoseTracker:
         self.tag_offsets = types.MappingProxyType({k: _pose(v, f"tag_offsets[{k}]") for k, v in (tag_offsets or {}).items()})
         self._T_tag_object = {k: G.transform_inverse(v) for k, v in self.tag_offsets.items()}
         self._states: dict[str, FilterState] = {}
+        self._published_cache: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def update(self, detections: Iterable[Detection], t: float | None = None) -> None:
         """Fold in the detections of one frame (each carries its own time)."""
@@ -191,16 +284,27 @@ class PoseTracker:
 
     def reset(self) -> None:
         self._states.clear()
+        self._published_cache.clear()
 
     @property
     def known(self) -> tuple[str, ...]:
         return tuple(sorted(self._states))
 
+    def _published(self, object_id: str, s: FilterState) -> tuple[np.ndarray, np.ndarray]:
+        """(T_W (4, 4), pose7 (7,)) of a state's published pose, computed once per published pose
+        (the filter replaces the published arrays when the pose changes, never mutates them)."""
+        c = self._published_cache.get(object_id)
+        if c is None or c[0] is not s.published_quaternion or c[1] is not s.published_position:
+            T = G.transform(G.quat_to_matrix(s.published_quaternion), s.published_position)
+            c = self._published_cache[object_id] = (s.published_quaternion, s.published_position, T, G.matrix_to_pose7(T))
+        return c[2], c[3]
+
     def get(self, object_id: str) -> TrackedObject:
         if object_id not in self._states:
             raise ParameterError(f"object {object_id!r} has never been detected; known: {list(self.known)}")
         s = self._states[object_id]
-        return TrackedObject(object_id, G.transform(G.quat_to_matrix(s.published_quaternion), s.published_position), s.t_detected, s.t_updated, s.detections)
+        T, _ = self._published(object_id, s)
+        return TrackedObject(object_id, T.copy(), s.t_detected, s.t_updated, s.detections)
 
     def objects(self) -> dict[str, TrackedObject]:
         return {k: self.get(k) for k in self.known}
@@ -209,9 +313,22 @@ class PoseTracker:
         """Whether the object was detected within ``max_age`` before ``t``."""
         return object_id in self._states and t - self._states[object_id].t_detected <= self.config.max_age
 
+    def age(self, object_id: str, t: float) -> float:
+        """Seconds since the object's last detection (as ``get(object_id).age(t)``)."""
+        if object_id not in self._states:
+            raise ParameterError(f"object {object_id!r} has never been detected; known: {list(self.known)}")
+        return t - self._states[object_id].t_detected
+
     def fresh_poses(self, t: float) -> dict[str, np.ndarray]:
-        """``name -> (7,) pose`` of the fresh objects (the TaskSnapshot.object_poses format)."""
-        return {k: self.get(k).pose7() for k in self.known if self.is_fresh(k, t)}
+        """``name -> (7,) pose`` of the fresh objects (the TaskSnapshot.object_poses format; new
+        arrays, the caller may keep or change them)."""
+        max_age = self.config.max_age
+        out = {}
+        for k in sorted(self._states):
+            s = self._states[k]
+            if t - s.t_detected <= max_age:
+                out[k] = self._published(k, s)[1].copy()
+        return out
 
 
 class SimulatedDetector:
@@ -246,7 +363,8 @@ class SimulatedDetector:
 
     def visible(self, T_W_tag: np.ndarray) -> bool:
         """Whether a tag at ``T_W_tag`` projects inside the image (minus the margin)."""
-        p = G.transform_point(self.T_CW, T_W_tag[:3, 3])
+        T_CW = self.T_CW
+        p = T_W_tag[:3, 3] @ T_CW[:3, :3].T + T_CW[:3, 3]  # G.transform_point
         if p[2] <= 1e-6:
             return False
         u, v, _ = self.K @ (p / p[2])
@@ -262,19 +380,23 @@ class SimulatedDetector:
         while self._next <= t:  # caller skipped frames: resynchronise
             self._next += self.period
         out = []
+        rng, L, T_CW = self.rng, self._L, self.T_CW
+        w_std, p_drop = self.config.orientation_noise_std, self.config.dropout_probability
         for name in sorted(true_poses):
             T_W_obj = _pose(true_poses[name], f"true_poses[{name}]")
-            T_W_tag = T_W_obj @ self.tag_offsets.get(name, np.eye(4))
+            T_W_tag = T_W_obj @ self.tag_offsets.get(name, _EYE4)
             if not self.visible(T_W_tag):
                 continue
             # draw noise for every visible tag before the drop-out decision: the random stream
             # does not depend on which tags are dropped
-            dp = self._L @ self.rng.standard_normal(3)
-            dw = self.config.orientation_noise_std * self.rng.standard_normal(3)
-            if self.rng.random() < self.config.dropout_probability:
+            dp = L @ rng.standard_normal(3)
+            dw = w_std * rng.standard_normal(3)
+            if rng.random() < p_drop:
                 continue
-            T_C = self.T_CW @ T_W_tag
-            noisy = G.transform(T_C[:3, :3] @ G.exp_so3(dw), T_C[:3, 3] + dp)
+            T_C = T_CW @ T_W_tag
+            noisy = np.eye(4)  # G.transform(T_C[:3, :3] @ exp_so3(dw), T_C[:3, 3] + dp)
+            noisy[:3, :3] = T_C[:3, :3] @ _exp_so3(dw)
+            noisy[:3, 3] = T_C[:3, 3] + dp
             out.append(Detection(name, noisy, t))
         return out
 

@@ -709,8 +709,8 @@ class LockstepRuntime:
             active=tuple(self.nudge.active), assist=self.assist, global_state=self.supervisor.state.value)
 
     def _data_age(self) -> float:
-        tr = self.plant.tracker
-        ages = [tr.get(k).age(self.time) for k in tr.known]
+        tr, t = self.plant.tracker, self.time
+        ages = [tr.age(k, t) for k in tr.known]
         return min(ages) if ages else math.inf
 
     def _decide(self) -> None:

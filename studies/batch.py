@@ -46,7 +46,8 @@ from teleonudge.models.observation import INFO_CUES, ObservationModel
 from teleonudge.models.vocabulary import Cue, TaskEvent
 
 from . import cache
-from .compiled import BatchObservation, BatchOutputs, BatchStep
+from .compiled import (FUSED_ARRAYS, FUSED_PARAMS, STATUS_BOUNDARY, STATUS_EVENT, STATUS_FINISHED, STATUS_NONFINITE,
+                       BatchObservation, BatchOutputs, BatchStep, FusedTrials)
 from .trial import StudyContext, TrialJob, _ModelTrial
 
 __all__ = ["run_batch", "SteadyStateBelief", "DISTANCE_BANDS"]
@@ -156,7 +157,7 @@ def counter_normals(keys: np.ndarray, counters: np.ndarray, m: int) -> np.ndarra
 
 
 _BELIEFS: dict[str, SteadyStateBelief] = {}
-_FUNCS: dict[tuple[str, str], Any] = {}
+_FUNCS: dict[tuple, Any] = {}
 _FACTORS: dict[tuple[str, bytes], np.ndarray] = {}
 
 
@@ -174,6 +175,37 @@ def _compiled(obj: Any, key: str, kind: str) -> Any:
     return _FUNCS[k]
 
 
+_ROW_CAPACITY = 512  # buffered sensor rows per trial (written in blocks)
+_MAX_CHUNK = 64  # at most this many steps per trial per call of the fused loop
+_ARM_WIDTH, _HAP_WIDTH = 58, 51  # plant arm / haptic sensor columns after t
+_TOP_DOWN = (0.0, 1.0, 0.0, 0.0)
+
+
+def _prefill_rows(arm: np.ndarray, hap: np.ndarray) -> None:
+    """The constant columns of the sensor-row buffers (plant column order): joints NaN, states
+    5 (engaged), the top-down tool orientation, zero angular velocities and torques; the loop
+    writes the rest of each row."""
+    arm[...] = np.nan
+    arm[..., 0:2] = 5
+    arm[..., 33:37] = _TOP_DOWN
+    arm[..., 40:43] = 0.0
+    arm[..., 48] = 0.0
+    arm[..., 52:56] = _TOP_DOWN
+    hap[...] = np.nan
+    hap[..., 0:2] = 5
+    hap[..., 5:9] = (1.0, 0.0, 0.0, 0.0)
+    hap[..., 12:15] = 0.0
+    hap[..., 18:21] = 0.0
+    hap[..., 46] = 0.0
+
+
+def _fused(model: Any, obs: ObservationModel, dims: dict[str, int], key: str) -> FusedTrials | None:
+    k = (key, "fused", tuple(sorted(dims.items())))
+    if k not in _FUNCS:
+        _FUNCS[k] = FusedTrials(model, obs, dims)
+    return _FUNCS[k] if _FUNCS[k].compiled else None
+
+
 def run_batch(jobs: list[TrialJob], context: StudyContext = StudyContext(), capacity: int = 256) -> list[dict[str, Any]]:
     """Run ``jobs`` (same task, peg and mode) through a batch of at most ``capacity`` trials at
     a time (a finished trial's slot is refilled from the queue); returns the summaries in the
@@ -188,7 +220,12 @@ def run_batch(jobs: list[TrialJob], context: StudyContext = StudyContext(), capa
 
 
 class _Batch:
-    """Batch state as arrays (one row per slot); per-trial Python objects for events."""
+    """Batch state as arrays (one row per slot); per-trial Python objects for events.
+
+    Every slot keeps its own step count ``KS``: the fused loop (:class:`~teleonudge.studies.
+    compiled.FusedTrials`) steps each trial until its next *boundary* (a step at which the
+    per-trial Python runs: decisions, coordination, operator log), a task event or its end; the
+    Python below handles those and calls the loop again. Trials never wait for each other."""
 
     def __init__(self, jobs: list[TrialJob], context: StudyContext, capacity: int) -> None:
         if capacity < 1:
@@ -201,15 +238,14 @@ class _Batch:
         self.world_def = first.world_def
         self.dynamic = self.mode.uses_recommender
         self.fingerprint = cache.fingerprint(self.model.params)
-        self.step = _compiled(self.model, self.fingerprint, "step")
-        self.outputs = _compiled(self.model, self.fingerprint, "outputs")
         self.obs = first.obs_internal
-        self.cobs = _compiled(self.obs, self.fingerprint + repr(first.obs_world_nominal), "observation")
+        self.obs_key = self.fingerprint + repr(first.obs_world_nominal)
         self.belief = _belief_for(self.model, first.obs_internal, first.gains)
         self.gains = first.gains
-        mdl = self.model
+        mdl, obs = self.model, self.obs
         C = self.C
         self.nx, self.nu, self.nth = mdl.nx, mdl.nu, mdl.ntheta
+        self.nw = 4 * mdl.n
         lay = mdl.layout
         self.rp, self.rv, self.hp, self.hv = lay["robot_position"], lay["robot_velocity"], lay["handle_position"], lay["handle_velocity"]
         from .participants import trial_condition
@@ -217,39 +253,70 @@ class _Batch:
         self.dmax = max(trial_condition(j.traits, j.spec.index, self.dt, context.learning).operator.reaction_delay
                         for j in self.jobs)
         self.dmax = int(round(self.dmax / self.dt))
-        z = lambda *shape: np.zeros((C, *shape))  # noqa: E731
-        self.X, self.MU, self.U = z(self.nx), z(self.nx), z(self.nu)
-        self.PEND = z(max(1, self.dmax), self.nu)
-        self.scale, self.sig0, self.sig1, self.umax = z(), z(), z(), np.ones(C)
-        self.delay = np.zeros(C, dtype=int)
-        self.TH_INT, self.TH_OBS, self.TH_DYN = z(self.nth), z(self.nth), z(self.nth)
-        self.PHI = z(len(INFO_CUES))
-        self.XREF, self.UREF, self.KP = z(self.nx), z(self.nu), z(self.nu, self.nx)
+        nx, nu, nth, ny, nw = self.nx, self.nu, self.nth, obs.ny, self.nw
+        cap = _ROW_CAPACITY
+        shapes: dict[str, tuple[tuple[int, ...], Any]] = {
+            "X": ((nx,), float), "MU": ((nx,), float), "U": ((nu,), float), "PEND": ((max(1, self.dmax), nu), float),
+            "DELAY": ((), np.int64), "TH_INT": ((nth,), float), "TH_OBS": ((nth,), float), "TH_DYN": ((nth,), float),
+            "PHI": ((len(INFO_CUES),), float), "XREF": ((nx,), float), "UREF": ((nu,), float), "KP": ((nu, nx), float),
+            "KB": ((4, nx, ny), float), "PS": ((4, 3, nx), float), "ALPHA": ((4,), float), "STD": ((4,), float),
+            "BSTD": ((), float), "DCUE": ((), np.int64), "SLOW": ((), float), "SCALE": ((), float), "SIG0": ((), float),
+            "SIG1": ((), float), "UMAX": ((), float), "KEY": ((), np.uint64), "CTR": ((), np.uint64),
+            "FAC": ((nx, nw), float), "REF": ((3,), float), "TOL": ((), float), "PROG": ((), float), "SUCC": ((), float),
+            "LIMIT": ((), np.int64), "GRASP": ((), float), "ASSIST": ((4,), float), "KS": ((), np.int64),
+            "NEXT": ((), np.int64), "STATUS": ((), np.int64), "NROW": ((), np.int64), "ROWT": ((cap,), float),
+            "ARM": ((cap, _ARM_WIDTH), float), "HAP": ((cap, _HAP_WIDTH), float),
+        }
+        self.A = {name: np.zeros((C, *shape), dtype=dt) for name, (shape, dt) in shapes.items()}
+        for name, arr in self.A.items():
+            setattr(self, name, arr)  # the same arrays: every write below is in place
+        self.SLOW[:] = -np.inf
+        self.SUCC[:] = np.nan
+        self.BSTD[:] = 0.01
+        self.UMAX[:] = 1.0
+        _prefill_rows(self.ARM, self.HAP)
         self.G = np.zeros(C, dtype=int)
-        self.ALIGN, self.DCUE = np.zeros(C, dtype=bool), np.zeros(C, dtype=bool)
-        self.REF, self.TOL = z(3), z()
-        self.SLOW, self.PROG, self.SUCC = np.full(C, -np.inf), z(), np.full(C, np.nan)
-        self.ASSIST, self.GRASP, self.BSTD = z(4), z(), np.full(C, 0.01)
-        self.K0 = np.zeros(C, dtype=int)
-        self.KEY = np.zeros(C, dtype=np.uint64)
-        self.CTR = np.zeros(C, dtype=np.uint64)
-        self.LIMIT = np.zeros(C, dtype=int)
+        self.ALIGN = np.zeros(C, dtype=bool)
         self.active = np.zeros(C, dtype=bool)
         self.trials: list[_ModelTrial | None] = [None] * C
         self.job_index = np.zeros(C, dtype=int)
-        self.rows: list[tuple[list, list, list]] = [([], [], []) for _ in range(C)]
         self.reanchors: list[list[np.ndarray]] = [[] for _ in range(C)]
         self.results: list[dict[str, Any] | None] = [None] * len(self.jobs)
         self.next_job = 0
         self.wall_start: dict[int, float] = {}
-        if self.world_def.task_name == "insertion":
-            self.mouth = self.world_def.mouth_w()
+        wd = self.world_def
+        self.insertion = wd.task_name == "insertion"
+        if self.insertion:
+            self.mouth = wd.mouth_w()
             self.cc = first.coordinator.config
         tr0 = first
         self.div_decide, self.div_coord, self.div_oplog = tr0.div_decide, tr0.div_coord, tr0.div_oplog
+        self.shift = wd.tool0_w - wd.p_bh + [0.0, 0.0, wd.tool_offset]
+        self.lever = self.model.params.contact.lever_arm
+        par = {"dt": self.dt, "decimation": self.cfg.sensor_log_decimation, "success_hold": self.cfg.success_hold,
+               "slowdown": self.cfg.speed_warning_slowdown, "distance_smoothing": obs.params.distance_smoothing,
+               "distance_var": obs.params.distance_std ** 2, "edge0": _BAND_EDGES[0], "edge1": _BAND_EDGES[1],
+               "edge2": _BAND_EDGES[2], "stall_time": self.cfg.stall_time, "insertion": float(self.insertion),
+               "insertion_depth": self.cc.insertion_depth if self.insertion else 0.0,
+               "insertion_lateral": self.cc.insertion_lateral if self.insertion else 0.0,
+               "lever_arm": self.lever, "row_capacity": cap, "pend_depth": max(1, self.dmax)}
+        for k in range(3):
+            par[f"mouth{k}"] = self.mouth[k] if self.insertion else 0.0
+            par[f"p_bh{k}"], par[f"tool{k}"], par[f"shift{k}"] = wd.p_bh[k], wd.tool0_w[k], self.shift[k]
+        self.A["PAR"] = self.PAR = np.array([float(par[k]) for k in FUSED_PARAMS])
+        b = obs.blocks
+        si = self.belief.seen_idx
+        dims = {"NX": nx, "NU": nu, "NTH": nth, "NY": ny, "NW": nw, "NZ": ny + nu + nw, "NPHI": len(INFO_CUES),
+                "VIS": b["robot_visual"].start, "DROW": b["distance"].start, "SI0": si[0], "SI1": si[1], "SI2": si[2],
+                "RP": self.rp.start, "RV": self.rv.start, "HP": self.hp.start, "HV": self.hv.start,
+                "ARM_W": _ARM_WIDTH, "HAP_W": _HAP_WIDTH}
+        if len(si) != 3 or any(self.A[n].shape[1:] != (3,) for n in ("REF",)) or self.nu != 3:
+            raise ParameterError("the batched engine needs a 3-D robot (n = 3)")
+        self.fused = _fused(self.model, obs, dims, self.obs_key)
+        self.table = np.array([self.A[n].ctypes.data for n in FUSED_ARRAYS], dtype=np.uint64)
 
     # -- admitting a trial into a slot ------------------------------------------------------------
-    def _admit(self, slot: int, k: int) -> None:
+    def _admit(self, slot: int) -> None:
         ji = self.next_job
         self.next_job += 1
         tr = self._first_trial if ji == 0 else _ModelTrial(self.jobs[ji], self.context, batched=True)
@@ -260,23 +327,23 @@ class _Batch:
         op = tr.participant.follower.params
         self.X[slot] = tr.world.x
         self.MU[slot] = tr.world.x  # FollowerOperator starts its belief at the true rest state
-        self.scale[slot] = tr.job.traits.perception_noise_scale
-        self.sig0[slot], self.sig1[slot], self.umax[slot] = op.motor_noise_std, op.motor_noise_fraction, op.max_force
-        self.delay[slot] = tr.participant.follower.reaction_steps
+        self.SCALE[slot] = tr.job.traits.perception_noise_scale
+        self.SIG0[slot], self.SIG1[slot], self.UMAX[slot] = op.motor_noise_std, op.motor_noise_fraction, op.max_force
+        self.DELAY[slot] = tr.participant.follower.reaction_steps
         hold = mdl.holding_force(tr.world.x, tr.world.theta)
         self.PEND[slot] = hold
         self.U[slot] = hold
-        self.K0[slot] = k
+        self.KS[slot] = 0
+        self.NROW[slot] = 0
         # the trial's noise key, drawn from its own world Generator (seeded by the trial's seed)
         self.KEY[slot] = np.uint64(tr.rng_world.integers(0, 2**63, dtype=np.int64))
         self.CTR[slot] = 0
         self.LIMIT[slot] = int(math.floor(tr.job.spec.time_limit / self.dt + 1e-9))
-        self.rows[slot] = ([], [], [])
         self.reanchors[slot] = []
         tr.participant.reanchor = self.reanchors[slot].append  # applied to the batch arrays
         tr._belief_std = (lambda j=slot: float(self.BSTD[j]))  # the steady-state belief's std
         tr._start_mark()
-        if self.world_def.task_name == "insertion":
+        if self.insertion:
             tr.participant.start(self.world_def.to_model(self.world_def.mouth_w()), self.world_def.task.active_peg, "task")
         else:
             tr._next_part(0.0)
@@ -294,6 +361,7 @@ class _Batch:
         self.TH_INT[i], self.XREF[i], self.UREF[i], self.KP[i] = th_int, x_ref, u_ref, kp
         self.TH_OBS[i] = mdl.theta(tr.assist, goal)
         self.TH_DYN[i] = tr._theta_dynamics()
+        self.FAC[i] = self._factor(self.TH_DYN[i])
         self.G[i] = tr.gains.grid_index(th_int)
         spec = p.truth.phases.phases[p.truth.index]
         self.REF[i] = p.truth.reference(spec.name, p.targets)[:3]
@@ -311,6 +379,11 @@ class _Batch:
         noticed = p.noticed | p._indicators_seen
         self.ALIGN[i] = Cue.alignment_linear in noticed
         self.DCUE[i] = Cue.distance in noticed
+        si = self.belief.seen_idx
+        for band in range(len(DISTANCE_BANDS)):  # the regime's gains for each distance band
+            k_gain, p_post, alpha, std = self.belief.regime(int(self.G[i]), bool(self.ALIGN[i]), band)
+            self.KB[i, band], self.PS[i, band] = k_gain, p_post[si, :]
+            self.ALPHA[i, band], self.STD[i, band] = alpha, std
 
     def _sync_out(self, i: int) -> None:
         tr = self.trials[i]
@@ -318,226 +391,201 @@ class _Batch:
         tr.world.theta = self.TH_DYN[i].copy()
         tr.participant.last_u = self.U[i].copy()
 
-    # -- logs -----------------------------------------------------------------------------------------
-    def _rows(self, tl: np.ndarray, idx: np.ndarray) -> None:
-        """One arm and one haptic row per trial in ``idx`` (plant column order), buffered."""
-        if idx.size == 0:
-            return
-        x = self.X[idx]
-        cmd, rendered, cf, _, _ = self.outputs(x, self.TH_DYN[idx])
-        wd = self.world_def
-        n = idx.size
-        lever = self.model.params.contact.lever_arm
-        shift = wd.tool0_w - wd.p_bh + [0.0, 0.0, wd.tool_offset]
-        arm = np.full((n, 58), np.nan)
-        arm[:, 0:2] = 5
-        arm[:, 30:33] = x[:, self.rp] + shift
-        arm[:, 33:37] = (0.0, 1.0, 0.0, 0.0)
-        arm[:, 37:40] = x[:, self.rv]
-        arm[:, 40:43] = 0.0
-        arm[:, 43:46] = cf
-        arm[:, 46] = -lever * cf[:, 1]
-        arm[:, 47] = lever * cf[:, 0]
-        arm[:, 48] = 0.0
-        arm[:, 49:52] = cmd + shift
-        arm[:, 52:56] = (0.0, 1.0, 0.0, 0.0)
-        arm[:, 57] = self.GRASP[idx]
-        hap = np.full((n, 51), np.nan)
-        hap[:, 0:2] = 5
-        hap[:, 2:5] = x[:, self.hp]
-        hap[:, 5:9] = (1.0, 0.0, 0.0, 0.0)
-        hap[:, 9:12] = x[:, self.hv]
-        hap[:, 12:15] = 0.0
-        hap[:, 15:18] = rendered
-        hap[:, 18:21] = 0.0
-        hap[:, 46] = 0.0
-        hap[:, 47:51] = self.ASSIST[idx]
-        for j, i in enumerate(idx):
-            r = self.rows[i]
-            r[0].append(tl[j])
-            r[1].append(arm[j])
-            r[2].append(hap[j])
-
-    def _flush(self, i: int) -> None:
-        ts, arm, hap = self.rows[i]
-        if ts:
-            tr = self.trials[i]
-            tr.logs.arm.write_rows(np.array(ts), np.stack(arm))
-            tr.logs.haptic.write_rows(np.array(ts), np.stack(hap))
-            self.rows[i] = ([], [], [])
-
-    # -- the loop ---------------------------------------------------------------------------------------
-    def run(self) -> list[dict[str, Any]]:
-        for slot in range(self.C):
-            self._admit(slot, 0)
-        dec = self.cfg.sensor_log_decimation
-        hold = self.cfg.success_hold
-        k = 0
-        while self.active.any():
-            idx = np.flatnonzero(self.active)
-            ks = k - self.K0[idx]  # each trial's own step count
-            tl = ks * self.dt
-            if self.dynamic:
-                for i, kk in zip(idx, ks):
-                    if kk > 0 and kk % self.div_decide == 0:
-                        self._sync_out(i)
-                        self.trials[i]._decide(kk * self.dt)
-            for i, kk in zip(idx[ks % self.div_coord == 0], ks[ks % self.div_coord == 0]):
-                tr = self.trials[i]
-                t = kk * self.dt
-                if self.dynamic:
-                    self._sync_out(i)
-                    tr._coordinate(t)
-                    if kk == 0:
-                        tr._decide(t)
-                    if self.reanchors[i]:
-                        for m in self.reanchors[i]:
-                            self.MU[i] = m @ self.MU[i]
-                        self.X[i] = tr.world.x
-                        self.reanchors[i].clear()
-                    self._refresh(i)
-                else:
-                    p = tr.participant
-                    before = p._indicators_seen
-                    p.see_cues(t, frozenset(), self.mode.indicator_cues)
-                    if p._indicators_seen != before:
-                        self._refresh_cues(i)
-            sel = ks % dec == 0
-            self._rows(tl[sel], idx[sel])
-            for i, kk in zip(idx[ks % self.div_oplog == 0], ks[ks % self.div_oplog == 0]):
-                self.trials[i].participant.last_u = self.U[i].copy()
-                self.trials[i]._log_operator(kk * self.dt)
-            finished = (np.isfinite(self.SUCC[idx]) & (tl >= self.SUCC[idx] + hold - 1e-9)) | (ks >= self.LIMIT[idx])
-            if finished.any():
-                for i, kk in zip(idx[finished], ks[finished]):
-                    self._retire(i, int(kk))
-                    if self.next_job < len(self.jobs):
-                        self._admit(i, k)  # its first step is this step
-                idx = np.flatnonzero(self.active)
-                ks = k - self.K0[idx]
-                tl = ks * self.dt
-                fresh = ks == 0
-                if fresh.any():  # freshly admitted trials log their first row now
-                    self._rows(tl[fresh], idx[fresh])
-            if idx.size == 0:
-                break
-            self._numeric_step(idx, tl)
-            k += 1
-            self._events(idx, (ks + 1) * self.dt)
-            if k % 500 == 0:
-                for i in idx:
-                    self._flush(i)
-        return [r for r in self.results]
-
-    def _noise(self, idx: np.ndarray, ny: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Each trial's own standard normal draws for one step (perception, motor, process), from
-        its counter-based stream: its results do not depend on its batch companions."""
-        nu, nw = self.nu, 4 * self.model.n
-        z = counter_normals(self.KEY[idx], self.CTR[idx], ny + nu + nw)
-        self.CTR[idx] += 1
-        return z[:, :ny], z[:, ny:ny + nu], z[:, ny + nu:]
-
-    def _numeric_step(self, idx: np.ndarray, tl: np.ndarray) -> None:
-        obs, mdl = self.obs, self.model
-        n = idx.size
-        X, MU = self.X[idx], self.MU[idx]
-        th_obs, th_int = self.TH_OBS[idx], self.TH_INT[idx]
-        zy, zu, zw = self._noise(idx, obs.ny)
-        y = self.cobs.observe(X, th_obs)
-        y += self.scale[idx, None] * np.sqrt(self.cobs.noise_var(X, th_obs, self.PHI[idx])) * zy
-        h = self.cobs.observe(MU, th_int)
-        inno = y - h
-        vis = obs.blocks["robot_visual"]
-        rel = h[:, vis.start:vis.start + 3]
-        band = np.searchsorted(_BAND_EDGES, np.linalg.norm(rel, axis=1))
-        code = self.G[idx] * 8 + self.ALIGN[idx] * 4 + band
-        post = MU.copy()
-        alpha = np.empty(n)
-        si = self.belief.seen_idx
-        eps = obs.params.distance_smoothing
-        r_d = obs.params.distance_std ** 2
-        drow = obs.blocks["distance"].start
-        for c in np.unique(code):
-            js = np.flatnonzero(code == c)
-            k_gain, p_post, a, std = self.belief.regime(int(c // 8), bool((c // 4) % 2), int(c % 4))
-            post[js] += np.einsum("bj,ij->bi", inno[js], k_gain)  # no BLAS: rows independent of the batch
-            alpha[js] = a
-            self.BSTD[idx[js]] = std
-            dj = js[self.DCUE[idx[js]]]
-            if dj.size:  # the distance cue: a scalar update along the line of sight
-                r1 = rel[dj] + (post[dj][:, si] - MU[dj][:, si])
-                d1 = np.sqrt(np.sum(r1 * r1, axis=1) + eps * eps)
-                cvec = r1 / d1[:, None]
-                pc = np.einsum("mi,ij->mj", cvec, p_post[si, :])
-                s_d = np.einsum("mi,ij,mj->m", cvec, p_post[np.ix_(si, si)], cvec) + r_d
-                post[dj] += pc * ((y[dj, drow] - d1) / s_d)[:, None]
-        # the phase LQG on the belief predicted over the reaction delay through the internal
-        # (nonlinear) model, as the exact engine's Smith predictor (a linearised prediction
-        # overrates a saturated guidance field far from the target)
-        xhat = post
-        delays = self.delay[idx]
-        if self.dmax:
-            xhat = post.copy()
-            for j in range(self.dmax):
-                rows = np.flatnonzero(delays > j)
-                if rows.size == 0:
-                    break
-                xhat[rows] = self.step(xhat[rows], self.PEND[idx[rows], j], th_int[rows])
-        umax = self.umax[idx, None]
-        uref = self.UREF[idx]
-        fb = np.einsum("bij,bj->bi", self.KP[idx], xhat - self.XREF[idx])
-        u = np.clip(uref - alpha[:, None] * fb, -umax, umax)
-        gf = np.where(tl < self.SLOW[idx], self.cfg.speed_warning_slowdown, 1.0)
-        if (gf != 1.0).any():
-            u = np.clip(uref + gf[:, None] * (u - uref), -umax, umax)
-        uexec = u
-        if self.dmax:
-            uexec = u.copy()
-            has = delays > 0
-            if has.any():
-                rows = idx[has]
-                uexec[has] = self.PEND[rows, 0]
-                self.PEND[rows, :-1] = self.PEND[rows, 1:]
-                self.PEND[rows, delays[has] - 1] = u[has]
-        applied = uexec + (self.sig0[idx, None] + self.sig1[idx, None] * np.abs(uexec)) * zu
-        self.MU[idx] = self.step(post, uexec, th_int)
-        th_dyn = self.TH_DYN[idx]
-        xn = self.step(X, applied, th_dyn)
-        uniq, inv = np.unique(th_dyn[:, :3], axis=0, return_inverse=True)
-        for g in range(uniq.shape[0]):
-            js = np.flatnonzero(inv.reshape(-1) == g)
-            xn[js] += np.einsum("bj,ij->bi", zw[js], self._factor(th_dyn[js[0]]))
-        ok = np.all(np.isfinite(xn), axis=1)
-        if not ok.all():
-            bad = idx[~ok][0]
-            raise ParameterError(f"trial {self.trials[bad].job.spec.trial_id}: the model state became non-finite "
-                                 f"at t = {tl[np.flatnonzero(~ok)[0]]:.3f} s")
-        self.X[idx] = xn
-        self.U[idx] = applied
-
     def _factor(self, theta: np.ndarray) -> np.ndarray:
         key = (self.fingerprint, theta[:3].tobytes())
         if key not in _FACTORS:
             _FACTORS[key] = self.model.process_noise_factor(theta)
         return _FACTORS[key]
 
-    def _events(self, idx: np.ndarray, tl: np.ndarray) -> None:
-        """Phase progress, insertion success and stalls: the trial's own logic where due."""
-        pos = self.X[idx][:, self.rp]
+    # -- logs -----------------------------------------------------------------------------------------
+    def _flush(self, i: int) -> None:
+        n = int(self.NROW[i])
+        if n:
+            tr = self.trials[i]
+            tr.logs.arm.write_rows(self.ROWT[i, :n], self.ARM[i, :n])
+            tr.logs.haptic.write_rows(self.ROWT[i, :n], self.HAP[i, :n])
+            self.NROW[i] = 0
+
+    # -- the loop ---------------------------------------------------------------------------------------
+    def run(self) -> list[dict[str, Any]]:
+        for slot in range(self.C):
+            self._admit(slot)
+        divs = [self.div_coord, self.div_oplog] + ([self.div_decide] if self.dynamic else [])
+        while self.active.any():
+            idx = np.flatnonzero(self.active)
+            ks = self.KS[idx]
+            at = np.zeros(idx.size, dtype=bool)
+            for d in divs:
+                at |= ks % d == 0
+            if self.dynamic:
+                at &= (ks % self.div_coord == 0) | (ks % self.div_oplog == 0) | ((ks > 0) & (ks % self.div_decide == 0))
+            for i, kk in zip(idx[at], ks[at]):
+                self._boundary(int(i), int(kk))
+            nxt = ks + _MAX_CHUNK
+            for d in divs:
+                np.minimum(nxt, (ks // d + 1) * d, out=nxt)
+            self.NEXT[idx] = nxt
+            for i in idx[self.NROW[idx] + _MAX_CHUNK + 1 > _ROW_CAPACITY]:
+                self._flush(int(i))
+            if self.fused is not None:
+                self.fused.advance(idx, self.table)
+            else:
+                self._advance_numpy(idx)
+            st = self.STATUS[idx]
+            for i in idx[st == STATUS_NONFINITE]:
+                raise ParameterError(f"trial {self.trials[i].job.spec.trial_id}: the model state became non-finite "
+                                     f"at t = {self.KS[i] * self.dt:.3f} s")
+            for i in idx[st == STATUS_EVENT]:
+                self._event_at(int(i))
+            for i in idx[st == STATUS_FINISHED]:
+                self._retire(int(i), int(self.KS[i]))
+                if self.next_job < len(self.jobs):
+                    self._admit(int(i))  # its first step is in the next round
+        return [r for r in self.results]
+
+    def _boundary(self, i: int, kk: int) -> None:
+        """The per-trial Python at step ``kk``: decisions, coordination (or the indicators a mode
+        without a recommender shows), the operator log."""
+        tr = self.trials[i]
+        t = kk * self.dt
+        if self.dynamic and kk > 0 and kk % self.div_decide == 0:
+            self._sync_out(i)
+            tr._decide(t)
+        if kk % self.div_coord == 0:
+            if self.dynamic:
+                self._sync_out(i)
+                tr._coordinate(t)
+                if kk == 0:
+                    tr._decide(t)
+                if self.reanchors[i]:
+                    for m in self.reanchors[i]:
+                        self.MU[i] = m @ self.MU[i]
+                    self.X[i] = tr.world.x
+                    self.reanchors[i].clear()
+                self._refresh(i)
+            else:
+                p = tr.participant
+                before = p._indicators_seen
+                p.see_cues(t, frozenset(), self.mode.indicator_cues)
+                if p._indicators_seen != before:
+                    self._refresh_cues(i)
+        if kk % self.div_oplog == 0:
+            tr.participant.last_u = self.U[i].copy()
+            tr._log_operator(t)
+
+    def _event_at(self, i: int) -> None:
+        """Phase progress, insertion success or a stall: the trial's own logic."""
+        tr = self.trials[i]
+        t = float(self.KS[i] * self.dt)
+        tr._now = t
+        self._sync_out(i)
+        tr._task_step(t)
+        self._refresh(i)
+
+    # -- without a C compiler: the same steps in numpy, one step per call ---------------------------------
+    def _advance_numpy(self, idx: np.ndarray) -> None:
+        """:meth:`FusedTrials.advance` for one step of every row of ``idx`` (the loop's fallback
+        without a C compiler; the same operations, vectorised over the rows)."""
+        step = _compiled(self.model, self.fingerprint, "step")
+        outputs = _compiled(self.model, self.fingerprint, "outputs")
+        cobs = _compiled(self.obs, self.obs_key, "observation")
+        obs, dt = self.obs, self.dt
+        ks = self.KS[idx]
+        tl = ks * dt
+        self.STATUS[idx] = STATUS_BOUNDARY
+        sel = idx[ks % self.cfg.sensor_log_decimation == 0]
+        if sel.size:
+            x = self.X[sel]
+            cmd, rendered, cf, _, _ = outputs(x, self.TH_DYN[sel])
+            nr = self.NROW[sel]
+            self.ROWT[sel, nr] = tl[ks % self.cfg.sensor_log_decimation == 0]
+            self.ARM[sel, nr, 30:33] = x[:, self.rp] + self.shift
+            self.ARM[sel, nr, 37:40] = x[:, self.rv]
+            self.ARM[sel, nr, 43:46] = cf
+            self.ARM[sel, nr, 46] = -self.lever * cf[:, 1]
+            self.ARM[sel, nr, 47] = self.lever * cf[:, 0]
+            self.ARM[sel, nr, 49:52] = cmd + self.shift
+            self.ARM[sel, nr, 57] = self.GRASP[sel]
+            self.HAP[sel, nr, 2:5] = x[:, self.hp]
+            self.HAP[sel, nr, 9:12] = x[:, self.hv]
+            self.HAP[sel, nr, 15:18] = rendered
+            self.HAP[sel, nr, 47:51] = self.ASSIST[sel]
+            self.NROW[sel] += 1
+        succ = self.SUCC[idx]
+        done = (np.isfinite(succ) & (tl >= succ + self.cfg.success_hold - 1e-9)) | (ks >= self.LIMIT[idx])
+        self.STATUS[idx[done]] = STATUS_FINISHED
+        idx, tl = idx[~done], tl[~done]
+        if idx.size == 0:
+            return
+        n = idx.size
+        X, MU = self.X[idx], self.MU[idx]
+        th_obs, th_int = self.TH_OBS[idx], self.TH_INT[idx]
+        z = counter_normals(self.KEY[idx], self.CTR[idx], obs.ny + self.nu + self.nw)
+        self.CTR[idx] += 1
+        zy, zu, zw = z[:, :obs.ny], z[:, obs.ny:obs.ny + self.nu], z[:, obs.ny + self.nu:]
+        y = cobs.observe(X, th_obs)
+        y += self.SCALE[idx, None] * np.sqrt(cobs.noise_var(X, th_obs, self.PHI[idx])) * zy
+        h = cobs.observe(MU, th_int)
+        inno = y - h
+        vis = obs.blocks["robot_visual"]
+        rel = h[:, vis.start:vis.start + 3]
+        band = np.searchsorted(_BAND_EDGES, np.linalg.norm(rel, axis=1))
+        rows = np.arange(n)
+        post = MU + np.einsum("bj,bij->bi", inno, self.KB[idx, band])
+        alpha = self.ALPHA[idx, band]
+        self.BSTD[idx] = self.STD[idx, band]
+        dj = np.flatnonzero(self.DCUE[idx] != 0)
+        if dj.size:  # the distance cue: a scalar update along the line of sight
+            si = self.belief.seen_idx
+            ps = self.PS[idx[dj], band[dj]]  # (m, 3, nx)
+            eps = obs.params.distance_smoothing
+            r1 = rel[dj] + (post[dj][:, si] - MU[dj][:, si])
+            d1 = np.sqrt(np.sum(r1 * r1, axis=1) + eps * eps)
+            cvec = r1 / d1[:, None]
+            pc = np.einsum("mi,mij->mj", cvec, ps)
+            s_d = np.einsum("mi,mij,mj->m", cvec, ps[:, :, si], cvec) + obs.params.distance_std ** 2
+            drow = obs.blocks["distance"].start
+            post[dj] += pc * ((y[dj, drow] - d1) / s_d)[:, None]
+        delays = self.DELAY[idx]
+        xhat = post.copy()
+        for j in range(self.dmax):  # the Smith predictor over each row's reaction delay
+            on = np.flatnonzero(delays > j)
+            if on.size == 0:
+                break
+            xhat[on] = step(xhat[on], self.PEND[idx[on], j], th_int[on])
+        umax = self.UMAX[idx, None]
+        uref = self.UREF[idx]
+        fb = np.einsum("bij,bj->bi", self.KP[idx], xhat - self.XREF[idx])
+        u = np.clip(uref - alpha[:, None] * fb, -umax, umax)
+        slow = tl < self.SLOW[idx]
+        if slow.any():
+            u[slow] = np.clip(uref[slow] + self.cfg.speed_warning_slowdown * (u[slow] - uref[slow]), -umax[slow], umax[slow])
+        uexec = u.copy()
+        has = delays > 0
+        if has.any():
+            r_d = idx[has]
+            uexec[has] = self.PEND[r_d, 0]
+            self.PEND[r_d, :-1] = self.PEND[r_d, 1:]
+            self.PEND[r_d, delays[has] - 1] = u[has]
+        applied = uexec + (self.SIG0[idx, None] + self.SIG1[idx, None] * np.abs(uexec)) * zu
+        self.MU[idx] = step(post, uexec, th_int)
+        xn = step(X, applied, self.TH_DYN[idx]) + np.einsum("bj,bij->bi", zw, self.FAC[idx])
+        ok = np.all(np.isfinite(xn), axis=1)
+        self.STATUS[idx[~ok]] = STATUS_NONFINITE
+        idx, xn, applied, rows = idx[ok], xn[ok], applied[ok], rows[ok]
+        self.X[idx] = xn
+        self.U[idx] = applied
+        self.KS[idx] += 1
+        t1 = self.KS[idx] * dt
+        pos = xn[:, self.rp]
         due = np.linalg.norm(pos[:, :3] - self.REF[idx], axis=1) <= self.TOL[idx]
-        if self.world_def.task_name == "insertion":
+        if self.insertion:
             tip = pos - self.world_def.p_bh + self.world_def.tool0_w
-            inserted = (self.mouth[2] - tip[:, 2] >= self.cc.insertion_depth) & \
+            due |= (self.mouth[2] - tip[:, 2] >= self.cc.insertion_depth) & \
                 (np.hypot(tip[:, 0] - self.mouth[0], tip[:, 1] - self.mouth[1]) <= self.cc.insertion_lateral) & \
                 ~np.isfinite(self.SUCC[idx])
-            due |= inserted
-        due |= tl - self.PROG[idx] >= self.cfg.stall_time
-        for i, t in zip(idx[due], tl[due]):
-            tr = self.trials[i]
-            tr._now = float(t)
-            self._sync_out(i)
-            tr._task_step(float(t))
-            self._refresh(i)
+        due |= t1 - self.PROG[idx] >= self.cfg.stall_time
+        self.STATUS[idx[due]] = STATUS_EVENT
 
     def _retire(self, i: int, k_end: int) -> None:
         import json

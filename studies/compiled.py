@@ -22,7 +22,7 @@ import numpy as np
 
 from teleonudge.models.symbolic import compile_library
 
-__all__ = ["BatchFunction", "BatchStep", "BatchOutputs", "BatchObservation"]
+__all__ = ["BatchFunction", "BatchStep", "BatchOutputs", "BatchObservation", "FusedTrials"]
 
 _LIBS: dict[str, ctypes.CDLL] = {}
 
@@ -151,3 +151,300 @@ class BatchObservation:
 
     def noise_var(self, x: np.ndarray, theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
         return self._r(x, theta, phi)[0]
+
+
+# -- the fused per-trial loop of the batched engine ------------------------------------------------------
+#: Slots of the pointer table handed to the fused kernel (:class:`FusedTrials`), in order.
+FUSED_ARRAYS = (
+    "X", "MU", "U", "PEND", "DELAY", "TH_INT", "TH_OBS", "TH_DYN", "PHI", "XREF", "UREF", "KP",
+    "KB", "PS", "ALPHA", "STD", "BSTD", "DCUE", "SLOW", "SCALE", "SIG0", "SIG1", "UMAX", "KEY", "CTR", "FAC",
+    "REF", "TOL", "PROG", "SUCC", "LIMIT", "GRASP", "ASSIST", "KS", "NEXT", "STATUS", "NROW", "ROWT", "ARM", "HAP",
+    "PAR",
+)
+#: Scalars of the ``PAR`` array (float64), in order.
+FUSED_PARAMS = (
+    "dt", "decimation", "success_hold", "slowdown", "distance_smoothing", "distance_var", "edge0", "edge1", "edge2",
+    "stall_time", "insertion", "mouth0", "mouth1", "mouth2", "p_bh0", "p_bh1", "p_bh2", "tool0", "tool1", "tool2",
+    "insertion_depth", "insertion_lateral", "shift0", "shift1", "shift2", "lever_arm", "row_capacity", "pend_depth",
+)
+#: Status codes the kernel leaves per row.
+STATUS_BOUNDARY, STATUS_EVENT, STATUS_FINISHED, STATUS_NONFINITE = 1, 2, 3, 4
+
+_KERNEL = r"""
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include "@STEM@.h"
+
+/* One trial of the batched engine stepped until Python is needed (see studies/batch.py):
+   sensor rows, the finish test, the numeric step (observation, steady-state belief correction,
+   distance cue, Smith predictor over the reaction delay, phase LQG, delay FIFO, motor and process
+   noise, world step) and the task-event test. Rows are independent: a row's numbers do not depend
+   on the other rows of the call. */
+
+enum { @ENUM@, NPTR };
+enum { @PENUM@, NPAR };
+#define NB 4
+
+typedef struct { const casadi_real* arg[64]; casadi_real* res[64]; casadi_int* iw; casadi_real* w; } ws_t;
+
+static inline uint64_t smix(uint64_t z) {
+  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
+  z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
+  return z ^ (z >> 31);
+}
+
+/* counter_normals of studies/batch.py for one row */
+static void normals(uint64_t key, uint64_t ctr, double* z) {
+  enum { HALF = (NZ + 1) / 2 };
+  double u[2 * HALF];
+  for (int l = 0; l < 2 * HALF; ++l) {
+    uint64_t b = smix(key + 0x9E3779B97F4A7C15ULL * (ctr * (uint64_t)(2 * HALF) + (uint64_t)l + 1ULL));
+    u[l] = ((double)(b >> 11) + 0.5) * (1.0 / 9007199254740992.0);
+  }
+  for (int l = 0; l < HALF; ++l) {
+    double r = sqrt(-2.0 * log(u[l]));
+    double a = 6.283185307179586 * u[HALF + l];
+    if (l < NZ) z[l] = r * cos(a);
+    if (HALF + l < NZ) z[HALF + l] = r * sin(a);
+  }
+}
+
+static inline double clip(double v, double lo, double hi) { return v < lo ? lo : (v > hi ? hi : v); }
+
+static void f_step(ws_t* s, const double* x, const double* u, const double* th, double* out) {
+  s->arg[0] = x; s->arg[1] = u; s->arg[2] = th; s->res[0] = out;
+  @F_STEP@(s->arg, s->res, s->iw, s->w, 0);
+}
+static void f_h(ws_t* s, const double* x, const double* th, double* out) {
+  s->arg[0] = x; s->arg[1] = th; s->res[0] = out;
+  @F_H@(s->arg, s->res, s->iw, s->w, 0);
+}
+static void f_r(ws_t* s, const double* x, const double* th, const double* phi, double* out) {
+  s->arg[0] = x; s->arg[1] = th; s->arg[2] = phi; s->res[0] = out;
+  @F_R@(s->arg, s->res, s->iw, s->w, 0);
+}
+static void f_out(ws_t* s, const double* x, const double* th, double* cmd, double* rend, double* cf, double* pot, double* hold) {
+  s->arg[0] = x; s->arg[1] = th; s->res[0] = cmd; s->res[1] = rend; s->res[2] = cf; s->res[3] = pot; s->res[4] = hold;
+  @F_OUT@(s->arg, s->res, s->iw, s->w, 0);
+}
+
+#define D(name) ((double*)P[name])
+#define I(name) ((int64_t*)P[name])
+
+static void write_row(ws_t* s, void** P, int64_t r, double tl) {
+  const double* par = D(PAR);
+  int64_t cap = (int64_t)par[Q_row_capacity];
+  int64_t nr = I(NROW)[r]++;
+  const double* x = D(X) + r * NX;
+  double cmd[3], rend[3], cf[3], pot[1], hold[3];
+  f_out(s, x, D(TH_DYN) + r * NTH, cmd, rend, cf, pot, hold);
+  D(ROWT)[r * cap + nr] = tl;
+  double* arm = D(ARM) + (r * cap + nr) * ARM_W;
+  double* hap = D(HAP) + (r * cap + nr) * HAP_W;
+  const double sh[3] = {par[Q_shift0], par[Q_shift1], par[Q_shift2]};
+  for (int k = 0; k < 3; ++k) {
+    arm[30 + k] = x[RP + k] + sh[k];
+    arm[37 + k] = x[RV + k];
+    arm[43 + k] = cf[k];
+    arm[49 + k] = cmd[k] + sh[k];
+    hap[2 + k] = x[HP + k];
+    hap[9 + k] = x[HV + k];
+    hap[15 + k] = rend[k];
+  }
+  arm[46] = -par[Q_lever_arm] * cf[1];
+  arm[47] = par[Q_lever_arm] * cf[0];
+  arm[57] = D(GRASP)[r];
+  for (int k = 0; k < 4; ++k) hap[47 + k] = D(ASSIST)[r * 4 + k];
+}
+
+/* the numeric step of one row at trial time tl; 0 when the new state is finite */
+static int numeric_step(ws_t* s, void** P, int64_t r, double tl) {
+  const double* par = D(PAR);
+  double z[NZ];
+  normals(((uint64_t*)P[KEY])[r], ((uint64_t*)P[CTR])[r], z);
+  ((uint64_t*)P[CTR])[r] += 1;
+  const double *zy = z, *zu = z + NY, *zw = z + NY + NU;
+  double* x = D(X) + r * NX;
+  double* mu = D(MU) + r * NX;
+  const double* thi = D(TH_INT) + r * NTH;
+  const double* tho = D(TH_OBS) + r * NTH;
+  const double* thd = D(TH_DYN) + r * NTH;
+  double y[NY], rv[NY], hm[NY], inno[NY];
+  f_h(s, x, tho, y);
+  f_r(s, x, tho, D(PHI) + r * NPHI, rv);
+  double scale = D(SCALE)[r];
+  for (int j = 0; j < NY; ++j) y[j] += scale * sqrt(rv[j]) * zy[j];
+  f_h(s, mu, thi, hm);
+  for (int j = 0; j < NY; ++j) inno[j] = y[j] - hm[j];
+  const double* rel = hm + VIS;
+  double nrm = sqrt(rel[0] * rel[0] + rel[1] * rel[1] + rel[2] * rel[2]);
+  int band = 0;
+  if (par[Q_edge0] < nrm) band = 1;
+  if (par[Q_edge1] < nrm) band = 2;
+  if (par[Q_edge2] < nrm) band = 3;
+  const double* kg = D(KB) + (r * NB + band) * NX * NY;
+  double post[NX];
+  for (int i = 0; i < NX; ++i) {
+    double acc = 0.0;
+    for (int j = 0; j < NY; ++j) acc += inno[j] * kg[i * NY + j];
+    post[i] = mu[i] + acc;
+  }
+  double alpha = D(ALPHA)[r * NB + band];
+  D(BSTD)[r] = D(STD)[r * NB + band];
+  if (I(DCUE)[r]) { /* the distance cue: a scalar update along the line of sight */
+    const int si[3] = {SI0, SI1, SI2};
+    const double* ps = D(PS) + (r * NB + band) * 3 * NX;
+    double r1[3], c[3];
+    for (int k = 0; k < 3; ++k) r1[k] = rel[k] + (post[si[k]] - mu[si[k]]);
+    double eps = par[Q_distance_smoothing];
+    double d1 = sqrt(r1[0] * r1[0] + r1[1] * r1[1] + r1[2] * r1[2] + eps * eps);
+    for (int k = 0; k < 3; ++k) c[k] = r1[k] / d1;
+    double sd = 0.0;
+    for (int k = 0; k < 3; ++k)
+      for (int l = 0; l < 3; ++l) sd += c[k] * ps[k * NX + si[l]] * c[l];
+    sd += par[Q_distance_var];
+    double g = (y[DROW] - d1) / sd;
+    for (int i = 0; i < NX; ++i) {
+      double pc = c[0] * ps[i] + c[1] * ps[NX + i] + c[2] * ps[2 * NX + i];
+      post[i] += pc * g;
+    }
+  }
+  /* the Smith predictor: the belief predicted over the reaction delay through the internal model */
+  int64_t delay = I(DELAY)[r];
+  const int64_t PD = (int64_t)par[Q_pend_depth];
+  double* pend = D(PEND) + r * PD * NU;
+  double xh[NX], tmp[NX];
+  for (int i = 0; i < NX; ++i) xh[i] = post[i];
+  for (int64_t j = 0; j < delay; ++j) {
+    f_step(s, xh, pend + j * NU, thi, tmp);
+    for (int i = 0; i < NX; ++i) xh[i] = tmp[i];
+  }
+  const double* kp = D(KP) + r * NU * NX;
+  const double* xref = D(XREF) + r * NX;
+  const double* uref = D(UREF) + r * NU;
+  double umax = D(UMAX)[r], u[NU], uexec[NU], applied[NU];
+  int slowed = tl < D(SLOW)[r];
+  for (int a = 0; a < NU; ++a) {
+    double fb = 0.0;
+    for (int i = 0; i < NX; ++i) fb += kp[a * NX + i] * (xh[i] - xref[i]);
+    u[a] = clip(uref[a] - alpha * fb, -umax, umax);
+    if (slowed) u[a] = clip(uref[a] + par[Q_slowdown] * (u[a] - uref[a]), -umax, umax);
+  }
+  if (delay > 0) {
+    for (int a = 0; a < NU; ++a) uexec[a] = pend[a];
+    for (int64_t j = 0; j + 1 < PD; ++j)
+      for (int a = 0; a < NU; ++a) pend[j * NU + a] = pend[(j + 1) * NU + a];
+    for (int a = 0; a < NU; ++a) pend[(delay - 1) * NU + a] = u[a];
+  } else {
+    for (int a = 0; a < NU; ++a) uexec[a] = u[a];
+  }
+  double sig0 = D(SIG0)[r], sig1 = D(SIG1)[r];
+  for (int a = 0; a < NU; ++a) applied[a] = uexec[a] + (sig0 + sig1 * fabs(uexec[a])) * zu[a];
+  f_step(s, post, uexec, thi, tmp);
+  for (int i = 0; i < NX; ++i) mu[i] = tmp[i];
+  double xn[NX];
+  f_step(s, x, applied, thd, xn);
+  const double* fac = D(FAC) + r * NX * NW;
+  int finite = 1;
+  for (int i = 0; i < NX; ++i) {
+    double acc = 0.0;
+    for (int j = 0; j < NW; ++j) acc += zw[j] * fac[i * NW + j];
+    xn[i] += acc;
+    if (!isfinite(xn[i])) finite = 0;
+  }
+  if (!finite) return 1;
+  for (int i = 0; i < NX; ++i) x[i] = xn[i];
+  for (int a = 0; a < NU; ++a) D(U)[r * NU + a] = applied[a];
+  return 0;
+}
+
+/* phase progress due, insertion complete, or a stall: the trial's Python logic is needed */
+static int event_due(void** P, int64_t r, double t) {
+  const double* par = D(PAR);
+  const double* pos = D(X) + r * NX + RP;
+  const double* ref = D(REF) + r * 3;
+  double dx = pos[0] - ref[0], dy = pos[1] - ref[1], dz = pos[2] - ref[2];
+  if (sqrt(dx * dx + dy * dy + dz * dz) <= D(TOL)[r]) return 1;
+  if (par[Q_insertion] != 0.0 && !isfinite(D(SUCC)[r])) {
+    double tip0 = pos[0] - par[Q_p_bh0] + par[Q_tool0], tip1 = pos[1] - par[Q_p_bh1] + par[Q_tool1];
+    double tip2 = pos[2] - par[Q_p_bh2] + par[Q_tool2];
+    if (par[Q_mouth2] - tip2 >= par[Q_insertion_depth] && hypot(tip0 - par[Q_mouth0], tip1 - par[Q_mouth1]) <= par[Q_insertion_lateral])
+      return 1;
+  }
+  return t - D(PROG)[r] >= par[Q_stall_time];
+}
+
+static int run_row(ws_t* s, void** P, int64_t r) {
+  const double* par = D(PAR);
+  const double dt = par[Q_dt];
+  const int64_t dec = (int64_t)par[Q_decimation];
+  for (;;) {
+    int64_t ks = I(KS)[r];
+    double tl = (double)ks * dt;
+    if (ks % dec == 0) write_row(s, P, r, tl);
+    double succ = D(SUCC)[r];
+    if ((isfinite(succ) && tl >= succ + par[Q_success_hold] - 1e-9) || ks >= I(LIMIT)[r]) return @FINISHED@;
+    if (numeric_step(s, P, r, tl)) return @NONFINITE@;
+    I(KS)[r] = ks + 1;
+    if (event_due(P, r, (double)(ks + 1) * dt)) return @EVENT@;
+    if (ks + 1 >= I(NEXT)[r]) return @BOUNDARY@;
+  }
+}
+
+int @STEM@_advance(int n, const int64_t* rows, void** P) {
+  casadi_int sz_arg, sz_res, sz_iw, sz_w, iw_max = 1, w_max = 1;
+  @WORK@
+  ws_t s;
+  s.iw = (casadi_int*)malloc(sizeof(casadi_int) * iw_max);
+  s.w = (casadi_real*)malloc(sizeof(casadi_real) * w_max);
+  if (!s.iw || !s.w) { free(s.iw); free(s.w); return -1; }
+  for (int q = 0; q < n; ++q) I(STATUS)[rows[q]] = run_row(&s, P, rows[q]);
+  free(s.iw); free(s.w);
+  return 0;
+}
+"""
+
+
+class FusedTrials:
+    """The batched engine's per-trial loop as one compiled C function (``advance``): each listed
+    row (a trial) steps — sensor row, finish test, numeric step, task-event test — until it
+    finishes, has a task event, or reaches its ``NEXT`` step (where the per-trial Python runs),
+    and leaves a ``STATUS`` code. The model's ``f_discrete`` and ``f_outputs`` and the
+    observation's ``h`` and ``r_diag`` are CasADi's generated C in the same library. The arrays are
+    named by :data:`FUSED_ARRAYS` (C-contiguous, one row per slot; int64 / uint64 for counters)."""
+
+    def __init__(self, model, observation, dims: dict[str, int]) -> None:
+        fns = [model.f_discrete, model.f_outputs, observation.h, observation.r_diag]
+        stem = "fused_" + "_".join(f.name() for f in fns)
+        defines = "".join(f"#define {k} {int(v)}\n" for k, v in sorted(dims.items()))
+        work = "\n  ".join(f"{f.name()}_work(&sz_arg, &sz_res, &sz_iw, &sz_w); if (sz_iw + 1 > iw_max) iw_max = sz_iw + 1; "
+                           f"if (sz_w + 1 > w_max) w_max = sz_w + 1;" for f in fns)
+        src = (_KERNEL.replace("@STEM@", stem).replace("@ENUM@", ", ".join(FUSED_ARRAYS))
+               .replace("@PENUM@", ", ".join("Q_" + q for q in FUSED_PARAMS)).replace("@WORK@", work)
+               .replace("@F_STEP@", fns[0].name()).replace("@F_OUT@", fns[1].name())
+               .replace("@F_H@", fns[2].name()).replace("@F_R@", fns[3].name())
+               .replace("@FINISHED@", str(STATUS_FINISHED)).replace("@NONFINITE@", str(STATUS_NONFINITE))
+               .replace("@EVENT@", str(STATUS_EVENT)).replace("@BOUNDARY@", str(STATUS_BOUNDARY)))
+        src = src.replace('#include "' + stem + '.h"\n', '#include "' + stem + '.h"\n' + defines, 1)
+        self._fn = None
+        try:
+            lib_path = compile_library(fns, stem, header=True, extra_sources={"fused.c": src},
+                                       flags=("-O2", "-shared", "-fPIC"))
+        except (OSError, RuntimeError, subprocess.SubprocessError):
+            lib_path = None
+        if lib_path is not None:
+            lib = _LIBS.get(str(lib_path))
+            if lib is None:
+                lib = _LIBS[str(lib_path)] = ctypes.CDLL(str(lib_path))
+            fn = getattr(lib, f"{stem}_advance")
+            fn.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]
+            fn.restype = ctypes.c_int
+            self._fn = fn
+        self.compiled = self._fn is not None
+
+    def advance(self, rows: np.ndarray, table: np.ndarray) -> None:
+        """Step ``rows`` (int64 slot indices) with the arrays whose addresses ``table`` holds."""
+        rows = np.ascontiguousarray(rows, dtype=np.int64)
+        if self._fn(int(rows.size), rows.ctypes.data, table.ctypes.data) != 0:
+            raise MemoryError("the fused trial loop could not allocate its work arrays")

@@ -95,12 +95,14 @@ def _unpack(data: bytes, directory: Path) -> None:
         tar.extractall(directory, filter="data")
 
 
-def run_unit(unit: WorkUnit, context: Any) -> list[tuple[dict[str, Any], bytes]]:
-    """Worker side: run every trial of ``unit`` in a scratch directory; return (summary, packed
-    logs) per trial, in order."""
+def run_unit(unit: WorkUnit, context: Any, packed: bool = True) -> list[tuple[dict[str, Any], bytes | str]]:
+    """Worker side: run every trial of ``unit`` in a scratch directory; return (summary, logs)
+    per trial, in order: the logs packed as bytes (for a worker on another machine), or with
+    ``packed = False`` the path of the trial's scratch directory, left for the driver on the same
+    machine to copy into the study (:func:`store`) — no compression on either side."""
     from .trial import run_model_trial
 
-    out: list[tuple[dict[str, Any], bytes]] = []
+    out: list[tuple[dict[str, Any], bytes | str]] = []
     if unit.engine == "prepare":
         from .trial import prepare_trial
 
@@ -109,43 +111,51 @@ def run_unit(unit: WorkUnit, context: Any) -> list[tuple[dict[str, Any], bytes]]
         return out
     from .cache import scratch_root
 
-    with tempfile.TemporaryDirectory(prefix="teleonudge-trial-", dir=scratch_root()) as scratch:
+    scratch = tempfile.mkdtemp(prefix="teleonudge-trial-", dir=scratch_root())
+    try:
+        dirs = [Path(scratch) / f"t{i}" for i in range(unit.size)]
+        jobs = [dataclasses.replace(j, out=str(d)) for j, d in zip(unit.jobs, dirs)]
         if unit.engine == "batched":
             from .batch import run_batch
 
-            dirs = [Path(scratch) / f"t{i}" for i in range(unit.size)]
-            jobs = [dataclasses.replace(j, out=str(d)) for j, d in zip(unit.jobs, dirs)]
             summaries = run_batch(jobs, context)
-            for s, d in zip(summaries, dirs):
-                out.append((s, _pack(d)))
-            return out
-        if unit.engine == "plant":
+        elif unit.engine == "plant":
             from .plant_level import run_plant_trial
 
             ctx, duration = context
-            for i, job in enumerate(unit.jobs):
-                d = Path(scratch) / f"t{i}"
-                s = run_plant_trial(dataclasses.replace(job, out=str(d)), ctx, duration)
-                out.append((s, _pack(d)))
-            return out
-        if unit.engine != "exact":
+            summaries = [run_plant_trial(job, ctx, duration) for job in jobs]
+        elif unit.engine == "exact":
+            summaries = [run_model_trial(job, context) for job in jobs]
+        else:
             raise ParameterError(f"engine = {unit.engine!r} must be 'exact', 'batched' or 'plant'")
-        for i, job in enumerate(unit.jobs):
-            d = Path(scratch) / f"t{i}"
-            s = run_model_trial(dataclasses.replace(job, out=str(d)), context)
-            out.append((s, _pack(d)))
+        out = [(s, _pack(d) if packed else str(d)) for s, d in zip(summaries, dirs)]
+    except BaseException:
+        shutil.rmtree(scratch, ignore_errors=True)
+        raise
+    if packed:
+        shutil.rmtree(scratch, ignore_errors=True)
     return out
 
 
-def store(root: str | Path, job: Any, summary: dict[str, Any], packed: bytes) -> Path:
-    """Driver side: unpack a trial's logs into the study and write its result file atomically."""
+def store(root: str | Path, job: Any, summary: dict[str, Any], logs: bytes | str) -> Path:
+    """Driver side: put a trial's logs into the study (unpacked from bytes, or copied from the
+    worker's scratch directory, which is then removed) and write its result file atomically."""
     final = log_dir(root, job)
     partial = final.with_name(final.name + ".partial")
     for d in (partial, final):
         if d.exists():
             shutil.rmtree(d)
-    partial.mkdir(parents=True)
-    _unpack(packed, partial)
+    if isinstance(logs, (bytes, bytearray)):
+        partial.mkdir(parents=True)
+        _unpack(bytes(logs), partial)
+    else:
+        partial.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copytree(logs, partial)
+        shutil.rmtree(logs, ignore_errors=True)
+        try:
+            Path(logs).parent.rmdir()  # the unit's scratch directory, once its last trial is stored
+        except OSError:
+            pass
     os.replace(partial, final)
     res = result_path(root, job)
     res.parent.mkdir(parents=True, exist_ok=True)
@@ -199,8 +209,8 @@ def _units(jobs: Sequence[Any], engine: str, batch_size: int) -> list[WorkUnit]:
     return units
 
 
-def _unit_worker(unit: WorkUnit, context: Any) -> list[tuple[dict[str, Any], bytes]]:
-    return run_unit(unit, context)
+def _unit_worker(unit: WorkUnit, context: Any, packed: bool = True) -> list[tuple[dict[str, Any], bytes | str]]:
+    return run_unit(unit, context, packed)
 
 
 class LocalExecutor:
@@ -220,14 +230,15 @@ class LocalExecutor:
                   progress: Progress) -> None:
         if self.workers == 0:
             for u in units:
-                on_result(u, run_unit(u, context))
+                on_result(u, run_unit(u, context, packed=False))
                 progress.update(u.size)
             return
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")  # no inherited CasADi/BLAS state; the same start as on any OS
         with ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx) as pool:
-            futures = {pool.submit(_unit_worker, u, context): u for u in units}
+            # the workers share this machine's scratch directory: logs are handed over as paths
+            futures = {pool.submit(_unit_worker, u, context, False): u for u in units}
             try:
                 while futures:
                     finished, _ = wait(futures, return_when=FIRST_COMPLETED)

@@ -57,6 +57,7 @@ DISTANCE_BANDS = (0.005, 0.02, 0.06, 0.15)
 _BAND_EDGES = (0.01, 0.035, 0.1)
 _LINEAR_ROWS = ("handle_position", "robot_visual", "alignment_linear")
 _CUE_INDEX = {c: i for i, c in enumerate(INFO_CUES)}
+_INFO_SET = frozenset(INFO_CUES)
 
 
 class SteadyStateBelief:
@@ -281,6 +282,8 @@ class _Batch:
         self.trials: list[_ModelTrial | None] = [None] * C
         self.job_index = np.zeros(C, dtype=int)
         self.reanchors: list[list[np.ndarray]] = [[] for _ in range(C)]
+        self._keys: list[dict[str, Any]] = [{} for _ in range(C)]  # what each slot's arrays were last computed from
+        self._grid: dict[bytes, int] = {}
         self.results: list[dict[str, Any] | None] = [None] * len(self.jobs)
         self.next_job = 0
         self.wall_start: dict[int, float] = {}
@@ -340,6 +343,7 @@ class _Batch:
         self.CTR[slot] = 0
         self.LIMIT[slot] = int(math.floor(tr.job.spec.time_limit / self.dt + 1e-9))
         self.reanchors[slot] = []
+        self._keys[slot] = {}
         tr.participant.reanchor = self.reanchors[slot].append  # applied to the batch arrays
         tr._belief_std = (lambda j=slot: float(self.BSTD[j]))  # the steady-state belief's std
         tr._start_mark()
@@ -357,17 +361,29 @@ class _Batch:
         mdl = self.model
         goal = p.goal()
         th_int = mdl.theta(p.perceived, goal)
-        x_ref, u_ref, kp = p.follower._reference(p.phase, th_int)
-        self.TH_INT[i], self.XREF[i], self.UREF[i], self.KP[i] = th_int, x_ref, u_ref, kp
+        key_int = (p.phase, th_int.tobytes())
+        if self._keys[i].get("int") != key_int:  # the participant's law and gain-grid point
+            x_ref, u_ref, kp = p.follower._reference(p.phase, th_int)
+            self.TH_INT[i], self.XREF[i], self.UREF[i], self.KP[i] = th_int, x_ref, u_ref, kp
+            g = self._grid.get(key_int[1][:32])  # the grid point depends on the assist entries only
+            if g is None:
+                g = self._grid[key_int[1][:32]] = tr.gains.grid_index(th_int)
+            self.G[i] = g
+            self._keys[i]["int"] = key_int
         self.TH_OBS[i] = mdl.theta(tr.assist, goal)
-        self.TH_DYN[i] = tr._theta_dynamics()
-        self.FAC[i] = self._factor(self.TH_DYN[i])
-        self.G[i] = tr.gains.grid_index(th_int)
+        th_dyn = tr._theta_dynamics()
+        if not np.array_equal(th_dyn, self.TH_DYN[i]) or "dyn" not in self._keys[i]:
+            self.TH_DYN[i] = th_dyn
+            self.FAC[i] = self._factor(th_dyn)
+            self._keys[i]["dyn"] = True
         spec = p.truth.phases.phases[p.truth.index]
         self.REF[i] = p.truth.reference(spec.name, p.targets)[:3]
         self.TOL[i] = spec.tolerance
         self._refresh_cues(i)
-        self.PHI[i] = ObservationModel.phi(tuple((tr.shown | self.mode.indicator_cues) & set(INFO_CUES)))
+        shown = (tr.shown | self.mode.indicator_cues) & _INFO_SET
+        if self._keys[i].get("phi") != shown:
+            self.PHI[i] = ObservationModel.phi(tuple(shown))
+            self._keys[i]["phi"] = shown
         self.SLOW[i] = p._slow_until
         self.PROG[i] = tr._progress_at
         self.SUCC[i] = np.nan if tr.success_at is None else tr.success_at
@@ -379,11 +395,15 @@ class _Batch:
         noticed = p.noticed | p._indicators_seen
         self.ALIGN[i] = Cue.alignment_linear in noticed
         self.DCUE[i] = Cue.distance in noticed
+        key = (int(self.G[i]), bool(self.ALIGN[i]))
+        if self._keys[i].get("regime") == key:
+            return
         si = self.belief.seen_idx
         for band in range(len(DISTANCE_BANDS)):  # the regime's gains for each distance band
-            k_gain, p_post, alpha, std = self.belief.regime(int(self.G[i]), bool(self.ALIGN[i]), band)
+            k_gain, p_post, alpha, std = self.belief.regime(key[0], key[1], band)
             self.KB[i, band], self.PS[i, band] = k_gain, p_post[si, :]
             self.ALPHA[i, band], self.STD[i, band] = alpha, std
+        self._keys[i]["regime"] = key
 
     def _sync_out(self, i: int) -> None:
         tr = self.trials[i]

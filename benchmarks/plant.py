@@ -168,7 +168,7 @@ def component_costs(duration: float, out: str) -> dict[str, Any]:
 
         setattr(obj, name, w)
 
-    for name in ("_state_step", "_head_step", "_coordinate", "_decide", "_drain_logs", "operator_observation"):
+    for name in ("_state_step", "_coordinate", "_decide", "_drain_logs", "operator_observation"):
         wrap(rt, name, name.lstrip("_"))
     wrap(rt.core, "advance", "loop_and_physics")
     wrap(rt.operator, "act", "operator_act")

@@ -395,3 +395,217 @@ def _finite_time(t: Any) -> float:
     if not math.isfinite(x):
         raise HeadInputError(f"time t = {x} is not finite")
     return x
+
+
+# --------------------------------------------------------------------------------------------
+# the same controller as a compiled kernel (the lockstep runtime's fused loop)
+# --------------------------------------------------------------------------------------------
+
+from ._jit import njit  # noqa: E402
+
+#: packed parameters (:func:`pack_params`)
+(HP_PITCH_OFFSET, HP_PAN_LO, HP_PAN_HI, HP_TILT_LO, HP_TILT_HI, HP_MAX_DT, HP_VMAX0, HP_VMAX1, HP_TAU_F, HP_K0, HP_K1,
+ HP_KF0, HP_KF1, HP_ES0, HP_ES1, HP_I0, HP_I1, HP_ZETA, HP_LIM0, HP_LIM1) = range(20)
+N_HP = 20
+#: kernel state (:func:`new_state`): started, reference, goal (valid flag, pan, tilt), previous
+#: angle, filtered velocity, previous time, held flag, held samples, fault (0 ok, 1 NaN angle,
+#: 2 time not increasing), the loop tick of the last step (-1: none; the runtime's bookkeeping)
+(HS_STARTED, HS_REF0, HS_REF1, HS_GOAL_SET, HS_GOAL0, HS_GOAL1, HS_PREV0, HS_PREV1, HS_QD0, HS_QD1, HS_T_PREV, HS_HELD,
+ HS_HELD_SAMPLES, HS_FAULT, HS_DONE_TICK) = range(15)
+N_HS = 15
+#: kernel output (= LoopRecorder.head_cmd): qdot (2) | q_ref (2) | q_goal (2) | torque (2) |
+#: stiffness (2) | hmd yaw, pitch (2) | held; then damping (2)
+N_HOUT = 15
+
+
+def pack_params(params: HeadParams) -> np.ndarray:
+    """The parameters :func:`head_tick` reads, as one float array (N_HP,)."""
+    p = params
+    out = np.empty(N_HP)
+    out[HP_PITCH_OFFSET] = p.pitch_offset
+    out[HP_PAN_LO], out[HP_PAN_HI] = p.pan_limits
+    out[HP_TILT_LO], out[HP_TILT_HI] = p.tilt_limits
+    out[HP_MAX_DT] = p.max_dt
+    out[HP_VMAX0], out[HP_VMAX1] = p.max_velocity
+    out[HP_TAU_F] = 1.0 / (2.0 * math.pi * p.velocity_cutoff_hz)  # [s], as HeadController._alpha_tau
+    out[HP_K0], out[HP_K1] = p.stiffness
+    out[HP_KF0], out[HP_KF1] = p.stiffness_far
+    out[HP_ES0], out[HP_ES1] = p.soft_error
+    out[HP_I0], out[HP_I1] = p.inertia
+    out[HP_ZETA] = p.damping_ratio
+    out[HP_LIM0], out[HP_LIM1] = p.torque_limit
+    return out
+
+
+def new_state() -> np.ndarray:
+    """A fresh kernel state (not started, no goal)."""
+    hs = np.zeros(N_HS)
+    hs[HS_DONE_TICK] = -1.0
+    return hs
+
+
+@njit
+def _pymax(a, b):  # pragma: no cover - compiled
+    """Python's ``max(a, b)`` (the first unless the second is larger: signed zeros as Python)."""
+    return b if b > a else a
+
+
+@njit
+def _pymin(a, b):  # pragma: no cover - compiled
+    return b if b < a else a
+
+
+@njit
+def _split(a):  # pragma: no cover - compiled
+    t = 134217729.0 * a  # 2**27 + 1 (Dekker)
+    hi = t - (t - a)
+    return hi, a - hi
+
+
+@njit
+def py_hypot(x, y):  # pragma: no cover - compiled
+    """CPython's ``math.hypot(x, y)`` bit for bit (its vector_norm: lossless scaling and
+    squaring, compensated sums, one differential correction) — libm's hypot differs from it in
+    the last bit for ~0.2 % of arguments."""
+    x = abs(x)
+    y = abs(y)
+    if x != x or y != y:
+        if x == np.inf or y == np.inf:
+            return np.inf
+        return np.nan
+    mx = _pymax(x, y)
+    if mx == np.inf:
+        return mx
+    if mx == 0.0:
+        return mx
+    _, e = math.frexp(mx)
+    if e < -1023:  # pragma: no cover - subnormal maxima (CPython rescales by DBL_MIN first)
+        dmin = 2.2250738585072014e-308
+        return dmin * py_hypot(x / dmin, y / dmin)
+    scale = math.ldexp(1.0, -e)
+    csum, frac1, frac2 = 1.0, 0.0, 0.0
+    for v in (x, y):
+        v = v * scale
+        p = v * v  # dl_mul: exact product p + lo
+        vh, vl = _split(v)
+        lo = ((vh * vh - p) + 2.0 * vh * vl) + vl * vl
+        s = csum + p  # dl_fast_sum
+        slo = (csum - s) + p
+        csum = s
+        frac1 += lo
+        frac2 += slo
+    h = math.sqrt(csum - 1.0 + (frac1 + frac2))
+    p = -h * h
+    hh, hl = _split(-h)
+    h2, h2l = _split(h)
+    lo = ((hh * h2 - p) + hh * h2l + hl * h2) + hl * h2l
+    s = csum + p
+    slo = (csum - s) + p
+    csum = s
+    frac1 += lo
+    frac2 += slo
+    x = csum - 1.0 + (frac1 + frac2)
+    h += x / (2.0 * h)
+    return h / scale
+
+
+@njit
+def _stiffness1c(k0, kf, es, e):  # pragma: no cover - compiled
+    a = abs(e)
+    if a <= es:
+        return k0
+    return (k0 * es + kf * (a - es)) / a
+
+
+@njit
+def head_tick(hp, hs, q0, q1, hmd_yaw, hmd_pitch, t, out):  # pragma: no cover - compiled
+    """:meth:`HeadController.set_reference` (``hmd_yaw``, ``hmd_pitch`` [rad]) then
+    :meth:`HeadController.update` (angles ``q0``, ``q1`` [rad] at ``t`` [s]) on the packed
+    parameters ``hp`` and state ``hs`` — the same operations in the same order, bit for bit.
+    Writes ``out`` (N_HOUT: qdot, q_ref, q_goal, torque, stiffness, hmd, held, damping) and
+    returns True; a NaN/inf angle sets ``hs[HS_FAULT]`` and returns False (nothing applied)."""
+    # set_reference
+    if math.isfinite(hmd_yaw) and math.isfinite(hmd_pitch):
+        pan = math.atan2(math.sin(hmd_yaw), math.cos(hmd_yaw))
+        tilt = hmd_pitch + hp[HP_PITCH_OFFSET]
+        hs[HS_GOAL0] = _pymin(_pymax(pan, hp[HP_PAN_LO]), hp[HP_PAN_HI])
+        hs[HS_GOAL1] = _pymin(_pymax(tilt, hp[HP_TILT_LO]), hp[HP_TILT_HI])
+        hs[HS_GOAL_SET] = 1.0
+        hs[HS_HELD] = 0.0
+    else:
+        hs[HS_HELD] = 1.0
+        hs[HS_HELD_SAMPLES] += 1.0
+    # update
+    if not (math.isfinite(q0) and math.isfinite(q1)):
+        hs[HS_FAULT] = 1.0
+        return False
+    if hs[HS_STARTED] == 0.0:  # reset(q, t)
+        hs[HS_REF0] = _pymin(_pymax(q0, hp[HP_PAN_LO]), hp[HP_PAN_HI])
+        hs[HS_REF1] = _pymin(_pymax(q1, hp[HP_TILT_LO]), hp[HP_TILT_HI])
+        if hs[HS_GOAL_SET] == 0.0:
+            hs[HS_GOAL0], hs[HS_GOAL1] = hs[HS_REF0], hs[HS_REF1]
+            hs[HS_GOAL_SET] = 1.0
+        hs[HS_QD0] = 0.0
+        hs[HS_QD1] = 0.0
+        hs[HS_STARTED] = 1.0
+    else:
+        dt = t - hs[HS_T_PREV]
+        if dt <= 0.0:
+            hs[HS_FAULT] = 2.0
+            return False
+        if dt > hp[HP_MAX_DT]:
+            hs[HS_QD0] = 0.0
+            hs[HS_QD1] = 0.0
+        else:
+            alpha = dt / (dt + hp[HP_TAU_F])
+            v0, v1 = hs[HS_QD0], hs[HS_QD1]
+            hs[HS_QD0] = v0 + alpha * ((q0 - hs[HS_PREV0]) / dt - v0)
+            hs[HS_QD1] = v1 + alpha * ((q1 - hs[HS_PREV1]) / dt - v1)
+        # _plan
+        r0, r1 = hs[HS_REF0], hs[HS_REF1]
+        g0, g1 = hs[HS_GOAL0], hs[HS_GOAL1]  # the goal is set: by the HMD or at reset
+        dtp = _pymin(dt, hp[HP_MAX_DT])
+        d0, d1 = g0 - r0, g1 - r1
+        scale = 1.0
+        reach0, reach1 = hp[HP_VMAX0] * dtp, hp[HP_VMAX1] * dtp
+        if abs(d0) > reach0:
+            scale = reach0 / abs(d0)
+        if abs(d1) > reach1:
+            scale = _pymin(scale, reach1 / abs(d1))
+        hs[HS_REF0] = _pymin(_pymax(r0 + scale * d0, hp[HP_PAN_LO]), hp[HP_PAN_HI])
+        hs[HS_REF1] = _pymin(_pymax(r1 + scale * d1, hp[HP_TILT_LO]), hp[HP_TILT_HI])
+    hs[HS_PREV0] = q0
+    hs[HS_PREV1] = q1
+    hs[HS_T_PREV] = t
+    # _law
+    r0, r1 = hs[HS_REF0], hs[HS_REF1]
+    v0, v1 = hs[HS_QD0], hs[HS_QD1]
+    e0, e1 = r0 - q0, r1 - q1
+    ka = _stiffness1c(hp[HP_K0], hp[HP_KF0], hp[HP_ES0], e0)
+    kb = _stiffness1c(hp[HP_K1], hp[HP_KF1], hp[HP_ES1], e1)
+    z = hp[HP_ZETA]
+    da = 2.0 * z * math.sqrt(ka * hp[HP_I0])
+    db = 2.0 * z * math.sqrt(kb * hp[HP_I1])
+    lim0, lim1 = hp[HP_LIM0], hp[HP_LIM1]
+    ta = _pymin(_pymax(ka * e0 - da * v0, -lim0), lim0)
+    tb = _pymin(_pymax(kb * e1 - db * v1, -lim1), lim1)
+    out[0], out[1] = v0, v1
+    out[2], out[3] = r0, r1
+    out[4], out[5] = hs[HS_GOAL0], hs[HS_GOAL1]
+    out[6], out[7] = ta, tb
+    out[8], out[9] = ka, kb
+    out[10], out[11] = hmd_yaw, hmd_pitch
+    out[12] = hs[HS_HELD]
+    out[13], out[14] = da, db
+    return True
+
+
+@njit
+def look_at_tool(site_xpos, site_xmat, site, tool_offset, cam):  # pragma: no cover - compiled
+    """The simulated HMD of the lockstep runtime: (yaw, pitch) [rad] from the head camera
+    ``cam`` (3,) to the tool point ``tool_offset`` [m] along the TCP z axis (pitch > 0 looks
+    up), as the runtime computed it in Python (same operations; CPython's hypot)."""
+    dx = site_xpos[site, 0] + tool_offset * site_xmat[site, 2] - cam[0]
+    dy = site_xpos[site, 1] + tool_offset * site_xmat[site, 5] - cam[1]
+    dz = site_xpos[site, 2] + tool_offset * site_xmat[site, 8] - cam[2]
+    return math.atan2(dy, dx), math.atan2(dz, py_hypot(dx, dy))

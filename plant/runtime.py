@@ -11,8 +11,9 @@ arm + haptic + device  1 kHz          :class:`~teleonudge.plant.teleop.TeleopCor
 sensor logs            200 Hz         rows captured inside the compiled loop
                                       (:class:`~teleonudge.plant.teleop.LoopRecorder`), written
                                       in blocks every ``log_drain_interval``
-head control, HMD      200 Hz         head control (pure Python, torque held for 5 ms: the
-                                      pan-tilt loop is ~9 Hz)
+head control, HMD      200 Hz         inside the compiled loop (:func:`~teleonudge.plant.head.head_tick`,
+                                      the HeadController law bit for bit; torque held for 5 ms:
+                                      the pan-tilt loop is ~9 Hz)
 state machines         100 Hz         supervisor + operator/avatar/haptic device machines,
                                       scripted protocol events (:attr:`TrialSpec.events`)
 operator               1/period       follower: its model dt (``[follower] dt``); scripted: 100 Hz
@@ -21,8 +22,9 @@ distribution                          distribution (parameters, cues, target to 
 decisions              f_nudge        TaskSnapshot -> nudge manager -> recommender
 =====================  =============  ========================================================
 
-Python runs only at the ticks where one of these is due (the greatest common divisor of their
-periods); the compiled loop runs the ticks in between in one call.
+Python runs only at the ticks where one of the Python tasks (state machines, operator,
+coordination, decisions, log drain) is due (the greatest common divisor of their periods); the
+compiled loop runs the ticks in between in one call, the head at its own ticks among them.
 
 The trial protocol: start -> standby -> handshake (avatar holds its start pose, the device
 centres its handle) -> awaiting_engagement -> engage -> engaged; the task ends ``success_hold``
@@ -69,6 +71,7 @@ from .coordinator import CoordinatorConfig, TaskCoordinator
 from .device import D_P, D_Q, D_V, D_W, DeviceConfig
 from .haptic import HapticConfig, HapticGains
 from .nudge import NudgeConfig, NudgeManager
+from .head import HS_DONE_TICK
 from .operators import ClutchHabit, FollowerDriver, OperatorObservation, ScriptedOperator, ScriptedPath, operator_model_params, plant_phases
 from .teleop import (
     A_EFFORT,
@@ -307,8 +310,6 @@ class LockstepRuntime:
         # damping from the simulated head's own joint-side inertia; bounds checked against its joints
         head = HeadParams.from_config()
         self.head = HeadController(fit_to_joints(head, *self.plant.head_joint_model()) if self.scene.head_qadr.size else head)
-        self._head_cmd: Any = None
-        self._hmd = (0.0, 0.0)
         # coordination and nudging
         self.logs: Any = None
         if spec.out is not None:
@@ -344,6 +345,14 @@ class LockstepRuntime:
         self._head_act = (int(ha[0]), int(ha[1])) if len(ha) == 2 else None
         self._grip_open = float(self.robot.gripper.max_width)
         self._m = m
+        # the head controller runs inside the compiled loop (plant/head.py head_tick: the
+        # HeadController's law bit for bit), at the start of every head tick
+        self._head_on = self._head_qadr is not None and self._cam_xpos is not None and self._head_act is not None
+        if self._head_on:
+            from .head import pack_params
+
+            self.core.attach_head(self.div_head, pack_params(self.head.params), self._head_qadr, self._head_act, self._cam_xpos,
+                                  self.tool_offset)
         # bookkeeping
         self.tick = 0
         self.engaged_at: float | None = None
@@ -595,8 +604,20 @@ class LockstepRuntime:
         if self.logs:
             self.logs.recommender.note(self.time, "resumed: mapping re-anchored" if resume else "engaged: mapping anchored, wrench estimate tared")
 
-    def _finished(self) -> bool:
-        return self.success_at is not None and self.time >= self.success_at + self.config.success_hold
+    def _finished(self, t: float | None = None) -> bool:
+        """The task succeeded ``success_hold`` before ``t`` [s] (default: now)."""
+        return self.success_at is not None and (self.time if t is None else t) >= self.success_at + self.config.success_hold
+
+    def _end_reason(self, tick: int) -> str | None:
+        """Why the trial ends at ``tick`` (the Python-side state as it is now), or None."""
+        if self._finished(tick * self.dt) and (not self.config.home_after_trial or self.homed_at is not None
+                                               or (self._home_requested and self.supervisor.state is self._GlobalState.standby)):
+            return "success"
+        if getattr(self.operator, "done", False) and self.spec.target_override is not None:
+            return "operator done"
+        if self.pick_and_place and self.coordinator.state.end_reason and self.success_at is None:
+            return self.coordinator.state.end_reason  # every remaining part lost (or blocked by a lost one)
+        return None
 
     # -- coordination, nudging ---------------------------------------------------------------------------
     def _phase(self) -> str:
@@ -735,30 +756,6 @@ class LockstepRuntime:
             self.core.set_clutch(pressed)
 
     # -- head and logs ---------------------------------------------------------------------------------
-    def _head_step(self) -> None:
-        hq = self._head_qadr
-        if hq is None or self._cam_xpos is None:
-            return
-        qp = self._qpos
-        q = (float(qp[hq[0]]), float(qp[hq[1]]))
-        cam = self._cam_xpos
-        p, R, o = self._site_xpos, self._site_xmat, self.tool_offset
-        dx = p[0] + o * R[2] - cam[0]
-        dy = p[1] + o * R[5] - cam[1]
-        dz = p[2] + o * R[8] - cam[2]
-        yaw = math.atan2(dy, dx)
-        pitch = math.atan2(dz, math.hypot(dx, dy))  # positive looks up
-        self.head.set_reference(yaw, pitch)
-        cmd = self.head.update(q, self.time)
-        self._head_cmd = cmd
-        self._hmd = (yaw, pitch)
-        tau = cmd.torque
-        ctrl, act = self._ctrl, self._head_act
-        ctrl[act[0]] = tau[0]
-        ctrl[act[1]] = tau[1]
-        if self.fast_logs:
-            self.recorder.set_head(cmd.qdot, cmd.q_ref, cmd.q_goal, cmd.torque, cmd.stiffness, self._hmd, cmd.reference_held)
-
     def _log_rows(self) -> None:
         """The sensor-log rows of this tick from Python (the reference path; the compiled loop
         captures the same rows when ``fast_logs`` is on)."""
@@ -772,10 +769,10 @@ class LockstepRuntime:
         arm = [gs, self.devices[D.avatar].state.code, *q, *dq, *c.tau, *c.tau_ext, *c.ee[0:3], *c.ee[3:7], *c.ee[7:13],
                *c.wext, *c.ref[0:3], *c.ref[3:7], self.plant.gripper_width(), grasped]
         self.logs.arm.write_values(t, arm)
-        hc = self._head_cmd
-        if hc is not None:
-            head = [gs, self.devices[D.avatar].state.code, *self.plant.head_joint_positions(), *hc.qdot, *hc.q_ref, *hc.q_goal,
-                    *hc.torque, *hc.stiffness, *self._hmd, 1 if hc.reference_held else 0]
+        if self._head_on and self.core.head_state[HS_DONE_TICK] >= 0.0:  # the loop's head command in force
+            hc = self.core.head_out
+            head = [gs, self.devices[D.avatar].state.code, *self.plant.head_joint_positions(), *hc[0:10].tolist(),
+                    *hc[10:12].tolist(), int(hc[12])]
             self.logs.head.write_values(t, head)
         h = c.handle
         hap = [gs, self.devices[D.haptic].state.code, *h[D_P:D_P + 3], *h[D_Q:D_Q + 4], *h[D_V:D_V + 3], *h[D_W:D_W + 3],
@@ -820,10 +817,7 @@ class LockstepRuntime:
         spec = self.spec
         fast = self.fast_logs
         slow_logs = self.logs is not None and not fast
-        head = self._head_qadr is not None and self._cam_xpos is not None
-        divs = [self.div_state, self.div_coord, self.div_decide, self.div_operator]
-        if head:
-            divs.append(self.div_head)
+        divs = [self.div_state, self.div_coord, self.div_decide, self.div_operator]  # the head runs in the loop
         if slow_logs or spec.video:
             divs.append(self.div_log)
         if fast:
@@ -831,7 +825,12 @@ class LockstepRuntime:
         step = 0
         for dv in divs:
             step = math.gcd(step, dv)
-        div_state, div_head, div_coord, div_decide, div_op = self.div_state, self.div_head, self.div_coord, self.div_decide, self.div_operator
+        # the end of the trial is checked every `check` ticks (also at the head's ticks, which
+        # run inside the loop): nothing the end condition reads changes inside the loop, so the
+        # boundaries within a chunk are checked before it runs and the chunk stops at the first
+        # that ends the trial
+        check = math.gcd(step, self.div_head) if self._head_on else step
+        div_state, div_coord, div_decide, div_op = self.div_state, self.div_coord, self.div_decide, self.div_operator
         div_log, div_drain = self.div_log, self.div_drain
         core = self.core
         stop_when_done = spec.stop_when_done
@@ -839,8 +838,6 @@ class LockstepRuntime:
             k = self.tick
             if k % div_state == 0:
                 self._state_step()
-            if head and k % div_head == 0:
-                self._head_step()
             if k % div_coord == 0:
                 self._coordinate()
             if k % div_decide == 0:
@@ -851,20 +848,24 @@ class LockstepRuntime:
                 self._drain_logs()
             if k % div_log == 0:
                 if slow_logs:
+                    core.head_step()  # this tick's head command first, as the loop would (once per tick)
                     self._log_rows()
                 if spec.video:
                     self._video_frame()
-            steps = min(step - (k % step), until_tick - k)
-            core.advance(steps)
-            self.tick += steps
+            end = min(k + step - (k % step), until_tick)
+            if stop_when_done and check < step:
+                b = k + check - (k % check)
+                while b < end:
+                    if self._end_reason(b) is not None:
+                        end = b
+                        break
+                    b += check
+            core.advance(end - k)
+            self.tick = end
             if stop_when_done:
-                if self._finished() and (not self.config.home_after_trial or self.homed_at is not None
-                                         or (self._home_requested and self.supervisor.state is self._GlobalState.standby)):
-                    return "success"
-                if getattr(self.operator, "done", False) and spec.target_override is not None:
-                    return "operator done"
-                if self.pick_and_place and self.coordinator.state.end_reason and self.success_at is None:
-                    return self.coordinator.state.end_reason  # every remaining part lost (or blocked by a lost one)
+                reason = self._end_reason(end)
+                if reason is not None:
+                    return reason
         return None
 
     def run(self) -> dict[str, Any]:

@@ -45,6 +45,7 @@ from .arm_control import (
     quat_from_matrix,
 )
 from .device import D_P, D_Q, D_STATE, D_V, D_W, DeviceConfig, device_step
+from .head import HS_DONE_TICK, HS_FAULT, N_HOUT, head_tick, look_at_tool, new_state
 from .haptic import (
     HapticGains,
     clamp_to_box,
@@ -351,6 +352,31 @@ def accumulate_tick(ctl, op, wext, dt, acc):  # pragma: no cover - compiled
             acc[A_MAX_CONTACT] = f
 
 
+@njit
+def head_loop_step(qpos, ctrl, site_xpos, site_xmat, site, counters, dt, head_i, head_qadr, head_act, cam, tool_offset,
+                   hp, hs, hout, head_cmd, ints):  # pragma: no cover - compiled
+    """The pan-tilt head at a head tick (``head_i = [ticks per head step, 0]``; 0 ticks: no
+    head): the simulated HMD looks at the tool point, :func:`~teleonudge.plant.head.head_tick`,
+    torques into ``ctrl``, the command into the recorder's ``head_cmd``. Runs once per head
+    tick (``hs[HS_DONE_TICK]``); call before the tick's ``mj_step1``. False on a head fault."""
+    div = head_i[0]
+    if div <= 0:
+        return True
+    k = counters[K_TICKS]
+    if k % div != 0 or hs[HS_DONE_TICK] == float(k):
+        return True
+    yaw, pitch = look_at_tool(site_xpos, site_xmat, site, tool_offset, cam)
+    if not head_tick(hp, hs, qpos[head_qadr[0]], qpos[head_qadr[1]], yaw, pitch, k * dt, hout):
+        return False
+    hs[HS_DONE_TICK] = float(k)
+    ctrl[head_act[0]] = hout[6]
+    ctrl[head_act[1]] = hout[7]
+    for i in range(N_HEAD_CMD):
+        head_cmd[i] = hout[i]
+    ints[RI_HEAD_VALID] = 1
+    return True
+
+
 # --------------------------------------------------------------------------------------------
 # fused stepping through libmujoco
 # --------------------------------------------------------------------------------------------
@@ -408,9 +434,13 @@ if _LIB is not None and COMPILED:
                         subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site, arm_gains, q0, k_null, d_null,
                         tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw, wext,
                         tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L,
-                        ints, arm_rows, hap_rows, head_rows, head_cmd, head_qadr, finger_qadr, acc):  # pragma: no cover
+                        ints, arm_rows, hap_rows, head_rows, head_cmd, head_qadr, finger_qadr, acc,
+                        head_i, head_act, cam, tool_offset, hp, hs, hout):  # pragma: no cover
         dt = ctl[C_DT]
         for _ in range(n):
+            if not head_loop_step(qpos, ctrl, site_xpos, site_xmat, site, counters, dt, head_i, head_qadr, head_act, cam,
+                                  tool_offset, hp, hs, hout, head_cmd, ints):
+                return False
             record_rows(qpos, qvel, qadr, vadr, ctl, tau, tau_ext, ee, wext, ref, handle, hap, counters,
                         ints, arm_rows, hap_rows, head_rows, head_cmd, head_qadr, finger_qadr)
             _mj_step1(mp, dp)
@@ -420,6 +450,7 @@ if _LIB is not None and COMPILED:
                         wext, tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L)
             _mj_step2(mp, dp)
             accumulate_tick(ctl, op, wext, dt, acc)
+        return True
 else:  # pragma: no cover
     _teleop_run = None
     _teleop_run_rec = None
@@ -556,6 +587,15 @@ class TeleopCore:
         self.grav = np.zeros(7)
         self.L = np.zeros((6, 6))
         self._views = plant.loop_views()
+        # the pan-tilt head, run by the loop at its own rate once attached (attach_head)
+        self.head_i = np.zeros(2, dtype=np.int64)
+        self.head_act = np.zeros(2, dtype=np.int64)
+        self.head_qadr = np.zeros(2, dtype=np.int64)
+        self.head_cam = np.zeros(3)
+        self.head_tool_offset = 0.0
+        self.head_params = np.zeros(1)
+        self.head_state = new_state()
+        self.head_out = np.zeros(N_HOUT)
         self.recorder: LoopRecorder | None = None
         # without a recorder the loop still runs the recording driver (accumulators only), so a
         # process compiles one fused function (compiling costs seconds and cannot be cached)
@@ -639,6 +679,50 @@ class TeleopCore:
             raise ParameterError("operator wrench must be 6 finite values (force N, torque N m)")
         self.op[:] = w
 
+    def attach_head(self, div: int, params: np.ndarray, qadr: Any, act: Any, cam_xpos: np.ndarray, tool_offset: float) -> None:
+        """Run the head controller (:func:`~teleonudge.plant.head.head_tick` on the packed
+        ``params`` of :func:`~teleonudge.plant.head.pack_params`) every ``div`` ticks inside the
+        loop, at the start of the tick: head joints at qpos ``qadr`` (2,), drives ``act`` (2,),
+        the HMD looking from ``cam_xpos`` (a (3,) view of the head camera's position) at the
+        point ``tool_offset`` [m] along the TCP z axis. Times are the core's tick count x dt."""
+        if div < 1:
+            raise ParameterError(f"head div = {div} must be >= 1 tick")
+        self.head_i[0] = int(div)
+        self.head_params = np.ascontiguousarray(params, dtype=float)
+        self.head_qadr = np.ascontiguousarray(qadr, dtype=np.int64).reshape(2)
+        self.head_act = np.ascontiguousarray(act, dtype=np.int64).reshape(2)
+        self.head_cam = cam_xpos
+        self.head_tool_offset = float(tool_offset)
+        self.head_state = new_state()
+
+    def head_step(self) -> None:
+        """The head step of the current tick now, if it is a head tick (once per tick: the loop
+        then skips it) — for a caller that reads the head command before the tick runs."""
+        v = self._views
+        rec = self.recorder if self.recorder is not None else self._recorder_or_idle()
+        ok = head_loop_step(v.qpos, v.ctrl, v.site_xpos, v.site_xmat, v.site, self.counters, float(self.ctl[C_DT]), self.head_i,
+                            self.head_qadr, self.head_act, self.head_cam, self.head_tool_offset, self.head_params,
+                            self.head_state, self.head_out, rec.head_cmd, rec.ints)
+        if not ok:
+            self._head_fault()
+
+    def _head_fault(self) -> None:
+        from .head import HeadInputError
+
+        k = int(self.counters[K_TICKS])
+        if int(self.head_state[HS_FAULT]) == 1:
+            raise HeadInputError(f"q (the head joint angles) at tick {k} is not finite (NaN or inf): head control stopped")
+        raise HeadInputError(f"head update time at tick {k} does not increase: head control stopped")
+
+    def _recorder_or_idle(self) -> LoopRecorder:
+        rec = self._idle_recorder
+        if rec is None:
+            rec = self._idle_recorder = LoopRecorder(0, 1, np.zeros(0, np.int64), np.zeros(2, np.int64))
+        return rec
+
+    def _head_args(self) -> tuple:
+        return (self.head_i, self.head_act, self.head_cam, self.head_tool_offset, self.head_params, self.head_state, self.head_out)
+
     # -- stepping -----------------------------------------------------------------------------
     def _args(self) -> tuple:
         v = self._views
@@ -667,25 +751,32 @@ class TeleopCore:
         rec = self.recorder
         if self.fused:
             if rec is None:
-                rec = self._idle_recorder
-                if rec is None:
-                    rec = self._idle_recorder = LoopRecorder(0, 1, np.zeros(0, np.int64), np.zeros(2, np.int64))
+                rec = self._recorder_or_idle()
             v = self._views
-            _teleop_run_rec(v.model_address, v.data_address, int(n), *self._args(), *self._rec_args(rec), rec.acc)
+            if not _teleop_run_rec(v.model_address, v.data_address, int(n), *self._args(), *self._rec_args(rec), rec.acc,
+                                   *self._head_args()):
+                self._head_fault()
         else:
             args = self._args()
             step1, step2 = self.plant.step1, self.plant.step2
+            v = self._views
+            hrec = rec if rec is not None else self._recorder_or_idle()
+            hargs = (v.qpos, v.ctrl, v.site_xpos, v.site_xmat, v.site, self.counters, float(self.ctl[C_DT]), self.head_i,
+                     self.head_qadr, *self._head_args()[1:], hrec.head_cmd, hrec.ints)
             if rec is None:
                 for _ in range(n):
+                    if not head_loop_step(*hargs):
+                        self._head_fault()
                     step1()
                     teleop_tick(*args)
                     step2()
             else:
-                v = self._views
                 rargs = (v.qpos, v.qvel, v.qadr, v.vadr, self.ctl, self.tau, self.tau_ext, self.ee, self.wext, self.ref,
                          self.handle, self.hap, self.counters, *self._rec_args(rec))
                 dt = float(self.ctl[C_DT])
                 for _ in range(n):
+                    if not head_loop_step(*hargs):
+                        self._head_fault()
                     record_rows(*rargs)
                     step1()
                     teleop_tick(*args)

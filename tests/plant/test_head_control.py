@@ -354,3 +354,48 @@ def test_controller_bounds_beyond_the_plant_are_refused():
         fit_to_joints(P, [0.17, 0.014], ranges, [4.0, 2.0])
     with pytest.raises(ParameterError, match=r"plant head inertia\[1\]"):
         fit_to_joints(P, [0.17, 0.0], ranges, [4.0, 4.0])
+
+
+def test_compiled_head_tick_is_the_controller_bit_for_bit():
+    """The lockstep loop's compiled kernel (head_tick, look_at_tool with CPython's hypot) against
+    HeadController + the runtime's Python HMD on random sequences: NaN HMD samples (held),
+    large goals (planner saturates), gaps beyond max_dt (velocity reset). Exact equality: the
+    kernel is meant to repeat the same float operations."""
+    import math as m
+
+    from teleonudge.plant.head import HS_FAULT, N_HOUT, head_tick, look_at_tool, new_state, pack_params, py_hypot
+
+    rng = np.random.default_rng(7)
+    for trial in range(20):
+        ctl = HeadController(P)
+        hp, hs, out = pack_params(P), new_state(), np.zeros(N_HOUT)
+        t = 0.0
+        q = rng.uniform(-0.5, 0.5, 2)
+        for _ in range(300):
+            t += 0.005 if rng.random() > 0.05 else 0.02  # occasional gap > max_dt
+            q = q + rng.normal(0.0, 0.01, 2)
+            site = rng.normal(0.0, 0.5, (1, 3))
+            R = rng.normal(0.0, 1.0, (1, 9))
+            cam = rng.normal(0.0, 0.5, 3)
+            o = float(rng.uniform(0.0, 0.2))
+            dx = site[0, 0] + o * R[0, 2] - cam[0]
+            dy = site[0, 1] + o * R[0, 5] - cam[1]
+            dz = site[0, 2] + o * R[0, 8] - cam[2]
+            yaw, pitch = m.atan2(dy, dx), m.atan2(dz, m.hypot(dx, dy))  # the runtime's former Python HMD
+            if rng.random() < 0.05:
+                yaw = float("nan")
+            assert look_at_tool(site, R, 0, o, cam) == (m.atan2(dy, dx), m.atan2(dz, m.hypot(dx, dy)))
+            ctl.set_reference(yaw, pitch)
+            cmd = ctl.update(q, t)
+            assert head_tick(hp, hs, float(q[0]), float(q[1]), yaw, pitch, t, out)
+            want = [*cmd.qdot, *cmd.q_ref, *cmd.q_goal, *cmd.torque, *cmd.stiffness, yaw, pitch, float(cmd.reference_held),
+                    *cmd.damping]
+            got = out.tolist()
+            assert all(a == b or (a != a and b != b) for a, b in zip(got, want)), (trial, got, want)
+        assert hs[HS_FAULT] == 0.0
+    # a NaN joint angle is a fault (the loop stops; the runtime raises HeadInputError)
+    assert not head_tick(hp, hs, float("nan"), 0.0, 0.0, 0.0, t + 0.005, out) and hs[HS_FAULT] == 1.0
+    # CPython's hypot, not libm's (they differ in the last bit for ~0.2 % of arguments)
+    xy = rng.standard_normal((20000, 2)) * 10.0 ** rng.integers(-6, 6, (20000, 2))
+    assert all(py_hypot(x, y) == m.hypot(x, y) for x, y in xy.tolist())
+    assert py_hypot(0.0, -0.0) == 0.0 and py_hypot(float("inf"), float("nan")) == float("inf")

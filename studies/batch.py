@@ -207,17 +207,19 @@ def _fused(model: Any, obs: ObservationModel, dims: dict[str, int], key: str) ->
     return _FUNCS[k] if _FUNCS[k].compiled else None
 
 
-def run_batch(jobs: list[TrialJob], context: StudyContext = StudyContext(), capacity: int = 256) -> list[dict[str, Any]]:
+def run_batch(jobs: list[TrialJob], context: StudyContext = StudyContext(), capacity: int = 256,
+              compiled: bool = True) -> list[dict[str, Any]]:
     """Run ``jobs`` (same task, peg and mode) through a batch of at most ``capacity`` trials at
     a time (a finished trial's slot is refilled from the queue); returns the summaries in the
     order of ``jobs``. Every trial draws its noise from its own seeded streams, so its result
-    does not depend on its batch companions (nor on the capacity)."""
+    does not depend on its batch companions (nor on the capacity). ``compiled = False`` steps the
+    trials with the numpy fallback (the same operations; used without a C compiler)."""
     if not jobs:
         return []
     key = {(j.spec.task, j.spec.peg, j.spec.mode) for j in jobs}
     if len(key) != 1:
         raise ParameterError(f"a batch needs one task, peg and mode; got {sorted(key)}")
-    return _Batch(jobs, context, capacity).run()
+    return _Batch(jobs, context, capacity, compiled).run()
 
 
 class _Batch:
@@ -228,7 +230,7 @@ class _Batch:
     per-trial Python runs: decisions, coordination, operator log), a task event or its end; the
     Python below handles those and calls the loop again. Trials never wait for each other."""
 
-    def __init__(self, jobs: list[TrialJob], context: StudyContext, capacity: int) -> None:
+    def __init__(self, jobs: list[TrialJob], context: StudyContext, capacity: int, compiled: bool = True) -> None:
         if capacity < 1:
             raise ParameterError(f"capacity must be >= 1, got {capacity}")
         self.jobs, self.context = list(jobs), context
@@ -315,7 +317,7 @@ class _Batch:
                 "ARM_W": _ARM_WIDTH, "HAP_W": _HAP_WIDTH}
         if len(si) != 3 or any(self.A[n].shape[1:] != (3,) for n in ("REF",)) or self.nu != 3:
             raise ParameterError("the batched engine needs a 3-D robot (n = 3)")
-        self.fused = _fused(self.model, obs, dims, self.obs_key)
+        self.fused = _fused(self.model, obs, dims, self.obs_key) if compiled else None
         self.table = np.array([self.A[n].ctypes.data for n in FUSED_ARRAYS], dtype=np.uint64)
 
     # -- admitting a trial into a slot ------------------------------------------------------------

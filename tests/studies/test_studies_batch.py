@@ -149,3 +149,34 @@ def test_batched_agrees_with_the_exact_engine(tmp_path):
             assert pb == pytest.approx(pe, rel=0.15)
         else:
             assert te / 2 < tb < 2 * te
+
+
+def _rows(path):
+    lines = path.read_text().splitlines()
+    return lines[0], np.array([[float(v) for v in ln.split(";")] for ln in lines[1:]])
+
+
+@pytest.mark.parametrize("task,mode,rec", [("insertion", "base", "none"), ("insertion", "full", "heuristic")])
+def test_fused_c_loop_equals_the_numpy_steps(tmp_path, task, mode, rec):
+    """The compiled per-trial loop (studies/compiled.py FusedTrials) and the numpy fallback are
+    two implementations of the same step: same events, rows and completion times; the logged
+    numbers (12 significant digits) differ by at most a unit in the last digit (measured 1e-10
+    at most), from round-off (the gain products are summed in another order)."""
+    if find_compiler() is None:
+        pytest.skip("no C compiler: only the numpy steps exist")
+    people = draw_participants(2, np.random.default_rng(5), mismatch=1.0)
+    jobs = [TrialJob(TrialSpec(p.participant_id, 1, task, mode, 180.0, 700 + i, peg="peg_medium"), p, rec, "")
+            for i, p in enumerate(people)]
+    out = {}
+    for name, compiled in (("c", True), ("np", False)):
+        js = [dataclasses.replace(j, out=str(tmp_path / name / str(i))) for i, j in enumerate(jobs)]
+        out[name] = run_batch(js, compiled=compiled)
+    for i in range(len(jobs)):
+        assert out["c"][i]["completion_time"] == out["np"][i]["completion_time"]
+        assert out["c"][i]["success"] == out["np"][i]["success"]
+        for name in ("arm.csv", "haptic.csv"):
+            hc, c = _rows(tmp_path / "c" / str(i) / name)
+            hn, n = _rows(tmp_path / "np" / str(i) / name)
+            assert hc == hn and c.shape == n.shape
+            assert np.array_equal(np.isnan(c), np.isnan(n))
+            assert np.nanmax(np.abs(c - n)) < 1e-9

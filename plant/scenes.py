@@ -14,6 +14,22 @@ at the mouth (``[receptacle] chamfer`` in configs/tasks/insertion.toml, :func:`a
 machined receptacles do: an offset within clearance + chamfer slides down the cone into the
 hole, a larger one lands on the flat top. Fixtures are static (welded to the world).
 
+**Receptacle holes are octagons** (``SceneOptions.receptacle_segments = 8``; the gearbox's
+seats, bores, holders and the peg racks keep ``ring_segments = 16``). Why: MuJoCo tests every
+box of the hole whose bounding box overlaps the peg's square one with the general convex
+collider (~1-2 us per pair, touching or not); with 16 segments ~37 wall, mouth and bevel boxes
+pass, and the peg in its hole cost ~106 us per 1 ms step against ~50 us in free space. The
+octagon's segments face the peg's box corners (segment k at 45 k degrees in the receptacle
+frame, the peg's frame has the receptacle's yaw), so ~4 boxes per ring pass: 81 us on the
+benchmark trajectory (benchmarks/plant.py, physics_us_per_step_contact). What it changes: the
+smallest gap is still the configured clearance c (every face's apothem is the hole radius, 0.5
+mm); a peg's axis can move c towards a face and c / cos(22.5 deg) = 1.082 c (0.54 mm) towards
+a corner (16-gon: 0.51 mm); the largest gap of the opening around a centred peg, at a corner,
+is (r + c) / cos(22.5 deg) - r: 0.95, 1.20, 1.45 mm for the small, medium and large peg (16-gon:
+0.61, 0.67, 0.73 mm). The bevel is an octagonal funnel of the same 45 degrees and 1.5 mm. The
+peg-physics tests (funnel, rim, wedging depth against the closed form) hold for all three pegs;
+tests/plant/test_scenes.py.
+
 **Grasping** is by friction only: the fingers' pads (condim 6, friction from configs/robot.toml
 ``[gripper]``) squeeze with up to ``force_limit``; no weld is used for any part.
 
@@ -97,7 +113,10 @@ _PART_RGBA = {
 class SceneOptions:
     """Scene-building options (not task data)."""
 
-    ring_segments: int = 16  # boxes per hole ring
+    ring_segments: int = 16  # boxes per hole ring (gearbox seats, bores, holders, racks)
+    # Boxes per ring of the insertion receptacle's holes (wall, mouth and bevel rings): an
+    # octagon by default, see "Receptacle holes" in the module docstring (cost and max gap).
+    receptacle_segments: int = 8
     gear_disc_segments: int = 8  # boxes of a gear's disc (its bore is also the hub's 16-gon)
     fixture_wall: float = 0.012  # [m] largest ring wall of a fixture hole
     layout_margin: float = 0.012  # [m] least gap between part footprints when randomising
@@ -109,7 +128,7 @@ class SceneOptions:
     driver_mass: float = 2.0  # [kg] driver carriage (~ the Panda hand's effective mass)
 
     def __post_init__(self) -> None:
-        for name in ("ring_segments", "gear_disc_segments"):
+        for name in ("ring_segments", "gear_disc_segments", "receptacle_segments"):
             if not 8 <= getattr(self, name) <= 64:
                 raise ParameterError(f"{name} = {getattr(self, name)} must be in [8, 64]")
         require_positive("fixture_wall", self.fixture_wall)
@@ -230,12 +249,17 @@ def add_block_with_holes(
     rgba: Sequence[float],
     options: SceneOptions,
     chamfer: float = 0.0,
+    segments: int | None = None,
 ) -> None:
     """A block (``size`` x, y, z; bottom centre at the body origin) with blind vertical holes
-    ``(x, y, radius)`` of ``depth`` from its top: a bottom slab, a ring per hole inside a
-    square of half-side ``s`` (limited by neighbours and the block's edges), and boxes filling
-    the rest of the top layer. ``chamfer`` > 0 [m] bevels each mouth at 45 degrees
-    (:func:`add_chamfer`): the ring's top ``chamfer`` of height opens to ``radius + chamfer``."""
+    ``(x, y, radius)`` of ``depth`` from its top: a bottom slab, a ring of ``segments`` boxes
+    (default ``options.ring_segments``) per hole inside a square of half-side ``s`` (limited by
+    neighbours and the block's edges), and boxes filling the rest of the top layer. ``chamfer``
+    > 0 [m] bevels each mouth at 45 degrees (:func:`add_chamfer`): the ring's top ``chamfer``
+    of height opens to ``radius + chamfer``."""
+    segments = options.ring_segments if segments is None else int(segments)
+    if not 8 <= segments <= 64:
+        raise ParameterError(f"{name}: segments = {segments} must be in [8, 64]")
     sx, sy, sz = (float(v) for v in size)
     require_range(f"{name}: chamfer", chamfer, 0.0, 0.5 * depth, hi_open=True)
     hx, hy = sx / 2, sy / 2
@@ -254,14 +278,14 @@ def add_block_with_holes(
         squares.append((x - s, x + s, y - s, y + s))
         add_ring(
             body, f"{name}_hole{i}", r, s, slab, depth - chamfer,
-            segments=options.ring_segments, friction=friction, rgba=rgba, options=options, centre=(x, y),
+            segments=segments, friction=friction, rgba=rgba, options=options, centre=(x, y),
         )
         if chamfer > 0.0:
             add_ring(
                 body, f"{name}_hole{i}_mouth", r + chamfer, s, slab + depth - chamfer, chamfer,
-                segments=options.ring_segments, friction=friction, rgba=rgba, options=options, centre=(x, y),
+                segments=segments, friction=friction, rgba=rgba, options=options, centre=(x, y),
             )
-            add_chamfer(body, f"{name}_hole{i}_chamfer", r, chamfer, slab + depth, segments=options.ring_segments,
+            add_chamfer(body, f"{name}_hole{i}_chamfer", r, chamfer, slab + depth, segments=segments,
                         friction=friction, rgba=rgba, options=options, centre=(x, y))
     # fill the top layer outside the squares with a grid of boxes (merged along x per row)
     xs = sorted({-hx, hx, *(q[0] for q in squares), *(q[1] for q in squares)})
@@ -703,7 +727,7 @@ def build_insertion_scene(
     body = spec.worldbody.add_body(name="receptacle", pos=list(rc.position), quat=G.matrix_to_quat(rc.T_W_receptacle[:3, :3]).tolist())
     holes = [(p.hole[0], p.hole[1], task.hole_radius(p.name)) for p in task.pegs]
     add_block_with_holes(body, "receptacle", rc.size, holes, rc.hole_depth, friction=task.friction, rgba=_PART_RGBA["fixture"], options=options,
-                         chamfer=rc.chamfer)
+                         chamfer=rc.chamfer, segments=options.receptacle_segments)
     arm_q = None
     finger = robot.gripper.max_width / 2
     ctrl = robot.gripper.max_width

@@ -297,7 +297,7 @@ def test_hole_rings_leave_exactly_the_configured_clearance() -> None:
     m, d = scene.model, scene.data
     for i, p in enumerate(task.pegs):
         axis = task.hole_axis_pose(p.name)[:3, 3]
-        for k in range(S.SceneOptions().ring_segments):
+        for k in range(S.SceneOptions().receptacle_segments):
             gid = m.geom(f"receptacle_hole{i}_seg{k}").id
             centre = d.geom_xpos[gid]
             normal = d.geom_xmat[gid].reshape(3, 3)[:, 0]  # the box's radial axis
@@ -318,7 +318,7 @@ def test_hole_mouths_are_bevelled_at_45_degrees() -> None:
     for i, p in enumerate(task.pegs):
         axis = task.hole_axis_pose(p.name)[:3, 3]
         r = task.hole_radius(p.name)
-        for k in range(S.SceneOptions().ring_segments):
+        for k in range(S.SceneOptions().receptacle_segments):
             gid = m.geom(f"receptacle_hole{i}_chamfer_seg{k}").id
             R = d.geom_xmat[gid].reshape(3, 3)
             hx, _, hz = m.geom_size[gid]

@@ -3,12 +3,16 @@
 The exact engine (:mod:`teleonudge.studies.trial`) runs one
 :class:`~teleonudge.follower.operator.FollowerOperator` per trial — a full EKF on the 24-state
 delayed model every 10 ms, about 1.7 ms per step. The batched engine runs B trials of the same
-world model (task, peg, feedback mode) together:
+world model (task, peg, feedback mode) together, their state as arrays (one row per trial), and
+steps every trial with one compiled C loop (:class:`~teleonudge.studies.compiled.FusedTrials`:
+CasADi's generated C of the model and the observation, plus the loop below) until the trial
+next needs Python — a decision, coordination or operator-log step, a task event, or its end.
+Each trial keeps its own step count, so none waits for its companions. Per step:
 
-- **world**: the same :class:`~teleonudge.models.teleop.TeleopModel` step for all trials, as one
-  compiled C loop over the batch (:class:`~teleonudge.studies.compiled.BatchStep`, bit-equal to
-  CasADi), process noise through the Cholesky factor of Q(theta), observations through the
-  observation model's batched numpy expressions (noise std scaled per participant);
+- **world**: the :class:`~teleonudge.models.teleop.TeleopModel` step (CasADi's code), process
+  noise through the Cholesky factor of Q(theta), observations through the observation model
+  (noise std scaled per participant); the noise from the trial's own counter-based stream
+  (:func:`counter_normals`);
 - **participant belief**: the follower's EKF with its covariance replaced by the *steady state*
   of its Riccati recursion for the participant's current regime — the nearest gain-grid point
   of the perceived parameters, the cues it has noticed, and the distance to the target in four
@@ -28,7 +32,9 @@ world model (task, peg, feedback mode) together:
   parameters are the trial's fixed set, so the coordinator (whose target would only steer a
   guidance field that is off) is not run and no ``target``/``sequence`` records are written.
 
-Logs are the plant's formats, written in blocks (:meth:`SensorLogWriter.write_rows`).
+Logs are the plant's formats: the loop fills each trial's row buffer, written in blocks
+(:meth:`SensorLogWriter.write_rows`). Without a C compiler the same steps run in numpy, one step
+of all trials per call (``tests/studies`` checks that both give the same logs to round-off).
 """
 
 from __future__ import annotations
@@ -176,7 +182,7 @@ def _compiled(obj: Any, key: str, kind: str) -> Any:
     return _FUNCS[k]
 
 
-_ROW_CAPACITY = 512  # buffered sensor rows per trial (written in blocks)
+_ROW_CAPACITY = 200  # buffered sensor rows per trial (written in blocks when fewer than _MAX_CHUNK + 1 are left)
 _MAX_CHUNK = 64  # at most this many steps per trial per call of the fused loop
 _ARM_WIDTH, _HAP_WIDTH = 58, 51  # plant arm / haptic sensor columns after t
 _TOP_DOWN = (0.0, 1.0, 0.0, 0.0)

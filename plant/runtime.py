@@ -241,7 +241,7 @@ class LockstepRuntime:
 
         from .head import HeadController, HeadParams, fit_to_joints
         from .mujoco_plant import MujocoPlant
-        from .state_machines import DEVICES, Device, DeviceInputs, DeviceStateMachine, GlobalState, Supervisor, SupervisorConfig
+        from .state_machines import DEVICES, Device, DeviceInputs, DeviceStateMachine, GlobalState, LocalState, Supervisor, SupervisorConfig
 
         if not (math.isfinite(spec.duration) and spec.duration > 0):
             raise ParameterError(f"duration = {spec.duration} must be a positive number of seconds")
@@ -301,7 +301,8 @@ class LockstepRuntime:
         self.supervisor = Supervisor(SupervisorConfig.from_config())
         self.devices = {d: DeviceStateMachine(d) for d in DEVICES}
         self._device_list = [self.devices[d] for d in DEVICES]
-        self._Device, self._GlobalState, self._DeviceInputs = Device, GlobalState, DeviceInputs
+        self._Device, self._GlobalState, self._DeviceInputs, self._LocalState = Device, GlobalState, DeviceInputs, LocalState
+        self._steady = False  # the last state step found steady teleoperation (_state_step)
         self._inputs_cache: dict[tuple[Any, bool], Any] = {}
         self._mode_of = {GlobalState.handshake: MODE_HANDSHAKE, GlobalState.awaiting_engagement: MODE_HANDSHAKE,
                          GlobalState.home: MODE_HANDSHAKE, GlobalState.engaged: MODE_ENGAGED, GlobalState.pause: MODE_PAUSE}
@@ -538,6 +539,13 @@ class LockstepRuntime:
 
     def _state_step(self) -> None:
         GS = self._GlobalState
+        if self._steady and not self._pending_commands and self.events_done >= len(self.scripted) and not self._finished():
+            # steady teleoperation: supervisor and every device engaged, all connected, no
+            # command, no scripted event, task not finished. Then device_transition is
+            # NO_CHANGE (engaged requested while engaged; the pose flags are not consulted)
+            # and supervisor_transition stays (engaged, all engaged, no command): the step
+            # would change and record nothing, so it is skipped
+            return
         t = self.time
         if self.events_done < len(self.scripted):
             self._due_events()
@@ -590,6 +598,9 @@ class LockstepRuntime:
             self.core.set_mode(mode)
         if mode != MODE_ENGAGED:
             self.core.op[:] = 0.0
+        LS = self._LocalState
+        self._steady = (cmd is None and g is GS.engaged and new is GS.engaged and mode == MODE_ENGAGED and self._connected == (True, True, True)
+                        and op.state is LS.engaged and av.state is LS.engaged and ha.state is LS.engaged)
 
     def _engage(self, resume: bool = False) -> None:
         """Operator authority: anchor the mapping at the current handle pose and reference;

@@ -30,6 +30,19 @@ is (r + c) / cos(22.5 deg) - r: 0.95, 1.20, 1.45 mm for the small, medium and la
 peg-physics tests (funnel, rim, wedging depth against the closed form) hold for all three pegs;
 tests/plant/test_scenes.py.
 
+**Insertion pegs** collide as a capsule shaft plus a cylinder foot (``SceneOptions.peg_collision
+= "capsule_foot"``, :func:`_add_peg_geoms`; a visual-only cylinder shows them). The foot (radius
+r, height r) holds the capsule's lower hemisphere, so the flat bottom face, the sharp bottom
+edge (rim landing, the wedging contact at the bottom) and the whole side are the cylinder's;
+only the top r of the peg (5, 8, 11 mm for the small, medium, large peg) is a hemisphere.
+Nothing in the insertion task touches the top end (the palm is ~30 mm above it); the pads,
+18.5 mm tall and centred 15 mm below the top, meet the straight side over 18.5, 16.25 and
+13 mm (the cylinder: 18.5 mm each). Why: capsule-box pairs (the shaft against the hole boxes and the finger pads)
+have MuJoCo's analytic collider (~0.5 us a pair against ~1.1-2.3 us for the general convex
+one a cylinder needs); only the short foot still takes the convex path. Benchmark trajectory
+(with the octagonal holes): 80 -> 72 us per contact step. ``"cylinder"`` restores the single
+cylinder. The gearbox's shafts stay cylinders (a gear's bore slides over the shaft's top end).
+
 **Grasping** is by friction only: the fingers' pads (condim 6, friction from configs/robot.toml
 ``[gripper]``) squeeze with up to ``force_limit``; no weld is used for any part.
 
@@ -124,6 +137,10 @@ class SceneOptions:
     part_condim: int = 4  # torsional friction on parts (resists spinning in the grasp)
     contact_solref: tuple[float, float] = (0.002, 1.0)  # [s, -] stiff PLA/aluminium contacts
     contact_solimp: tuple[float, float, float] = (0.99, 0.999, 0.001)  # MuJoCo solimp of parts/fixtures
+    # Collision shape of the insertion pegs (the visual is always the cylinder): "capsule_foot"
+    # (capsule shaft + cylinder foot, the same solid but for a rounded top end, see
+    # _add_peg_geoms and "Insertion pegs" in the module docstring) or "cylinder" (one cylinder).
+    peg_collision: str = "capsule_foot"
     driver_stiffness: float = 20000.0  # [N/m] translational springs of the peg driver
     driver_mass: float = 2.0  # [kg] driver carriage (~ the Panda hand's effective mass)
 
@@ -135,6 +152,8 @@ class SceneOptions:
         require_range("layout_margin", self.layout_margin, 0.0, 0.1)
         if self.max_layout_tries < 1:
             raise ParameterError(f"max_layout_tries = {self.max_layout_tries} must be >= 1")
+        if self.peg_collision not in ("cylinder", "capsule_foot"):
+            raise ParameterError(f"peg_collision = {self.peg_collision!r} must be 'cylinder' or 'capsule_foot'")
         if self.part_condim not in (1, 3, 4, 6):
             raise ParameterError(f"part_condim = {self.part_condim} must be one of (1, 3, 4, 6)")
         require_range("contact_solref[0]", self.contact_solref[0], 0.0, 1.0, lo_open=True)
@@ -342,6 +361,39 @@ def _add_shaft(spec: Any, name: str, T: np.ndarray, diameter: float, length: flo
     body = _add_free_part(spec, name, T, mass, _cylinder_inertia(mass, r, 0.0, length), length / 2)
     g = body.add_geom(name=f"{name}_geom", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[r, length / 2, 0], pos=[0, 0, length / 2])
     _env_geom(g, friction, rgba, options, options.part_condim)
+    return body
+
+
+def _add_peg_geoms(body: Any, name: str, radius: float, length: float, friction: float, options: SceneOptions, rgba: Sequence[float]) -> list[Any]:
+    """Collision geometry of an insertion peg (bottom centre at the body origin, axis +z).
+
+    ``options.peg_collision == "cylinder"``: one cylinder ``{name}_geom``. ``"capsule_foot"``: a
+    capsule ``{name}_geom`` of the peg's radius spanning z 0..``length`` (segment ``radius`` to
+    ``length - radius``) and a cylinder ``{name}_foot`` of the same radius spanning z
+    0..``radius``, which contains the capsule's lower hemisphere. The union is the cylinder z
+    0..``length - radius`` capped by a hemisphere: flat bottom face, sharp bottom edge and side
+    are the cylinder's exactly; only the top ``radius`` of the peg is rounded. The collision
+    geoms are in group 3 (hidden); a visual-only cylinder ``{name}_visual`` shows the peg."""
+    if options.peg_collision == "cylinder":
+        g = body.add_geom(name=f"{name}_geom", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[radius, length / 2, 0], pos=[0, 0, length / 2])
+        return [_env_geom(g, friction, rgba, options, options.part_condim)]
+    if length < 2.0 * radius:
+        raise ParameterError(f"peg {name!r}: length {length} < diameter {2 * radius}: no room for the capsule shaft")
+    shaft = body.add_geom(name=f"{name}_geom", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[radius, length / 2 - radius, 0], pos=[0, 0, length / 2])
+    foot = body.add_geom(name=f"{name}_foot", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[radius, radius / 2, 0], pos=[0, 0, radius / 2])
+    geoms = [_env_geom(g, friction, rgba, options, options.part_condim) for g in (shaft, foot)]
+    for g in geoms:
+        g.group = 3
+    vis = body.add_geom(name=f"{name}_visual", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[radius, length / 2, 0], pos=[0, 0, length / 2])
+    vis.contype, vis.conaffinity, vis.rgba = 0, 0, list(rgba)
+    return geoms
+
+
+def _add_peg(spec: Any, name: str, T: np.ndarray, diameter: float, length: float, mass: float, friction: float, options: SceneOptions) -> Any:
+    """A free insertion peg (a cylinder of ``diameter`` x ``length``; collision: :func:`_add_peg_geoms`)."""
+    r = diameter / 2
+    body = _add_free_part(spec, name, T, mass, _cylinder_inertia(mass, r, 0.0, length), length / 2)
+    _add_peg_geoms(body, name, r, length, friction, options, _PART_RGBA["peg"])
     return body
 
 
@@ -737,7 +789,7 @@ def build_insertion_scene(
         if p.name == active:
             T_tcp = task.start_tcp_pose(p.name)
             T_peg = G.transform(G.rpy_to_matrix([0, 0, rc.yaw]), T_tcp[:3, 3] - [0.0, 0.0, task.grasp_height(p.name)])
-            _add_shaft(spec, p.name, T_peg, p.diameter, p.length, p.mass, task.friction, options, _PART_RGBA["peg"])
+            _add_peg(spec, p.name, T_peg, p.diameter, p.length, p.mass, task.friction, options)
             if with_robot:
                 arm = make_arm("pinocchio", robot)
                 seed = home_configuration(robot)
@@ -749,7 +801,7 @@ def build_insertion_scene(
                 ctrl = 0.0  # squeeze (force-limited)
         else:
             _add_holder(spec, f"{p.name}_rack", p.rack, p.diameter, task.rack, task.friction, options)
-            _add_shaft(spec, p.name, G.transform(None, [p.rack[0], p.rack[1], 0.0]), p.diameter, p.length, p.mass, task.friction, options, _PART_RGBA["peg"])
+            _add_peg(spec, p.name, G.transform(None, [p.rack[0], p.rack[1], 0.0]), p.diameter, p.length, p.mass, task.friction, options)
     if peg_driver:
         _attach_peg_driver(spec, task, active, options, driver_tilt)
     if tags is not None:  # optional visual cards (SpecDecoration); off by default
@@ -789,8 +841,7 @@ def _attach_peg_driver(spec: Any, task: InsertionTask, name: str, options: Scene
     body.inertia = _cylinder_inertia(p.mass, r, 0.0, p.length)
     body.explicitinertial = True
     body.gravcomp = 1.0
-    g = body.add_geom(name=f"{name}_geom", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[r, p.length / 2, 0], pos=[0, 0, p.length / 2])
-    _env_geom(g, task.friction, _PART_RGBA["peg"], options, options.part_condim)
+    _add_peg_geoms(body, name, r, p.length, task.friction, options, _PART_RGBA["peg"])
 
 
 def build_training_scene(

@@ -305,6 +305,66 @@ def test_hole_rings_leave_exactly_the_configured_clearance() -> None:
             assert inner == pytest.approx(task.hole_radius(p.name), abs=1e-12)
 
 
+def test_receptacle_holes_are_octagons_with_the_stated_corner_gap() -> None:
+    """The receptacle's rings have ``receptacle_segments`` boxes; two neighbouring inner faces
+    meet at (hole radius) / cos(pi / n) from the axis (the opening's largest gap, documented
+    in plant/scenes.py), and segment k faces 2 pi k / n in the receptacle frame."""
+    task = InsertionTask.from_config()
+    n = S.SceneOptions().receptacle_segments
+    scene = S.build_insertion_scene(task, with_robot=False, peg_driver=True)
+    m, d = scene.model, scene.data
+    for i, p in enumerate(task.pegs):
+        axis = task.hole_axis_pose(p.name)[:3, 3]
+        names = [m.geom(g).name for g in range(m.ngeom)]
+        assert sum(nm.startswith(f"receptacle_hole{i}_seg") for nm in names) == n
+        lines = []
+        for k in range(n):
+            gid = m.geom(f"receptacle_hole{i}_seg{k}").id
+            normal = d.geom_xmat[gid].reshape(3, 3)[:2, 0]
+            assert math.atan2(normal[1], normal[0]) % (2 * math.pi) == pytest.approx(2 * math.pi * k / n % (2 * math.pi), abs=1e-12)
+            lines.append((normal, task.hole_radius(p.name)))
+        (n0, a0), (n1, a1) = lines[0], lines[1]
+        corner = np.linalg.solve(np.array([n0, n1]), [a0, a1])  # where faces 0 and 1 meet
+        assert np.linalg.norm(corner) == pytest.approx(task.hole_radius(p.name) / math.cos(math.pi / n), abs=1e-12)
+
+
+def test_insertion_pegs_collide_as_their_cylinder_below_a_rounded_top() -> None:
+    """Capsule shaft + foot (plant/scenes.py): points on the peg cylinder's surface up to
+    ``length - radius`` lie on the union's surface (inside or on one geom, and 1 um outward
+    outside both); the top is the capsule's hemisphere; the visual cylinder does not collide."""
+    task = InsertionTask.from_config()
+    scene = S.build_insertion_scene(task)
+    m = scene.model
+
+    def local(gid: int, p: np.ndarray) -> np.ndarray:
+        return p - m.geom_pos[gid]  # the peg's geoms are axis-aligned in the body frame
+
+    def inside(gid: int, p: np.ndarray) -> float:  # signed distance, < 0 inside
+        q = local(gid, p)
+        r, h = m.geom_size[gid][0], m.geom_size[gid][1]
+        if m.geom_type[gid] == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            z = np.clip(q[2], -h, h)
+            return float(np.linalg.norm(q - [0.0, 0.0, z]) - r)
+        dr, dz = math.hypot(q[0], q[1]) - r, abs(q[2]) - h
+        return float(min(max(dr, dz), 0.0) + math.hypot(max(dr, 0.0), max(dz, 0.0)))
+
+    rng = np.random.default_rng(0)
+    for p in task.pegs:
+        r, L = p.diameter / 2, p.length
+        shaft, foot, visual = (m.geom(f"{p.name}_{s}").id for s in ("geom", "foot", "visual"))
+        assert m.geom_type[shaft] == mujoco.mjtGeom.mjGEOM_CAPSULE and m.geom_type[foot] == mujoco.mjtGeom.mjGEOM_CYLINDER
+        assert m.geom_contype[visual] == 0 and m.geom_conaffinity[visual] == 0
+        for _ in range(400):
+            a, z = rng.uniform(0, 2 * math.pi), rng.uniform(0.0, L - r)
+            side = np.array([r * math.cos(a), r * math.sin(a), z])
+            rho = rng.uniform(0.0, r)
+            bottom = np.array([rho * math.cos(a), rho * math.sin(a), 0.0])
+            for pt, out in ((side, np.array([math.cos(a), math.sin(a), 0.0])), (bottom, np.array([0.0, 0.0, -1.0]))):
+                assert min(inside(shaft, pt), inside(foot, pt)) <= 1e-12
+                assert min(inside(shaft, pt + 1e-6 * out), inside(foot, pt + 1e-6 * out)) > 0.0
+        assert inside(shaft, np.array([0.0, 0.0, L])) == pytest.approx(0.0, abs=1e-12)  # the dome's apex is the top centre
+
+
 def test_hole_mouths_are_bevelled_at_45_degrees() -> None:
     """The chamfer boxes' inner faces lie on the cone from (hole radius, top - chamfer) to
     (hole radius + chamfer, top), and no box reaches above the receptacle's top; with

@@ -323,6 +323,8 @@ class FollowerDriver:
         self._map_R: Any = None
         self._M = np.eye(3)
         self._assist_key: Any = None
+        self._target_key: Any = None
+        self._target_m = np.zeros(3)
         self._assist_vec = np.zeros(4)
         self._phi_cache: dict[frozenset[Cue], np.ndarray] = {}
         b = self.blocks
@@ -372,7 +374,15 @@ class FollowerDriver:
     def _targets_m(self, obs: OperatorObservation) -> np.ndarray | dict[str, np.ndarray]:
         if obs.targets is not None:
             return {k: self.to_model(obs, np.asarray(v, dtype=float)) for k, v in obs.targets.items()}
-        return self.to_model(obs, obs.target if obs.target is not None else obs.tool_true)
+        if obs.target is None:
+            return self.to_model(obs, obs.tool_true)
+        # the task target moves only when perception publishes a new pose: mapped once per
+        # (target, tool origin, frame) — the same numbers, a copy each call
+        key = (obs.target.tobytes(), obs.tool_origin.tobytes(), self._frame(obs).tobytes())
+        if key != self._target_key:
+            self._target_m = self.to_model(obs, obs.target)
+            self._target_key = key
+        return self._target_m.copy()
 
     def _warm_up(self) -> None:
         """Build the compiled functions and load the kernels now (tens of ms), not at the first

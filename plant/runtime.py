@@ -456,15 +456,15 @@ class LockstepRuntime:
     # -- observations ------------------------------------------------------------------------------
     def tool_point(self) -> np.ndarray:
         """The tool point in {W}: the held peg's tip (insertion) or the TCP."""
-        p, R = self._site_xpos, self._site_xmat
+        p0, p1, p2 = self._site_xpos.tolist()  # plain floats: the same double arithmetic, less overhead
+        R = self._site_xmat.tolist()
         o = self.tool_offset
-        return np.array([p[0] + o * R[2], p[1] + o * R[5], p[2] + o * R[8]])
+        return np.array([p0 + o * R[2], p1 + o * R[5], p2 + o * R[8]])
 
     def _tool_seen(self) -> np.ndarray:
-        fb = self.core.fb_delayed
-        w, x, y, z = fb[3], fb[4], fb[5], fb[6]
+        f0, f1, f2, w, x, y, z = self.core.fb_delayed[0:7].tolist()
         o = self.tool_offset  # third column of R(q): (2(xz + wy), 2(yz - wx), 1 - 2(x^2 + y^2))
-        return np.array([fb[0] + o * 2.0 * (x * z + w * y), fb[1] + o * 2.0 * (y * z - w * x), fb[2] + o * (1.0 - 2.0 * (x * x + y * y))])
+        return np.array([f0 + o * 2.0 * (x * z + w * y), f1 + o * 2.0 * (y * z - w * x), f2 + o * (1.0 - 2.0 * (x * x + y * y))])
 
     def _tool_origin(self) -> np.ndarray:
         """Tool point at the mapping's robot origin (recomputed after a clutch re-anchoring)."""
@@ -495,8 +495,9 @@ class LockstepRuntime:
 
     def _handle_margin(self) -> float:
         """1 at the device centre, 0 at its workspace limit (radius or height)."""
-        h, dc = self.core.handle, self.device_config
-        return min(1.0 - math.hypot(h[0], h[1]) / dc.workspace_radius, 1.0 - abs(h[2]) / dc.workspace_half_height)
+        h0, h1, h2 = self.core.handle[0:3].tolist()
+        dc = self.device_config
+        return min(1.0 - math.hypot(h0, h1) / dc.workspace_radius, 1.0 - abs(h2) / dc.workspace_half_height)
 
     @property
     def time(self) -> float:

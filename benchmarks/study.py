@@ -13,6 +13,10 @@ executor's speed-up.
 - ``ray_speedup_2``: the same small study through the Ray executor with 2 workers vs 1 worker
   (Ray started before timing).
 
+``model_level_sensor_log_ceiling_rtf``: the rate that writing the model-level trials' sensor
+logs (arm and haptic rows at 1/dt through the plant's block writer) alone would allow — an
+upper bound on ``model_level_rtf`` set by the log format, not by the engine.
+
 Wall-clock figures depend on what else the machine runs: the JSON carries the 1/5/15-minute
 load averages at the start and the end, and the model- and plant-level rates per CPU second
 of this process (``*_rtf_cpu``) next to the wall-clock ones.
@@ -80,7 +84,35 @@ def model_level(engine: str, quick: bool, scratch: Path) -> dict:
     res = ex.run(root, jobs, ctx, engine=engine, batch_size=len(jobs))
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     sim = sum(r["simulated_time"] for r in res.values())
-    return {"trials": len(jobs), "simulated_s": sim, "wall_s": wall, "cpu_s": cpu, "rtf": sim / wall, "rtf_cpu": sim / cpu}
+    return {"trials": len(jobs), "simulated_s": sim, "wall_s": wall, "cpu_s": cpu, "rtf": sim / wall, "rtf_cpu": sim / cpu,
+            "sensor_log_ceiling": _sensor_log_ceiling(root, next(iter(res.values())), scratch)}
+
+
+def _sensor_log_ceiling(root: Path, result: dict, scratch: Path) -> float:
+    """Simulated trial-seconds per wall second that writing the sensor logs alone allows: one
+    trial's own arm and haptic rows written again through the plant's block writer
+    (SensorLogWriter.write_rows, the path the batched engine uses), in blocks of 200 rows. The
+    model-level figure cannot exceed it, whatever the engine."""
+    from teleonudge.plant.logs import TrialLogs
+
+    def rows(path: Path) -> tuple[np.ndarray, np.ndarray]:
+        lines = path.read_text().splitlines()[1:]
+        a = np.array([[float(v) for v in ln.split(";")] for ln in lines])
+        return a[:, 0], a[:, 1:]
+
+    logs = root / result["log_dir"]
+    (ta, arm), (th, hap) = rows(logs / "arm.csv"), rows(logs / "haptic.csv")
+    out = TrialLogs(scratch / "ceiling")
+    reps = 5
+    t0 = time.perf_counter()
+    for r in range(reps):
+        shift = r * (float(ta[-1]) + 1.0)
+        for i in range(0, len(ta), 200):
+            out.arm.write_rows(ta[i:i + 200] + shift, arm[i:i + 200])
+            out.haptic.write_rows(th[i:i + 200] + shift, hap[i:i + 200])
+    wall = time.perf_counter() - t0
+    out.close()
+    return reps * float(result["simulated_time"]) / wall
 
 
 def follower_peer(quick: bool) -> dict:
@@ -170,7 +202,8 @@ def main(argv: list[str] | None = None) -> dict:
     try:
         ml = model_level(engine, args.quick, scratch)
         print(f"model level ({engine}): {ml['trials']} trials, {ml['simulated_s']:.1f} s simulated in {ml['wall_s']:.1f} s "
-              f"-> {ml['rtf']:.1f} trial-s per wall-s (one core; {ml['rtf_cpu']:.1f} per CPU-s)", file=sys.stderr)
+              f"-> {ml['rtf']:.1f} trial-s per wall-s (one core; {ml['rtf_cpu']:.1f} per CPU-s); writing the sensor "
+              f"logs alone allows {ml['sensor_log_ceiling']:.0f}", file=sys.stderr)
         peer = follower_peer(args.quick)
         print(f"peer simulate_follower: {peer['simulated_s']:.1f} s simulated in {peer['wall_s']:.1f} s -> {peer['rtf']:.1f}",
               file=sys.stderr)
@@ -191,7 +224,8 @@ def main(argv: list[str] | None = None) -> dict:
            "figures": {"model_level_rtf": round(ml["rtf"], 2), "plant_level_rtf": round(pl["rtf"], 3),
                        "ray_speedup_2": None if speed is None else round(speed, 3),
                        "model_level_engine": engine, "peer_follower_rtf": round(peer["rtf"], 2),
-                       "model_level_rtf_cpu": round(ml["rtf_cpu"], 2), "plant_level_rtf_cpu": round(pl["rtf_cpu"], 3),
+                       "model_level_rtf_cpu": round(ml["rtf_cpu"], 2),
+                       "model_level_sensor_log_ceiling_rtf": round(ml["sensor_log_ceiling"], 1), "plant_level_rtf_cpu": round(pl["rtf_cpu"], 3),
                        "load_average_start": load_start, "load_average_end": [round(v, 2) for v in os.getloadavg()]},
            "peer": "teleonudge.follower.simulate.simulate_follower (plain closed loop, same insertion, same process)",
            "versions": _versions()}

@@ -8,9 +8,10 @@ with :func:`teleop_tick`, one compiled function per control tick that calls the 
 :mod:`~teleonudge.plant.device`. Two execution paths run the *same* tick:
 
 - **fused** (MuJoCo, the lockstep runtime): :func:`teleop_run` calls MuJoCo's ``mj_step1`` /
-  ``mj_step2`` from compiled code (ctypes entry points of the libmujoco that the ``mujoco``
-  package ships) around each tick, so ``n`` control ticks cost one call from Python — the
-  per-millisecond interpreter overhead that dominates such loops is gone;
+  ``mj_step2`` from compiled code (the entry points of the libmujoco that the ``mujoco``
+  package ships, called by address: the loop is cached on disk like the other kernels) around
+  each tick, so ``n`` control ticks cost one call from Python — the per-millisecond
+  interpreter overhead that dominates such loops is gone;
 - **stepwise**: Python calls ``mj_step1``, :func:`teleop_tick`, ``mj_step2`` per tick (any
   plant exposing the arrays; used when the fused path is unavailable, and in the tests to show
   both paths give identical trajectories).
@@ -414,24 +415,45 @@ def fused_available() -> bool:
     return COMPILED and _LIB is not None
 
 
-if _LIB is not None and COMPILED:
-    import numba as _numba
+_ADDR_STEP1 = ctypes.cast(_mj_step1, ctypes.c_void_p).value if _LIB is not None else 0
+_ADDR_STEP2 = ctypes.cast(_mj_step2, ctypes.c_void_p).value if _LIB is not None else 0
 
-    @_numba.njit(nogil=True)  # not cached: it embeds the addresses of the libmujoco entry points
-    def _teleop_run(mp, dp, n, qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
+if _LIB is not None and COMPILED:
+    from llvmlite import ir as _ir
+    from numba import types as _types
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def _call_mj(typingctx, fptr, m, d):  # type: ignore[no-untyped-def]
+        """Call ``void f(const mjModel*, mjData*)`` (mj_step1 / mj_step2) by address (all int64):
+        the entry points are arguments, not constants baked into the code, so the fused loops
+        are cached on disk like every other kernel (compiling them costs seconds per process)."""
+        sig = _types.none(_types.int64, _types.int64, _types.int64)
+
+        def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+            fp, a, b = args
+            p8 = _ir.IntType(8).as_pointer()
+            fnty = _ir.FunctionType(_ir.VoidType(), [p8, p8])
+            builder.call(builder.inttoptr(fp, fnty.as_pointer()), [builder.inttoptr(a, p8), builder.inttoptr(b, p8)])
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    @njit
+    def _teleop_run(step1, step2, mp, dp, n, qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
                     subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site, arm_gains, q0, k_null, d_null,
                     tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw, wext,
                     tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L):  # pragma: no cover
         for _ in range(n):
-            _mj_step1(mp, dp)
+            _call_mj(step1, mp, dp)
             teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
                         subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site, arm_gains, q0, k_null, d_null,
                         tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw,
                         wext, tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L)
-            _mj_step2(mp, dp)
+            _call_mj(step2, mp, dp)
 
-    @_numba.njit(nogil=True)  # not cached (as above)
-    def _teleop_run_rec(mp, dp, n, qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
+    @njit
+    def _teleop_run_rec(step1, step2, mp, dp, n, qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
                         subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site, arm_gains, q0, k_null, d_null,
                         tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw, wext,
                         tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L,
@@ -444,12 +466,12 @@ if _LIB is not None and COMPILED:
                 return False
             record_rows(qpos, qvel, qadr, vadr, ctl, tau, tau_ext, ee, wext, ref, handle, hap, counters,
                         ints, arm_rows, hap_rows, head_rows, head_cmd, head_qadr, finger_qadr)
-            _mj_step1(mp, dp)
+            _call_mj(step1, mp, dp)
             teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
                         subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site, arm_gains, q0, k_null, d_null,
                         tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw,
                         wext, tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L)
-            _mj_step2(mp, dp)
+            _call_mj(step2, mp, dp)
             accumulate_tick(ctl, op, wext, dt, acc)
         return True
 else:  # pragma: no cover
@@ -461,7 +483,7 @@ def teleop_run(*args: Any) -> None:
     """The fused loop (see the module docstring); raises if it is unavailable."""
     if _teleop_run is None:  # pragma: no cover
         raise RuntimeError("the fused loop needs numba and the libmujoco shared library")
-    _teleop_run(*args)
+    _teleop_run(_ADDR_STEP1, _ADDR_STEP2, *args)
 
 
 # --------------------------------------------------------------------------------------------
@@ -599,7 +621,7 @@ class TeleopCore:
         self.head_out = np.zeros(N_HOUT)
         self.recorder: LoopRecorder | None = None
         # without a recorder the loop still runs the recording driver (accumulators only), so a
-        # process compiles one fused function (compiling costs seconds and cannot be cached)
+        # process loads one fused function (compiling it costs seconds; it is cached on disk)
         self._idle_recorder: LoopRecorder | None = None
 
     # -- setup ------------------------------------------------------------------------------
@@ -754,7 +776,7 @@ class TeleopCore:
             if rec is None:
                 rec = self._recorder_or_idle()
             v = self._views
-            if not _teleop_run_rec(v.model_address, v.data_address, int(n), *self._args(), *self._rec_args(rec), rec.acc,
+            if not _teleop_run_rec(_ADDR_STEP1, _ADDR_STEP2, v.model_address, v.data_address, int(n), *self._args(), *self._rec_args(rec), rec.acc,
                                    *self._head_args()):
                 self._head_fault()
         else:

@@ -42,6 +42,14 @@ have MuJoCo's analytic collider (~0.5 us a pair against ~1.1-2.3 us for the gene
 one a cylinder needs); only the short foot still takes the convex path. Benchmark trajectory
 (with the octagonal holes): 80 -> 72 us per contact step. ``"cylinder"`` restores the single
 cylinder. The gearbox's shafts stay cylinders (a gear's bore slides over the shaft's top end).
+With pegs so built, the receptacle's mouth and bevel boxes (the top ``chamfer`` of each hole)
+collide with the pegs' feet and the robot but not with the shafts (collision bits ``RIM_*`` /
+``FOOT_*``): a shaft's side could reach them only above a foot already inside the hole, where
+the straight wall's top edge holds it first unless the peg leans more than 45 degrees, or
+above a foot still above the hole, i.e. higher than the rim; so this is exact for a peg within
+45 degrees of upright. A peg lying across a mouth may sink up to the bevel's 1.5 mm onto the
+wall tops. Saves the ~8 shaft-rim box pairs a deep peg's bounding box overlaps: 79 -> 73 us
+per contact step on the recorded benchmark trajectory (single steps).
 
 **Grasping** is by friction only: the fingers' pads (condim 6, friction from configs/robot.toml
 ``[gripper]``) squeeze with up to ``force_limit``; no weld is used for any part.
@@ -98,6 +106,14 @@ __all__ = [
     "PEG_DRIVER",
     "SpecDecoration",
 ]
+
+#: Collision bits of the receptacle's mouth and bevel boxes (``rim``) and of the insertion pegs'
+#: feet (``foot``), on top of models.robot's ENV (contype 1, conaffinity 3) and ROBOT (2, 1): a
+#: geom pair collides when (contype1 & conaffinity2) or (contype2 & conaffinity1). The rim meets
+#: the robot (2 & 6) and the feet (5 & 6), not the pegs' shafts (ENV 1, 3); a foot meets all that
+#: ENV meets. Why and when this is exact: "Insertion pegs" in the module docstring.
+RIM_CONTYPE, RIM_CONAFFINITY = 4, 2 | 4
+FOOT_CONTYPE, FOOT_CONAFFINITY = ENV_CONTYPE | 4, ENV_CONAFFINITY
 
 #: Name of the mocap body that drives the active peg through a stiff weld (insertion scene with
 #: ``peg_driver=True``).
@@ -269,13 +285,16 @@ def add_block_with_holes(
     options: SceneOptions,
     chamfer: float = 0.0,
     segments: int | None = None,
+    rim_bits: bool = False,
 ) -> None:
     """A block (``size`` x, y, z; bottom centre at the body origin) with blind vertical holes
     ``(x, y, radius)`` of ``depth`` from its top: a bottom slab, a ring of ``segments`` boxes
     (default ``options.ring_segments``) per hole inside a square of half-side ``s`` (limited by
     neighbours and the block's edges), and boxes filling the rest of the top layer. ``chamfer``
     > 0 [m] bevels each mouth at 45 degrees (:func:`add_chamfer`): the ring's top ``chamfer``
-    of height opens to ``radius + chamfer``."""
+    of height opens to ``radius + chamfer``. ``rim_bits``: the mouth and bevel boxes get the
+    collision bits ``RIM_CONTYPE/RIM_CONAFFINITY`` (they meet the robot and the pegs' feet,
+    not the pegs' capsule shafts; see "Insertion pegs" in the module docstring)."""
     segments = options.ring_segments if segments is None else int(segments)
     if not 8 <= segments <= 64:
         raise ParameterError(f"{name}: segments = {segments} must be in [8, 64]")
@@ -300,12 +319,15 @@ def add_block_with_holes(
             segments=segments, friction=friction, rgba=rgba, options=options, centre=(x, y),
         )
         if chamfer > 0.0:
-            add_ring(
+            mouth = add_ring(
                 body, f"{name}_hole{i}_mouth", r + chamfer, s, slab + depth - chamfer, chamfer,
                 segments=segments, friction=friction, rgba=rgba, options=options, centre=(x, y),
             )
-            add_chamfer(body, f"{name}_hole{i}_chamfer", r, chamfer, slab + depth, segments=segments,
-                        friction=friction, rgba=rgba, options=options, centre=(x, y))
+            bevel = add_chamfer(body, f"{name}_hole{i}_chamfer", r, chamfer, slab + depth, segments=segments,
+                                friction=friction, rgba=rgba, options=options, centre=(x, y))
+            if rim_bits:
+                for g in (*mouth, *bevel):
+                    g.contype, g.conaffinity = RIM_CONTYPE, RIM_CONAFFINITY
     # fill the top layer outside the squares with a grid of boxes (merged along x per row)
     xs = sorted({-hx, hx, *(q[0] for q in squares), *(q[1] for q in squares)})
     ys = sorted({-hy, hy, *(q[2] for q in squares), *(q[3] for q in squares)})
@@ -384,6 +406,7 @@ def _add_peg_geoms(body: Any, name: str, radius: float, length: float, friction:
     geoms = [_env_geom(g, friction, rgba, options, options.part_condim) for g in (shaft, foot)]
     for g in geoms:
         g.group = 3
+    foot.contype, foot.conaffinity = FOOT_CONTYPE, FOOT_CONAFFINITY
     vis = body.add_geom(name=f"{name}_visual", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[radius, length / 2, 0], pos=[0, 0, length / 2])
     vis.contype, vis.conaffinity, vis.rgba = 0, 0, list(rgba)
     return geoms
@@ -779,7 +802,7 @@ def build_insertion_scene(
     body = spec.worldbody.add_body(name="receptacle", pos=list(rc.position), quat=G.matrix_to_quat(rc.T_W_receptacle[:3, :3]).tolist())
     holes = [(p.hole[0], p.hole[1], task.hole_radius(p.name)) for p in task.pegs]
     add_block_with_holes(body, "receptacle", rc.size, holes, rc.hole_depth, friction=task.friction, rgba=_PART_RGBA["fixture"], options=options,
-                         chamfer=rc.chamfer, segments=options.receptacle_segments)
+                         chamfer=rc.chamfer, segments=options.receptacle_segments, rim_bits=options.peg_collision == "capsule_foot")
     arm_q = None
     finger = robot.gripper.max_width / 2
     ctrl = robot.gripper.max_width

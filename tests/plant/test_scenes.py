@@ -365,6 +365,33 @@ def test_insertion_pegs_collide_as_their_cylinder_below_a_rounded_top() -> None:
         assert inside(shaft, np.array([0.0, 0.0, L])) == pytest.approx(0.0, abs=1e-12)  # the dome's apex is the top centre
 
 
+def _collide(m, g1: int, g2: int) -> bool:
+    """MuJoCo's bitmask rule: (contype1 & conaffinity2) or (contype2 & conaffinity1)."""
+    return bool((m.geom_contype[g1] & m.geom_conaffinity[g2]) or (m.geom_contype[g2] & m.geom_conaffinity[g1]))
+
+
+def test_rim_boxes_meet_feet_and_robot_but_not_peg_shafts() -> None:
+    """The receptacle's mouth and bevel boxes collide with every peg's foot and the finger
+    pads, not with the capsule shafts; walls, bottom and fill collide with both; the gearbox's
+    seat bevels still meet its (cylindrical) shafts."""
+    scene = S.build_insertion_scene()
+    m = scene.model
+    names = [m.geom(g).name for g in range(m.ngeom)]
+    rim = [g for g, n in enumerate(names) if n.startswith("receptacle_hole") and ("_mouth_" in n or "_chamfer_" in n)]
+    rest = [g for g, n in enumerate(names) if n.startswith("receptacle_") and g not in rim]
+    assert len(rim) == 3 * 2 * S.SceneOptions().receptacle_segments and rest
+    pad = m.geom("panda_leftfinger_collision3").id
+    for p in scene.task.pegs:
+        shaft, foot = m.geom(f"{p.name}_geom").id, m.geom(f"{p.name}_foot").id
+        assert not any(_collide(m, shaft, g) for g in rim)
+        assert all(_collide(m, foot, g) and _collide(m, pad, g) for g in rim)
+        assert all(_collide(m, shaft, g) and _collide(m, foot, g) for g in rest)
+        assert _collide(m, shaft, pad) and _collide(m, foot, pad) and _collide(m, foot, m.geom("table_top").id)
+    gb = S.build_gearbox_scene().model
+    seat_bevels = [g for g in range(gb.ngeom) if "_chamfer_" in gb.geom(g).name or "_mouth_" in gb.geom(g).name]
+    assert seat_bevels and all(_collide(gb, gb.geom("shaft_large_geom").id, g) for g in seat_bevels)
+
+
 def test_hole_mouths_are_bevelled_at_45_degrees() -> None:
     """The chamfer boxes' inner faces lie on the cone from (hole radius, top - chamfer) to
     (hole radius + chamfer, top), and no box reaches above the receptacle's top; with

@@ -3,7 +3,8 @@ executor's speed-up.
 
 - ``model_level_rtf``: model-level trials (insertion and gearbox, modes without a recommender
   and ``full`` with the bandit; a bounded-rational and a model-matched participant) in one
-  process (= one core): simulated trial time / wall time, with logs. The batched engine when
+  process (= one core; BLAS limited to one thread, as in the engines' worker processes, see
+  ``model_level_blas_threads``): simulated trial time / wall time, with logs. The batched engine when
   it is available (``--engine batched``), else the exact engine (one FollowerOperator per
   trial). Peer, in the same run: the follower room's plain closed loop
   (``teleonudge.follower.simulate.simulate_follower``, no task coordination, no recommender,
@@ -51,6 +52,22 @@ def _versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             pass
     return out
+
+
+def one_blas_thread():
+    """A context in which every loaded BLAS runs one thread (threadpoolctl, from the ``bench``
+    extra), restored afterwards: the model-level figures are per core, and an OpenBLAS thread
+    spin-waiting on the second core would both borrow it and, when that core is busy, slow the
+    small matrix products down (a 48 x 48 expm: 0.22 ms on one thread, 5.7 ms with two on two busy
+    cores). Without threadpoolctl, a null context (the JSON says so)."""
+    import contextlib
+
+    try:
+        import scipy.linalg  # noqa: F401 - scipy's own OpenBLAS loaded, so that it is limited too
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext(None)
+    return threadpool_limits(limits=1)
 
 
 def model_level(engine: str, quick: bool, scratch: Path) -> dict:
@@ -200,11 +217,13 @@ def main(argv: list[str] | None = None) -> dict:
     scratch = Path(tempfile.mkdtemp(prefix="teleonudge-bench-study-"))
     load_start = [round(v, 2) for v in os.getloadavg()]
     try:
-        ml = model_level(engine, args.quick, scratch)
+        with one_blas_thread() as limited:
+            ml = model_level(engine, args.quick, scratch)
+            peer = follower_peer(args.quick)
+        blas = "one thread" if limited is not None else "unlimited (no threadpoolctl)"
         print(f"model level ({engine}): {ml['trials']} trials, {ml['simulated_s']:.1f} s simulated in {ml['wall_s']:.1f} s "
               f"-> {ml['rtf']:.1f} trial-s per wall-s (one core; {ml['rtf_cpu']:.1f} per CPU-s); writing the sensor "
               f"logs alone allows {ml['sensor_log_ceiling']:.0f}", file=sys.stderr)
-        peer = follower_peer(args.quick)
         print(f"peer simulate_follower: {peer['simulated_s']:.1f} s simulated in {peer['wall_s']:.1f} s -> {peer['rtf']:.1f}",
               file=sys.stderr)
         pl = plant_level(args.quick, scratch)
@@ -225,7 +244,8 @@ def main(argv: list[str] | None = None) -> dict:
                        "ray_speedup_2": None if speed is None else round(speed, 3),
                        "model_level_engine": engine, "peer_follower_rtf": round(peer["rtf"], 2),
                        "model_level_rtf_cpu": round(ml["rtf_cpu"], 2),
-                       "model_level_sensor_log_ceiling_rtf": round(ml["sensor_log_ceiling"], 1), "plant_level_rtf_cpu": round(pl["rtf_cpu"], 3),
+                       "model_level_sensor_log_ceiling_rtf": round(ml["sensor_log_ceiling"], 1),
+                       "model_level_blas_threads": blas, "plant_level_rtf_cpu": round(pl["rtf_cpu"], 3),
                        "load_average_start": load_start, "load_average_end": [round(v, 2) for v in os.getloadavg()]},
            "peer": "teleonudge.follower.simulate.simulate_follower (plain closed loop, same insertion, same process)",
            "versions": _versions()}

@@ -209,7 +209,27 @@ def _units(jobs: Sequence[Any], engine: str, batch_size: int) -> list[WorkUnit]:
     return units
 
 
+_PINNED: list[str] | None = None
+
+
+def _pin_numeric_threads() -> None:
+    """A worker process is one core: every OpenBLAS it loaded (numpy's and scipy's) set to one
+    thread (:func:`teleonudge.plant.live.pin_numeric_threads`), once. Why: the engines' small
+    matrix products (a 48 x 48 ``expm`` for the process noise, the steady-state Riccati solves,
+    the recommenders' updates) ran ~25x slower with OpenBLAS threads spin-waiting for a core that
+    the other worker is using (measured 5.7 ms vs 0.22 ms per expm on 2 busy cores)."""
+    global _PINNED
+    if _PINNED is None:
+        import scipy.linalg  # noqa: F401 - scipy's own OpenBLAS is loaded, so it is pinned too
+
+        from teleonudge.plant.live import pin_numeric_threads
+
+        _PINNED = pin_numeric_threads()
+
+
 def _unit_worker(unit: WorkUnit, context: Any, packed: bool = True) -> list[tuple[dict[str, Any], bytes | str]]:
+    """The function a pool or Ray worker process runs (not used in this process)."""
+    _pin_numeric_threads()
     return run_unit(unit, context, packed)
 
 

@@ -39,7 +39,6 @@ of all trials per call (``tests/studies`` checks that both give the same logs to
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time as _time
 from typing import Any

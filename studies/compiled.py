@@ -11,6 +11,11 @@ under the hash of its source. Without a C compiler it falls back to evaluating t
 :class:`BatchStep` is ``f_discrete(x, u, theta)`` of a
 :class:`~teleonudge.models.teleop.TeleopModel`; :class:`BatchOutputs` its ``f_outputs(x,
 theta)`` (robot command, rendered force, contact force, contact potential, holding force).
+
+:class:`FusedTrials` is the batched engine's whole per-trial step (:mod:`teleonudge.studies.batch`)
+as one C function over the rows of a batch, with the model's and the observation's generated C
+in the same library: one call steps every trial until it next needs Python, so the per-step
+cost is arithmetic, not call overhead (a ctypes call costs ~25 us; a trial step ~10 us of C).
 """
 
 from __future__ import annotations

@@ -27,6 +27,28 @@ except ImportError:  # pragma: no cover
     _numba = None
     COMPILED = False
 
+if _numba is not None:  # pragma: no cover - compiled
+    from numba import types as _types
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def fma(typingctx, a, b, c):  # type: ignore[no-untyped-def]
+        """Fused multiply-add ``a * b + c`` with one rounding (LLVM's llvm.fma.f64) — what
+        numpy's small float64 matrix products (OpenBLAS gemm kernels) compute, so compiled
+        code can repeat them bit for bit (see plant/perception.py)."""
+        sig = _types.float64(_types.float64, _types.float64, _types.float64)
+
+        def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+            return builder.fma(args[0], args[1], args[2])
+
+        return sig, codegen
+else:  # pragma: no cover
+    from fractions import Fraction as _Fraction
+
+    def fma(a: float, b: float, c: float) -> float:
+        """``a * b + c`` rounded once (exact rationals: the plain-Python stand-in)."""
+        return float(_Fraction(a) * _Fraction(b) + _Fraction(c))
+
 
 def njit(fn: F) -> F:
     """``numba.njit(cache=True)`` when numba is available, else the function unchanged."""

@@ -32,7 +32,7 @@ from teleonudge.models import geometry as G
 from teleonudge.models.config import ParameterError, build, load_toml, require_finite, require_positive, require_range
 from teleonudge.models.robot import CameraConfig, RobotConfig
 
-from ._jit import njit
+from ._jit import fma, njit
 
 __all__ = [
     "PerceptionConfig",
@@ -179,6 +179,154 @@ def _exp_so3(w: np.ndarray) -> np.ndarray:
     return _EYE3 + (math.sin(th) / th) * W + ((1.0 - math.cos(th)) / th2) * (W @ W)
 
 
+# Compiled forms of the detector's and the tracker's arithmetic, bit for bit the numpy code
+# above (tests/plant/test_perception.py compares them): numpy's small float64 matrix products
+# (OpenBLAS gemm) sum the products in order with fused multiply-adds, its 1-D dot products
+# add them in order without; elementwise operations and libm's sqrt/sin/cos/acos are the same
+# in both. ~300 us of numpy calls per perception frame become a few compiled calls.
+
+
+@njit
+def _mm(A, B, out):  # pragma: no cover - compiled
+    """out = A @ B as numpy computes it for small float64 matrices."""
+    for i in range(A.shape[0]):
+        for j in range(B.shape[1]):
+            s = A[i, 0] * B[0, j]
+            for k in range(1, A.shape[1]):
+                s = fma(A[i, k], B[k, j], s)
+            out[i, j] = s
+
+
+@njit
+def _unit_qc(q, out):  # pragma: no cover - compiled
+    """_unit_q into out; False for a zero or non-finite quaternion."""
+    n = math.sqrt(((q[0] * q[0] + q[1] * q[1]) + q[2] * q[2]) + q[3] * q[3])
+    if not math.isfinite(n) or n < _EPS:
+        return False
+    for i in range(4):
+        out[i] = q[i] / n
+    if out[0] < 0.0:
+        for i in range(4):
+            out[i] = -out[i]
+    return True
+
+
+@njit
+def _quat_ofc(R, out):  # pragma: no cover - compiled
+    """_quat_of (Shepperd) of a 3x3 into out; False for a degenerate result."""
+    q = np.empty(4)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q[0], q[1], q[2], q[3] = 0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q[0], q[1], q[2], q[3] = (R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q[0], q[1], q[2], q[3] = (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q[0], q[1], q[2], q[3] = (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s
+    return _unit_qc(q, out)
+
+
+@njit
+def _dot4(a, b):  # pragma: no cover - compiled
+    return ((a[0] * b[0] + a[1] * b[1]) + a[2] * b[2]) + a[3] * b[3]
+
+
+@njit
+def _noisy_tag_pose(T_CW, T_W_tag, dp, dw):  # pragma: no cover - compiled
+    """The detector's noisy camera-frame pose: G.transform(T_C[:3, :3] @ exp_so3(dw),
+    T_C[:3, 3] + dp) with T_C = T_CW @ T_W_tag."""
+    T_C = np.empty((4, 4))
+    _mm(T_CW, T_W_tag, T_C)
+    th2 = (dw[0] * dw[0] + dw[1] * dw[1]) + dw[2] * dw[2]  # w @ w
+    x, y, z = dw[0], dw[1], dw[2]
+    W = np.empty((3, 3))
+    W[0, 0], W[0, 1], W[0, 2] = 0.0, -z, y
+    W[1, 0], W[1, 1], W[1, 2] = z, 0.0, -x
+    W[2, 0], W[2, 1], W[2, 2] = -y, x, 0.0
+    E = np.empty((3, 3))
+    if th2 < 1e-16:  # I + W + (0.5 W) @ W
+        H = 0.5 * W
+        _mm(H, W, E)
+        for i in range(3):
+            for j in range(3):
+                E[i, j] = ((1.0 if i == j else 0.0) + W[i, j]) + E[i, j]
+    else:  # (I + a W) + b (W @ W)
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+        _mm(W, W, E)
+        for i in range(3):
+            for j in range(3):
+                E[i, j] = ((1.0 if i == j else 0.0) + a * W[i, j]) + b * E[i, j]
+    out = np.zeros((4, 4))
+    out[3, 3] = 1.0
+    _mm(T_C[:3, :3], E, out[:3, :3])
+    for i in range(3):
+        out[i, 3] = T_C[i, 3] + dp[i]
+    return out
+
+
+@njit
+def _track(T_WC, T_cam, off, has_off, first, pos, quat, pub_p, pub_q, a_p, a_q, p_thr, ang_thr, out):  # pragma: no cover - compiled
+    """PoseTracker.update's arithmetic for one detection: T = T_WC @ T_cam (@ off), then
+    :func:`filter_pose`'s. ``out`` (14,) = measured p (3), q (4), filtered p (3), q (4).
+    Returns 1 publish, 0 hold, 2 first detection (only the measurement), -1 a degenerate
+    quaternion (the caller raises as filter_pose would)."""
+    T = np.empty((4, 4))
+    _mm(T_WC, T_cam, T)
+    if has_off:
+        T2 = np.empty((4, 4))
+        _mm(T, off, T2)
+        T = T2
+    for i in range(3):
+        out[i] = T[i, 3]
+    qm = out[3:7]
+    if not _quat_ofc(T[:3, :3], qm):
+        return -1
+    if first:
+        return 2
+    p = out[7:10]
+    for i in range(3):
+        p[i] = pos[i] + a_p * (out[i] - pos[i])
+    # slerp(quat, qm, a_q)
+    a = np.empty(4)
+    b = np.empty(4)
+    if not (_unit_qc(quat, a) and _unit_qc(qm, b)):
+        return -1
+    d = _dot4(a, b)
+    if d < 0.0:
+        for i in range(4):
+            b[i] = -b[i]
+        d = -d
+    q = out[10:14]
+    c = np.empty(4)
+    if d > 1.0 - 1e-12:
+        for i in range(4):
+            c[i] = a[i] + a_q * (b[i] - a[i])
+    else:
+        theta = math.acos(d)
+        s = math.sin(theta)
+        s0 = math.sin((1.0 - a_q) * theta)
+        s1 = math.sin(a_q * theta)
+        for i in range(4):
+            c[i] = (s0 * a[i] + s1 * b[i]) / s
+    if not _unit_qc(c, q):
+        return -1
+    dx0, dx1, dx2 = p[0] - pub_p[0], p[1] - pub_p[1], p[2] - pub_p[2]
+    moved = math.sqrt((dx0 * dx0 + dx1 * dx1) + dx2 * dx2) > p_thr
+    # quat_angle(q, published)
+    if not (_unit_qc(q, a) and _unit_qc(pub_q, b)):
+        return -1
+    dd = abs(_dot4(a, b))
+    turned = 2.0 * math.acos(dd if dd < 1.0 else 1.0) > ang_thr
+    return 1 if (moved or turned) else 0
+
+
 @dataclasses.dataclass(frozen=True)
 class Detection:
     """One tag seen in one image: ``T_camera_tag`` (4x4, OpenCV optical frame) at time ``t``."""
@@ -275,12 +423,36 @@ class PoseTracker:
 
     def update(self, detections: Iterable[Detection], t: float | None = None) -> None:
         """Fold in the detections of one frame (each carries its own time)."""
+        c = self.config
+        T_WC = np.ascontiguousarray(self.T_WC, dtype=float)
+        out = np.empty(14)
         for det in detections:
-            T = self.T_WC @ det.T_camera_tag
             off = self._T_tag_object.get(det.object_id)
-            if off is not None:
-                T = T @ off
-            self._states[det.object_id] = filter_pose(self._states.get(det.object_id), T, det.t, self.config)
+            st = self._states.get(det.object_id)
+            t_det = det.t
+            if st is not None and t_det < st.t_detected:
+                raise ParameterError(f"detection time t = {t_det} is earlier than the last one ({st.t_detected})")
+            # filter_pose(st, T_WC @ T_camera_tag [@ off], t) in one compiled call (bit for bit)
+            if st is None:
+                code = _track(T_WC, det.T_camera_tag, _EYE4 if off is None else off, off is not None, True, out[0:3], out[3:7],
+                              out[0:3], out[3:7], 0.0, 0.0, 0.0, 0.0, out)
+            else:
+                code = _track(T_WC, det.T_camera_tag, _EYE4 if off is None else off, off is not None, False, st.position,
+                              st.quaternion, st.published_position, st.published_quaternion, c.position_smoothing,
+                              c.orientation_smoothing, c.position_threshold, c.angle_threshold, out)
+            if code < 0:  # a degenerate rotation: the numpy path raises the error naming it
+                T = self.T_WC @ det.T_camera_tag
+                self._states[det.object_id] = filter_pose(st, T if off is None else T @ off, t_det, c)
+                continue
+            if code == 2:
+                p_m, q_m = out[0:3].copy(), out[3:7].copy()
+                self._states[det.object_id] = FilterState(p_m, q_m, p_m.copy(), q_m.copy(), t_det, t_det, 1)
+            elif code == 1:
+                p, q = out[7:10].copy(), out[10:14].copy()
+                self._states[det.object_id] = FilterState(p, q, p.copy(), q.copy(), t_det, t_det, st.detections + 1)
+            else:
+                self._states[det.object_id] = FilterState(out[7:10].copy(), out[10:14].copy(), st.published_position,
+                                                          st.published_quaternion, t_det, st.t_updated, st.detections + 1)
 
     def reset(self) -> None:
         self._states.clear()
@@ -393,11 +565,8 @@ class SimulatedDetector:
             dw = w_std * rng.standard_normal(3)
             if rng.random() < p_drop:
                 continue
-            T_C = T_CW @ T_W_tag
-            noisy = np.eye(4)  # G.transform(T_C[:3, :3] @ exp_so3(dw), T_C[:3, 3] + dp)
-            noisy[:3, :3] = T_C[:3, :3] @ _exp_so3(dw)
-            noisy[:3, 3] = T_C[:3, 3] + dp
-            out.append(Detection(name, noisy, t))
+            # G.transform(T_C[:3, :3] @ exp_so3(dw), T_C[:3, 3] + dp), T_C = T_CW @ T_W_tag (compiled, bit for bit)
+            out.append(Detection(name, _noisy_tag_pose(T_CW, T_W_tag, dp, dw), t))
         return out
 
 

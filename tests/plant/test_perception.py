@@ -165,3 +165,38 @@ def test_bad_inputs_are_refused() -> None:
     tracker.update([P.Detection("a", np.eye(4), 1.0)])
     with pytest.raises(ParameterError, match="earlier than the last"):
         tracker.update([P.Detection("a", np.eye(4), 0.5)])
+
+
+def test_compiled_detector_and_tracker_equal_the_numpy_formulas_bit_for_bit() -> None:
+    """The compiled detector pose and tracker step (perception._noisy_tag_pose, _track; what
+    detect() and PoseTracker.update() run) against the same formulas in numpy and the geometry
+    module (G.exp_so3, G.transform, filter_pose over G.matrix_to_quat / quat_slerp / quat_angle):
+    exact equality, random poses, noise, tag offsets, both branches of exp_so3 and slerp."""
+    rng = np.random.default_rng(11)
+    T_CW = G.transform_inverse(CAM.T_WC)
+    cfg = P.PerceptionConfig()
+    for i in range(400):
+        T_obj = _pose(*rng.uniform(-0.5, 0.5, 3), rng.normal(0.0, 1.0, 3))
+        dp = rng.normal(0.0, 1e-3, 3)
+        dw = rng.normal(0.0, 1e-2 if i % 4 else 1e-9, 3)  # every 4th: the small-angle branch
+        T_C = T_CW @ T_obj
+        want = G.transform(T_C[:3, :3] @ G.exp_so3(dw), T_C[:3, 3] + dp)
+        assert np.array_equal(P._noisy_tag_pose(T_CW, T_obj, dp, dw), want)
+        # one tracker step from a random state (near: the slerp's linear branch)
+        off = _pose(*rng.normal(0.0, 0.02, 3), rng.normal(0.0, 0.1, 3))
+        q0 = G.quat_normalize(rng.normal(size=4))
+        q_meas = G.matrix_to_quat((CAM.T_WC @ want @ off)[:3, :3])
+        q_state = q_meas if i % 5 == 0 else G.quat_normalize(q0 + (0.0 if i % 3 else 1e3) * q_meas)
+        st = P.FilterState(rng.normal(size=3), q_state, rng.normal(size=3), G.quat_normalize(rng.normal(size=4)), 0.0, 0.0, 3)
+        ref = P.filter_pose(st, CAM.T_WC @ want @ off, 1.0, cfg)
+        out = np.empty(14)
+        code = P._track(CAM.T_WC, want, off, True, False, st.position, st.quaternion, st.published_position,
+                        st.published_quaternion, cfg.position_smoothing, cfg.orientation_smoothing, cfg.position_threshold,
+                        cfg.angle_threshold, out)
+        assert code in (0, 1)
+        assert np.array_equal(out[7:10], ref.position) and np.array_equal(out[10:14], ref.quaternion)
+        assert (code == 1) == (ref.published_position is not st.published_position)
+        # and filter_pose itself equals the geometry module's functions
+        p_m, q_m = (CAM.T_WC @ want @ off)[:3, 3], G.matrix_to_quat((CAM.T_WC @ want @ off)[:3, :3])
+        assert np.array_equal(ref.position, st.position + cfg.position_smoothing * (p_m - st.position))
+        assert np.array_equal(ref.quaternion, G.quat_slerp(st.quaternion, q_m, cfg.orientation_smoothing))

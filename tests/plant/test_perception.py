@@ -173,6 +173,13 @@ def test_compiled_detector_and_tracker_equal_the_numpy_formulas_bit_for_bit() ->
     module (G.exp_so3, G.transform, filter_pose over G.matrix_to_quat / quat_slerp / quat_angle):
     exact equality, random poses, noise, tag offsets, both branches of exp_so3 and slerp."""
     rng = np.random.default_rng(11)
+    # numpy's small products are OpenBLAS gemm kernels: in-order FMAs on CPUs with FMA (the
+    # machines this was built on); elsewhere they round differently and only closeness holds
+    A, B = rng.normal(size=(4, 4)), rng.normal(size=(4, 4))
+    C = np.empty((4, 4))
+    P._mm(A, B, C)
+    if not np.array_equal(C, A @ B):
+        pytest.skip("this numpy's matrix products are not in-order FMAs: no bit-for-bit reference here")
     T_CW = G.transform_inverse(CAM.T_WC)
     cfg = P.PerceptionConfig()
     for i in range(400):

@@ -26,6 +26,15 @@ import numpy as np
 
 from ._jit import COMPILED, njit
 
+try:  # pragma: no cover - environment-dependent
+    import numba as _numba
+
+    # the per-value helpers inlined into the block loop at the IR level: as calls, each passed
+    # its array arguments with reference-count updates — 20 % of the block's time
+    _inline = _numba.njit(cache=True, nogil=True, inline="always") if COMPILED else njit
+except ImportError:  # pragma: no cover
+    _inline = njit
+
 __all__ = ["format_rows", "COMPILED", "MAX_PRECISION", "self_check"]
 
 _S_MIN, _S_MAX = -240, 240
@@ -49,9 +58,10 @@ def _pow10_table() -> tuple[np.ndarray, np.ndarray]:
 
 _P10_HI, _P10_LO = _pow10_table()
 _SPLIT = 134217729.0  # 2**27 + 1 (Dekker)
+_PAIRS = np.frombuffer("".join("%02d" % i for i in range(100)).encode("ascii"), dtype=np.uint8).copy()  # "00".."99"
 
 
-@njit
+@_inline
 def _two_prod(a, b):  # pragma: no cover - compiled
     p = a * b
     t = _SPLIT * a
@@ -64,7 +74,7 @@ def _two_prod(a, b):  # pragma: no cover - compiled
     return p, e
 
 
-@njit
+@_inline
 def _scaled(a, s, hi, lo):  # pragma: no cover - compiled
     """a * 10**s as a double-double (yh, yl)."""
     i = s - _S_MIN
@@ -75,7 +85,7 @@ def _scaled(a, s, hi, lo):  # pragma: no cover - compiled
     return yh, yl
 
 
-@njit
+@_inline
 def _digits(a, prec, top, bottom, hi, lo):  # pragma: no cover - compiled
     """(N, X, ok): a = N * 10**(X - prec + 1) to prec significant digits, 10**(prec-1) <= N < 10**prec
     (``top`` = 10**prec, ``bottom`` = 10**(prec-1))."""
@@ -108,7 +118,7 @@ def _digits(a, prec, top, bottom, hi, lo):  # pragma: no cover - compiled
     return 0, 0, False
 
 
-@njit
+@_inline
 def _put_int(buf, pos, v, tmp):  # pragma: no cover - compiled
     """Decimal digits of v >= 0 at buf[pos:] (``tmp``: 20 bytes of scratch); returns the new position."""
     if v == 0:
@@ -124,7 +134,7 @@ def _put_int(buf, pos, v, tmp):  # pragma: no cover - compiled
     return pos + n
 
 
-@njit
+@_inline
 def _put_g(buf, pos, x, prec, top, bottom, hi, lo, d, tmp):  # pragma: no cover - compiled
     """'%.{prec}g' % x into buf at pos (``d``, ``tmp``: scratch); returns (new pos, ok)."""
     if x != x:
@@ -153,12 +163,18 @@ def _put_g(buf, pos, x, prec, top, bottom, hi, lo, d, tmp):  # pragma: no cover 
     n, X, ok = _digits(a, prec, top, bottom, hi, lo)
     if not ok:
         return pos, False
-    v = np.uint64(n)  # its prec digits into d (unsigned: division by a constant stays cheap)
-    ten = np.uint64(10)
-    for i in range(prec - 1, -1, -1):
-        q = v // ten
-        d[i] = np.uint8(48 + (v - q * ten))
+    v = np.uint64(n)  # its prec digits into d, two at a time (unsigned: division by a constant stays cheap)
+    hundred = np.uint64(100)
+    i = prec - 1
+    while i > 0:
+        q = v // hundred
+        r = v - q * hundred
+        d[i] = _PAIRS[2 * r + 1]
+        d[i - 1] = _PAIRS[2 * r]
         v = q
+        i -= 2
+    if i == 0:
+        d[0] = np.uint8(48 + v)
     last = prec - 1  # drop trailing zeros
     while last > 0 and d[last] == 48:
         last -= 1

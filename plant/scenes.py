@@ -20,8 +20,9 @@ box of the hole whose bounding box overlaps the peg's square one with the genera
 collider (~1-2 us per pair, touching or not); with 16 segments ~37 wall, mouth and bevel boxes
 pass, and the peg in its hole cost ~106 us per 1 ms step against ~50 us in free space. The
 octagon's segments face the peg's box corners (segment k at 45 k degrees in the receptacle
-frame, the peg's frame has the receptacle's yaw), so ~4 boxes per ring pass: 81 us on the
-benchmark trajectory (benchmarks/plant.py, physics_us_per_step_contact). What it changes: the
+frame, the peg's frame has the receptacle's yaw), so ~4 boxes per ring pass: 108 -> 81 us per
+contact step on the benchmark's trajectory (benchmarks/plant.py, physics_us_per_step_contact;
+all three changes of this docstring together: 108 -> 64 us). What it changes: the
 smallest gap is still the configured clearance c (every face's apothem is the hole radius, 0.5
 mm); a peg's axis can move c towards a face and c / cos(22.5 deg) = 1.082 c (0.54 mm) towards
 a corner (16-gon: 0.51 mm); the largest gap of the opening around a centred peg, at a corner,
@@ -37,8 +38,8 @@ edge (rim landing, the wedging contact at the bottom) and the whole side are the
 only the top r of the peg (5, 8, 11 mm for the small, medium, large peg) is a hemisphere.
 Nothing in the insertion task touches the top end (the palm is ~30 mm above it); the pads,
 18.5 mm tall and centred 15 mm below the top, meet the straight side over 18.5, 16.25 and
-13 mm (the cylinder: 18.5 mm each). Why: capsule-box pairs (the shaft against the hole boxes and the finger pads)
-have MuJoCo's analytic collider (~0.5 us a pair against ~1.1-2.3 us for the general convex
+13 mm (the cylinder: 18.5 mm each). Why: capsule-box pairs (the shaft against the hole
+boxes and the finger pads) have MuJoCo's analytic collider (~0.5 us a pair against ~1.1-2.3 us for the general convex
 one a cylinder needs); only the short foot still takes the convex path. Benchmark trajectory
 (with the octagonal holes): 80 -> 72 us per contact step. ``"cylinder"`` restores the single
 cylinder. The gearbox's shafts stay cylinders (a gear's bore slides over the shaft's top end).
@@ -48,8 +49,11 @@ collide with the pegs' feet and the robot but not with the shafts (collision bit
 the straight wall's top edge holds it first unless the peg leans more than 45 degrees, or
 above a foot still above the hole, i.e. higher than the rim; so this is exact for a peg within
 45 degrees of upright. A peg lying across a mouth may sink up to the bevel's 1.5 mm onto the
-wall tops. Saves the ~8 shaft-rim box pairs a deep peg's bounding box overlaps: 79 -> 73 us
-per contact step on the recorded benchmark trajectory (single steps).
+wall tops. Saves the ~8 shaft-rim box pairs a deep peg's bounding box overlaps: 72 -> 63 us
+per contact step on the benchmark's trajectory. What is left per contact step (~63 us): ~20
+dynamics, ~7 broadphase, ~8 peg-hole box pairs (4 shaft, 4 foot: the bottom edge needs the
+convex collider), the pads and their 24 solver rows (condim 6: with condim 4 the gearbox
+follower no longer seats its shaft), ~19 us in the constraint solver.
 
 **Grasping** is by friction only: the fingers' pads (condim 6, friction from configs/robot.toml
 ``[gripper]``) squeeze with up to ``force_limit``; no weld is used for any part.

@@ -111,10 +111,9 @@ def _digest(root):
     return out
 
 
-@pytest.mark.parametrize("task", ["insertion", pytest.param("gearbox", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("task", ["insertion", "gearbox"])
 def test_batched_study_resumes_and_matches(tmp_path, tiny, task):
-    """Stopped after two trials and resumed == uninterrupted (the gearbox, ~30 s, runs with the
-    slow tests; the insertion keeps the default suite fast)."""
+    """Stopped after two trials and resumed == uninterrupted (about 3 s each with the fused loop)."""
     if task == "insertion":
         proto = dataclasses.replace(tiny.protocol, tasks=("insertion",),
                                     insertion=dataclasses.replace(tiny.protocol.insertion, pegs=("peg_medium",)))

@@ -45,11 +45,14 @@ one a cylinder needs); only the short foot still takes the convex path. Benchmar
 cylinder. The gearbox's shafts stay cylinders (a gear's bore slides over the shaft's top end).
 With pegs so built, the receptacle's mouth and bevel boxes (the top ``chamfer`` of each hole)
 collide with the pegs' feet and the robot but not with the shafts (collision bits ``RIM_*`` /
-``FOOT_*``): a shaft's side could reach them only above a foot already inside the hole, where
-the straight wall's top edge holds it first unless the peg leans more than 45 degrees, or
-above a foot still above the hole, i.e. higher than the rim; so this is exact for a peg within
-45 degrees of upright. A peg lying across a mouth may sink up to the bevel's 1.5 mm onto the
-wall tops. Saves the ~8 shaft-rim box pairs a deep peg's bounding box overlaps: 72 -> 63 us
+``FOOT_*``). Exact for a peg within 45 degrees of upright: the shaft starts r above the
+bottom face, so its lowest point is r cos(tilt) (> ``chamfer``) above the peg's, and a peg
+not yet in the hole reaches at most ``chamfer`` below the top; a peg in the hole has its side
+stopped by the straight wall's top edge (a wall box, which the shaft meets) before the 45-degree
+cone. Beyond 45 degrees the shaft's side may pass the far bevel and rest on the wall top
+instead: at most the bevel's 1.5 mm lower (test: driven at 60 degrees the peg stops 0.7 mm
+lower than the plain cylinder; at 20 and 40 degrees within 0.3 mm), as may a peg lying across
+a mouth. Saves the ~8 shaft-rim box pairs a deep peg's bounding box overlaps: 72 -> 63 us
 per contact step on the benchmark's trajectory. What is left per contact step (~63 us): ~20
 dynamics, ~7 broadphase, ~8 peg-hole box pairs (4 shaft, 4 foot: the bottom edge needs the
 convex collider), the pads and their 24 solver rows (condim 6: with condim 4 the gearbox

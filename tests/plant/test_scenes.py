@@ -70,10 +70,11 @@ def _lift_and_measure(scene: S.Scene, part: str, q_grasp: np.ndarray, lift: floa
     return scene.part_pose(part)[2, 3] - z0, worst[0], worst[1], scene.finger_contacts(part)
 
 
-def _insert_with_driver(task: InsertionTask, peg: str, offset: float, tilt_deg: float, speed: float = 0.02) -> list[tuple[float, float, float]]:
+def _insert_with_driver(task: InsertionTask, peg: str, offset: float, tilt_deg: float, speed: float = 0.02,
+                        options: S.SceneOptions | None = None) -> list[tuple[float, float, float]]:
     """Drive the peg straight down the hole axis; return (driver travel below the mouth [mm],
     peg depth below the mouth [mm], contact normal force on the peg [N]) samples."""
-    scene = S.build_insertion_scene(task, peg=peg, with_robot=False, peg_driver=True, driver_tilt=math.radians(tilt_deg))
+    scene = S.build_insertion_scene(task, peg=peg, with_robot=False, peg_driver=True, driver_tilt=math.radians(tilt_deg), options=options)
     m, d = scene.model, scene.data
     mouth = task.hole_axis_pose(peg)[:3, 3]
     # place the (free, not yet touching) driver 3 mm above the hole mouth, offset in x
@@ -390,6 +391,26 @@ def test_rim_boxes_meet_feet_and_robot_but_not_peg_shafts() -> None:
     gb = S.build_gearbox_scene().model
     seat_bevels = [g for g in range(gb.ngeom) if "_chamfer_" in gb.geom(g).name or "_mouth_" in gb.geom(g).name]
     assert seat_bevels and all(_collide(gb, gb.geom("shaft_large_geom").id, g) for g in seat_bevels)
+
+
+@pytest.mark.parametrize("tilt_deg", [20.0, 40.0, 60.0])
+def test_steeply_tilted_peg_stops_where_the_plain_cylinder_does(tilt_deg: float) -> None:
+    """A peg leaning 20 / 40 degrees, driven down onto the bevel, stops where the plain cylinder
+    (peg_collision = "cylinder": one geom, no rim bits) stops: within 0.4 mm (contact softness;
+    measured <= 0.3 mm). At 60 degrees, beyond the 45 degrees up to which the shaft's rim
+    exclusion is exact (plant/scenes.py), the shaft's side may pass the far bevel onto the wall
+    top: at most the bevel (1.5 mm) lower (measured 0.7 mm)."""
+    task = InsertionTask.from_config()
+    c, bevel = task.peg_clearance("peg_medium"), task.receptacle.chamfer
+    for offset in (0.0, c + 0.7 * bevel):
+        composite = _insert_with_driver(task, "peg_medium", offset, tilt_deg)
+        cylinder = _insert_with_driver(task, "peg_medium", offset, tilt_deg, options=S.SceneOptions(peg_collision="cylinder"))
+        print(f"\ntilt {tilt_deg} deg, offset {offset * 1e3:.2f} mm: composite {composite[-1][1]:.2f} mm, cylinder {cylinder[-1][1]:.2f} mm")
+        assert composite[-1][1] < 5.0  # jammed at the mouth, not inserted
+        if tilt_deg < 45.0:
+            assert composite[-1][1] == pytest.approx(cylinder[-1][1], abs=0.4)
+        else:
+            assert 0.0 <= composite[-1][1] - cylinder[-1][1] <= bevel * 1e3
 
 
 def test_hole_mouths_are_bevelled_at_45_degrees() -> None:

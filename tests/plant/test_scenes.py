@@ -472,6 +472,10 @@ def test_bad_scene_inputs_are_refused() -> None:
         S.build_insertion_scene(peg_driver=True)
     with pytest.raises(ParameterError, match="ring_segments"):
         S.SceneOptions(ring_segments=4)
+    with pytest.raises(ParameterError, match="receptacle_segments"):
+        S.SceneOptions(receptacle_segments=6)
+    with pytest.raises(ParameterError, match="peg_collision"):
+        S.SceneOptions(peg_collision="mesh")
     scene = S.build_arm_scene()
     with pytest.raises(ParameterError, match="unknown part name"):
         scene.part_pose("gear_large")

@@ -94,6 +94,36 @@ N_HEAD_CMD = 13
 A_EFFORT, A_EFFORT_SQ, A_MAX_CONTACT = range(3)
 
 
+def _inlined(fn: Any) -> Any:
+    """``fn`` (a compiled law of arm_control / haptic / device) compiled again for IR inlining
+    into :func:`teleop_tick`: called as a function, each of its array arguments costs reference
+    counting per call (~1 us of the ~7 us tick, measured); inlined, none. The same code, so the
+    same numbers. Without numba: the plain function."""
+    if not COMPILED:  # pragma: no cover
+        return fn
+    import numba
+
+    return numba.njit(inline="always", nogil=True)(fn.py_func)
+
+
+_i_hinge_chain_terms = _inlined(hinge_chain_terms)
+_i_quat_from_matrix = _inlined(quat_from_matrix)
+_i_jjt_factor = _inlined(jjt_factor)
+_i_cholesky_solve6 = _inlined(cholesky_solve6)
+_i_matrix_from_quat = _inlined(matrix_from_quat)
+_i_map_to_handle = _inlined(map_to_handle)
+_i_coupling_wrench = _inlined(coupling_wrench)
+_i_contact_feedback_wrench = _inlined(contact_feedback_wrench)
+_i_guidance_wrench = _inlined(guidance_wrench)
+_i_insertion_nudge_wrench = _inlined(insertion_nudge_wrench)
+_i_limit_wrench = _inlined(limit_wrench)
+_i_device_step = _inlined(device_step)
+_i_map_to_robot = _inlined(map_to_robot)
+_i_clamp_to_box = _inlined(clamp_to_box)
+_i_interpolate_reference = _inlined(interpolate_reference)
+_i_impedance_law = _inlined(impedance_law)
+
+
 @njit
 def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
                 subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site,
@@ -118,13 +148,13 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
         p[i] = site_xpos[site, i]
         for j in range(3):
             R[i, j] = site_xmat[site, 3 * i + j]
-    hinge_chain_terms(xanchor, xaxis, jnt_ids, body_ids, p, subtree_com, subtree_mass, gravity, J, grav)
+    _i_hinge_chain_terms(xanchor, xaxis, jnt_ids, body_ids, p, subtree_com, subtree_mass, gravity, J, grav)
     # the known payload (a held part) is compensated like the arm's own weight: g += J_lin^T (m g_vec)
     for c in range(7):
         grav[c] -= J[0, c] * ctl[C_PAYLOAD] + J[1, c] * ctl[C_PAYLOAD + 1] + J[2, c] * ctl[C_PAYLOAD + 2]
     # TCP state
     qq = np.empty(4)
-    quat_from_matrix(R, qq)
+    _i_quat_from_matrix(R, qq)
     for i in range(3):
         ee[E_P + i] = p[i]
     for i in range(4):
@@ -135,7 +165,7 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
             s += J[r, c] * qd[c]
         ee[E_TW + r] = s
     # external wrench estimate: F = (J J^T)^-1 J tau_ext, low-pass, tared
-    if jjt_factor(J, arm_gains, L):
+    if _i_jjt_factor(J, arm_gains, L):
         counters[K_SINGULAR] += 1
     Jt = np.empty(6)
     for r in range(6):
@@ -144,7 +174,7 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
             s += J[r, c] * tc[c]
         Jt[r] = s
     Fr = np.empty(6)
-    cholesky_solve6(L, Jt, Fr)
+    _i_cholesky_solve6(L, Jt, Fr)
     a = ctl[C_FILTER]
     for r in range(6):
         wext_raw[r] += a * (Fr[r] - wext_raw[r])
@@ -166,35 +196,35 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
     q_h = handle[D_Q:D_Q + 4]
     w_h = handle[D_W:D_W + 3]
     R_h = np.empty((3, 3))
-    matrix_from_quat(q_h, R_h)
+    _i_matrix_from_quat(q_h, R_h)
     R_h0 = np.empty((3, 3))
-    matrix_from_quat(mapping[M_QH0:M_QH0 + 4], R_h0)
+    _i_matrix_from_quat(mapping[M_QH0:M_QH0 + 4], R_h0)
     R_r0 = np.empty((3, 3))
-    matrix_from_quat(mapping[M_QR0:M_QR0 + 4], R_r0)
+    _i_matrix_from_quat(mapping[M_QR0:M_QR0 + 4], R_r0)
     s_ws = ctl[C_SWS]
     if mode == 2 and ctl[C_CLUTCH] <= 0.5:
         R_d = np.empty((3, 3))
-        matrix_from_quat(fb_delayed[3:7], R_d)
+        _i_matrix_from_quat(fb_delayed[3:7], R_d)
         p_v = np.empty(3)
         R_v = np.empty((3, 3))
-        map_to_handle(fb_delayed[0:3], R_d, mapping[M_PH0:M_PH0 + 3], R_h0, mapping[M_PR0:M_PR0 + 3], R_r0, R_WH, s_ws, p_v, R_v)
-        coupling_wrench(p_h, R_h, v_h, w_h, p_v, R_v, ctl[C_SHAP], hap_gains, hap[R_COUPLING])
+        _i_map_to_handle(fb_delayed[0:3], R_d, mapping[M_PH0:M_PH0 + 3], R_h0, mapping[M_PR0:M_PR0 + 3], R_r0, R_WH, s_ws, p_v, R_v)
+        _i_coupling_wrench(p_h, R_h, v_h, w_h, p_v, R_v, ctl[C_SHAP], hap_gains, hap[R_COUPLING])
         prev_fb = hap[R_CONTACT].copy()
-        contact_feedback_wrench(fb_delayed[7:13], R_WH, prev_fb, dt, hap_gains, hap[R_CONTACT])
+        _i_contact_feedback_wrench(fb_delayed[7:13], R_WH, prev_fb, dt, hap_gains, hap[R_CONTACT])
         if ctl[C_TARGET_VALID] > 0.5:
             R_t = np.empty((3, 3))
-            matrix_from_quat(ctl[C_TQ:C_TQ + 4], R_t)
+            _i_matrix_from_quat(ctl[C_TQ:C_TQ + 4], R_t)
             p_t = np.empty(3)
             R_th = np.empty((3, 3))
-            map_to_handle(ctl[C_TP:C_TP + 3], R_t, mapping[M_PH0:M_PH0 + 3], R_h0, mapping[M_PR0:M_PR0 + 3], R_r0, R_WH, s_ws, p_t, R_th)
-            guidance_wrench(p_h, R_h, p_t, R_th, ctl[C_SG], hap_gains, hap[R_GUIDANCE])
+            _i_map_to_handle(ctl[C_TP:C_TP + 3], R_t, mapping[M_PH0:M_PH0 + 3], R_h0, mapping[M_PR0:M_PR0 + 3], R_r0, R_WH, s_ws, p_t, R_th)
+            _i_guidance_wrench(p_h, R_h, p_t, R_th, ctl[C_SG], hap_gains, hap[R_GUIDANCE])
         else:
             for i in range(6):
                 hap[R_GUIDANCE, i] = 0.0
         axis = np.empty(3)
         for i in range(3):
             axis[i] = R_d[i, 2]
-        insertion_nudge_wrench(fb_delayed[7:13], R_WH, axis, ctl[C_GINS], hap_gains, hap[R_INSERTION])
+        _i_insertion_nudge_wrench(fb_delayed[7:13], R_WH, axis, ctl[C_GINS], hap_gains, hap[R_INSERTION])
         for i in range(6):
             hap[R_RAW, i] = hap[R_COUPLING, i] + hap[R_CONTACT, i] + hap[R_GUIDANCE, i] + hap[R_INSERTION, i]
     else:
@@ -202,14 +232,14 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
             for i in range(6):
                 hap[rrow, i] = 0.0
     prev_total = hap[R_TOTAL].copy()
-    hflags = limit_wrench(hap[R_RAW], prev_total, dt, hap_gains, hap[R_TOTAL])
+    hflags = _i_limit_wrench(hap[R_RAW], prev_total, dt, hap_gains, hap[R_TOTAL])
     if hflags & 1:
         counters[K_HRATE] += 1
     if hflags & 2:
         counters[K_HCLAMP] += 1
     # the device (eq. 4.3)
     wall = np.empty(6)
-    device_step(handle, hap[R_TOTAL], op, dev_params, 1 if mode == 1 else 0, grip, dt, wall)
+    _i_device_step(handle, hap[R_TOTAL], op, dev_params, 1 if mode == 1 else 0, grip, dt, wall)
     for i in range(6):
         hap[R_WALL, i] = wall[i]
     # handle -> command (engaged, not clutched); clutch release re-anchors the mapping
@@ -222,21 +252,21 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
             for i in range(4):
                 mapping[M_QH0 + i] = handle[D_Q + i]
                 mapping[M_QR0 + i] = cmd[3 + i]
-            matrix_from_quat(mapping[M_QH0:M_QH0 + 4], R_h0)
-            matrix_from_quat(mapping[M_QR0:M_QR0 + 4], R_r0)
+            _i_matrix_from_quat(mapping[M_QH0:M_QH0 + 4], R_h0)
+            _i_matrix_from_quat(mapping[M_QR0:M_QR0 + 4], R_r0)
             counters[K_CLUTCH_EVENTS] += 1
         if not clutch:
             R_h = np.empty((3, 3))
-            matrix_from_quat(handle[D_Q:D_Q + 4], R_h)
+            _i_matrix_from_quat(handle[D_Q:D_Q + 4], R_h)
             pc = np.empty(3)
             Rc = np.empty((3, 3))
-            map_to_robot(handle[D_P:D_P + 3], R_h, mapping[M_PH0:M_PH0 + 3], R_h0, mapping[M_PR0:M_PR0 + 3], R_r0, R_WH, s_ws, pc, Rc)
+            _i_map_to_robot(handle[D_P:D_P + 3], R_h, mapping[M_PH0:M_PH0 + 3], R_h0, mapping[M_PR0:M_PR0 + 3], R_r0, R_WH, s_ws, pc, Rc)
             qc = np.empty(4)
-            quat_from_matrix(Rc, qc)
+            _i_quat_from_matrix(Rc, qc)
             # the safe workspace box: whatever the handle does, the command (and so the reference
             # that interpolates towards it, and the mapping re-anchored on it at a clutch release)
             # stays inside it; the coupling renders the clamped robot, so the operator feels a wall
-            clamp_to_box(pc, ctl[C_WS_MIN:C_WS_MIN + 3], ctl[C_WS_MAX:C_WS_MAX + 3])
+            _i_clamp_to_box(pc, ctl[C_WS_MIN:C_WS_MIN + 3], ctl[C_WS_MAX:C_WS_MAX + 3])
             for i in range(3):
                 cmd[i] = pc[i]
             # keep the quaternion on the reference's hemisphere (continuous commands)
@@ -253,14 +283,14 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
     cold = (cidx + 1) % cmd_n
     if mode == 2 or mode == 1:
         dc = cmd_line[cold]
-        interpolate_reference(ref[0:3], ref[3:7], dc[0:3], dc[3:7], ctl[C_LIN_STEP], ctl[C_ANG_STEP])
+        _i_interpolate_reference(ref[0:3], ref[3:7], dc[0:3], dc[3:7], ctl[C_LIN_STEP], ctl[C_ANG_STEP])
     # impedance law (eqs. 3.1-3.6)
     R_ref = np.empty((3, 3))
-    matrix_from_quat(ref[3:7], R_ref)
+    _i_matrix_from_quat(ref[3:7], R_ref)
     tau_prev = tau.copy()
     F = np.empty(6)
     tn = np.empty(7)
-    flags = impedance_law(p, R, J, grav, q, qd, ref[0:3], R_ref, arm_gains, q0, k_null, d_null, tau_limit, tau_prev, dt, L, tau, F, tn)
+    flags = _i_impedance_law(p, R, J, grav, q, qd, ref[0:3], R_ref, arm_gains, q0, k_null, d_null, tau_limit, tau_prev, dt, L, tau, F, tn)
     if flags & 1:
         counters[K_SINGULAR] += 1
     if flags & 2:

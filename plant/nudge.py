@@ -87,6 +87,9 @@ class NudgeManager:
         self.decisions = 0
         self.last_decision: Nudge | None = None
         self._in_force: AssistParams = self.base
+        self._clamp_in: AssistParams | None = None  # distribute(): the last parameters clamped ...
+        self._clamp_out: AssistParams = self.base  # ... and the result
+        self._clamp_names: Any = ()
         self._cues: frozenset[Cue] = frozenset()
 
     # -- gating ----------------------------------------------------------------------------------
@@ -170,8 +173,12 @@ class NudgeManager:
             if n.assist is not None:
                 params = n.assist  # the most recent live dynamic nudge wins
             cues |= set(n.cues)
-        # belt and braces: whatever is in force is inside the safe ranges
-        params, clamped = AssistParams.clamped({k: getattr(params, k) for k in ASSIST_FIELDS}, self.ranges)
+        # belt and braces: whatever is in force is inside the safe ranges (clamping is a pure
+        # function of the frozen parameters: done once per parameter set, not per distribution)
+        if params is not self._clamp_in:
+            self._clamp_in = params
+            self._clamp_out, self._clamp_names = AssistParams.clamped({k: getattr(params, k) for k in ASSIST_FIELDS}, self.ranges)
+        params, clamped = self._clamp_out, self._clamp_names
         if clamped:  # pragma: no cover - _sanitise clamps already
             self.clamps += 1
         changed = params != self._in_force

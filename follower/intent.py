@@ -40,6 +40,7 @@ belief (the others are scaled by 1 - n_new/K).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 from collections.abc import Hashable, Mapping, Sequence
@@ -202,6 +203,147 @@ def shannon_entropy(probabilities: np.ndarray) -> float:
 
 
 # ============================================================================================
+# compiled step (the same float operations as the functional core above)
+# ============================================================================================
+#
+# IntentFilter.update runs at the coordination rate (10 Hz per trial, every trial of a study);
+# as ~40 numpy calls on (K,) arrays it cost ~140 us, nearly all per-call overhead. The kernel
+# below does the element-wise part of intent_log_likelihood, the likelihood normalisation,
+# bayes_filter_step and shannon_entropy in one compiled loop, with the operations of the numpy
+# code in the same order: additions, products, quotients and sqrt are IEEE-exact either way,
+# exp/log are the C library's (numpy's float64 exp/log on machines without AVX-512 — checked at
+# first use against numpy on a probe vector, else the numpy core is used), sums replicate numpy's
+# pairwise summation (0 + pairwise(a), blocks of 8; up to 128 parts, more take the numpy path), max/argmax take the first
+# maximum. The two products whose result depends on the BLAS kernel (rel @ v_hat and
+# belief @ T) stay numpy calls. tests/follower/test_intent.py holds the kernel to the numpy core
+# bit for bit.
+
+try:  # pragma: no cover - environment-dependent
+    import os as _os
+
+    if _os.environ.get("TELEONUDGE_NO_JIT"):
+        raise ImportError("disabled by TELEONUDGE_NO_JIT")
+    import numba as _numba
+
+    _njit = _numba.njit(cache=True, nogil=True, error_model="numpy")
+except ImportError:  # pragma: no cover
+    _numba = None
+
+if _numba is not None:  # pragma: no cover - compiled
+
+    @_njit
+    def _pairwise_sum(a, lo, n):  # numpy's pairwise_sum (loops_utils.h) over a[lo:lo+n], n <= 128
+        if n < 8:
+            res = 0.0
+            for i in range(n):
+                res += a[lo + i]
+            return res
+        if n <= 128:
+            r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+            r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+            i = 8
+            m = n - n % 8
+            while i < m:
+                r0 += a[lo + i]
+                r1 += a[lo + i + 1]
+                r2 += a[lo + i + 2]
+                r3 += a[lo + i + 3]
+                r4 += a[lo + i + 4]
+                r5 += a[lo + i + 5]
+                r6 += a[lo + i + 6]
+                r7 += a[lo + i + 7]
+                i += 8
+            res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+            while i < n:
+                res += a[lo + i]
+                i += 1
+            return res
+        return math.nan  # n > 128: recursive halves in numpy; callers keep n <= 128
+
+    @_njit
+    def _np_sum(a):  # == a.sum() for a contiguous 1-D float64 array
+        return 0.0 + _pairwise_sum(a, 0, a.shape[0])
+
+    @_njit
+    def _intent_kernel(rel, cos_raw, align, distance_scale, gain, near2, predicted, loglik, lik, post, tmp):
+        """loglik, normalised likelihood, posterior (eq. 4.21) and (MAP index, entropy);
+        ``cos_raw`` = rel @ v_hat (used when ``align``); ``gain`` = kappa g_speed."""
+        k, n = rel.shape
+        for i in range(k):
+            s = 0.0
+            for j in range(n):  # (rel * rel).sum(axis=1): n < 8 in-order
+                s += rel[i, j] * rel[i, j]
+            if n >= 8:
+                for j in range(n):
+                    tmp[j] = rel[i, j] * rel[i, j]
+                s = _pairwise_sum(tmp, 0, n)
+            d = math.sqrt(s)
+            if not math.isfinite(d):
+                return -1, 0.0  # the caller takes the validating numpy path
+            val = -d / distance_scale
+            if align:
+                c = cos_raw[i] / max(d, 1e-300)
+                c = min(max(c, -1.0), 1.0)
+                d2 = d * d
+                val = val + (gain * (d2 / (d2 + near2))) * c  # out + (kappa g_speed) * g_near * cos
+            loglik[i] = val
+        mx = loglik[0]
+        for i in range(1, k):
+            if loglik[i] > mx:
+                mx = loglik[i]
+        for i in range(k):
+            lik[i] = math.exp(loglik[i] - mx)
+        total = _np_sum(lik)
+        for i in range(k):
+            lik[i] = lik[i] / total
+        for i in range(k):
+            post[i] = math.log(predicted[i]) + loglik[i]
+        mx = post[0]
+        for i in range(1, k):
+            if post[i] > mx:
+                mx = post[i]
+        for i in range(k):
+            post[i] = math.exp(post[i] - mx)
+        total = _np_sum(post)
+        for i in range(k):
+            post[i] = post[i] / total
+        best = 0
+        m = 0
+        for i in range(k):
+            if post[i] > post[best]:
+                best = i
+            if post[i] > 0.0:
+                tmp[m] = post[i] * math.log(post[i])
+                m += 1
+        ent = -(0.0 + _pairwise_sum(tmp, 0, m)) if m > 0 else 0.0
+        return best, ent
+
+    def _kernel_reproduces_numpy() -> bool:
+        """The C library's exp/log are numpy's here (numpy's AVX-512 exp/log are not)."""
+        probe = np.linspace(-40.0, 3.0, 97)
+        k = probe.size
+        rel = np.zeros((k, 1))
+        loglik, lik, post, tmp = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
+        predicted = np.exp(probe)
+        _intent_kernel(rel, np.zeros(k), False, 1.0, 0.0, 1.0, predicted, loglik, lik, post, tmp)
+        with np.errstate(divide="ignore"):
+            ref = np.log(predicted) + loglik
+        ref = np.exp(ref - ref.max())
+        return bool(np.array_equal(post, ref / ref.sum()))
+
+
+_KERNEL_OK: bool | None = None
+_F64 = np.dtype(np.float64)
+
+
+def _kernel_available() -> bool:
+    global _KERNEL_OK
+    if _KERNEL_OK is None:
+        _KERNEL_OK = _numba is not None and _kernel_reproduces_numpy()
+    return _KERNEL_OK
+
+
+# ============================================================================================
 # the filter
 # ============================================================================================
 
@@ -218,9 +360,9 @@ class IntentEstimate:
     part_ids: tuple[Hashable, ...]
     probabilities: np.ndarray
 
-    @property
+    @functools.cached_property
     def posterior(self) -> Mapping[Hashable, float]:
-        return types.MappingProxyType({pid: float(p) for pid, p in zip(self.part_ids, self.probabilities)})
+        return types.MappingProxyType(dict(zip(self.part_ids, self.probabilities.tolist())))
 
 
 class IntentFilter:
@@ -287,6 +429,68 @@ class IntentFilter:
         order: Sequence[Hashable] | None = None,
     ) -> IntentEstimate:
         """One Bayes step (eq. 4.21) with the current candidates; see the class docstring."""
+        x, v = ee_position, ee_velocity
+        if (_KERNEL_OK and type(x) is np.ndarray and type(v) is np.ndarray and type(part_positions) is dict
+                and x.dtype == _F64 and v.dtype == _F64 and x.ndim == 1 and x.shape == v.shape
+                and 0 < x.size <= 128 and 0 < len(part_positions) <= 128):
+            # the common case, compiled (same float operations); non-finite or odd input takes
+            # the general path below, which validates and names the field
+            est = self._update_compiled(x, v, part_positions, order)
+            if est is not None:
+                return est
+        elif _KERNEL_OK is None and _kernel_available():
+            return self.update(ee_position, ee_velocity, part_positions, order=order)
+        return self._update_general(ee_position, ee_velocity, part_positions, order)
+
+    def _update_compiled(self, x: np.ndarray, v: np.ndarray, part_positions: dict,
+                         order: Sequence[Hashable] | None) -> IntentEstimate | None:
+        """The update of :meth:`_update_general` through the kernel; None (and no state
+        changed) where the general path must decide (non-finite or malformed input)."""
+        ids = tuple(part_positions)
+        k = len(ids)
+        try:
+            pos = np.array([part_positions[pid] for pid in ids], dtype=float).reshape(k, -1)
+        except (ValueError, TypeError):
+            return None
+        n = x.size
+        if pos.shape[1] != n:
+            return None
+        vv = float(v @ v)
+        if not math.isfinite(vv):
+            return None
+        saved = self._order, self._ids, self._belief
+        if order is not None:
+            self.set_order(order)
+        self._reconcile(ids)
+        if self._trans_key != (ids, self._order):  # rebuilt only when parts or order change
+            self._trans = transition_matrix(ids, self.config, self._order)
+            self._trans_key = (ids, self._order)
+        predicted = self._belief @ self._trans
+        cfg = self.config
+        rel = pos - x  # (K, n) towards each part
+        speed = math.sqrt(vv)
+        align = speed > 0.0 and cfg.alignment_concentration > 0.0
+        if align:  # the terms of intent_log_likelihood, in its order
+            cos_raw = rel @ (v / speed)
+            gain = cfg.alignment_concentration * (speed**2 / (speed**2 + cfg.speed_threshold**2))
+        else:
+            cos_raw, gain = predicted, 0.0
+        buf = np.empty((4, max(k, n)))
+        loglik, lik, post = buf[0, :k], buf[1, :k], buf[2, :k]
+        best, entropy = _intent_kernel(rel, cos_raw, align, cfg.distance_scale, gain, cfg.near_radius**2,
+                                       predicted, loglik, lik, post, buf[3])
+        if best < 0:  # a non-finite distance: x or a part position is NaN/inf
+            self._order, self._ids, self._belief = saved
+            return None
+        self.prior = predicted
+        self.likelihood = lik
+        post.setflags(write=False)  # the estimate's array; the belief is replaced, never written, by updates
+        self._belief = post
+        self.n_updates += 1
+        return IntentEstimate(ids[best], float(post[best]), entropy, ids, post)
+
+    def _update_general(self, ee_position: Any, ee_velocity: Any, part_positions: Mapping[Hashable, Any],
+                        order: Sequence[Hashable] | None) -> IntentEstimate:
         x = _vector("ee_position", ee_position)
         v = _vector("ee_velocity", ee_velocity, x.size)
         if not isinstance(part_positions, Mapping):
@@ -324,10 +528,10 @@ class IntentFilter:
 
     def _reconcile(self, ids: tuple[Hashable, ...]) -> None:
         """Carry the belief over to a new candidate set (drop vanished, add appeared parts)."""
+        if ids == self._ids:  # checked when they were set
+            return
         if len(set(ids)) != len(ids):
             raise ParameterError(f"part_positions has duplicate ids: {ids}")
-        if ids == self._ids:
-            return
         old = dict(zip(self._ids, self._belief))
         kept = np.array([old.get(pid, 0.0) for pid in ids])
         is_new = np.array([pid not in old for pid in ids], dtype=bool)

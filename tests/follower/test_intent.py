@@ -344,3 +344,66 @@ def test_estimate_feeds_the_task_snapshot():
     snap = TaskSnapshot(t=0.0, task="gearbox", phase="approach", ee_position=np.zeros(3),
                         intent=est.posterior, intent_entropy=est.entropy, target=est.target)
     assert snap.target == "gear" and snap.intent["gear"] == pytest.approx(est.confidence)
+
+
+# --------------------------------------------------------------------------------------------
+# the compiled update (follower/intent.py "compiled step") against the numpy functional core
+# --------------------------------------------------------------------------------------------
+
+
+def _general_update(f, x, v, parts, order=None):
+    """The same step through the numpy path (lists take it: the kernel needs ndarrays)."""
+    return f._update_general(x, v, parts, order)
+
+
+@pytest.mark.parametrize("transition", ["uniform", "sequential"])
+@pytest.mark.parametrize("dim", [3, 9])  # 9: the (rel * rel).sum(axis=1) rows use pairwise sums
+def test_compiled_update_equals_the_numpy_path_bit_for_bit(transition, dim):
+    """Same float operations: posterior, prior, likelihood, MAP, confidence and entropy equal
+    exactly (no tolerance) over random geometry, candidate sets of 1..40 parts (8+ parts: numpy's
+    pairwise sums), parts vanishing and appearing, zero velocity, and a part at the tool point."""
+    import teleonudge.follower.intent as intent_module
+
+    if not intent_module._kernel_available():
+        pytest.skip("no compiled kernel here (numba missing, or exp/log differ from numpy's)")
+    cfg = IntentConfig(transition=transition)
+    rng = np.random.default_rng(7)
+    for trial in range(30):
+        n_parts = int(rng.integers(1, 41))
+        names = [f"q{i}" for i in range(n_parts)]
+        fast, ref = IntentFilter(cfg, order=names[::-1]), IntentFilter(cfg, order=names[::-1])
+        fast._update_general = lambda *a: pytest.fail("the compiled path fell back to numpy")
+        for step in range(12):
+            present = [p for p in names if rng.random() < 0.85] or names[:1]
+            parts = {p: rng.uniform(-0.5, 0.5, dim) for p in present}
+            x = rng.uniform(-0.5, 0.5, dim)
+            v = rng.normal(0.0, 0.1, dim) * (0.0 if step % 5 == 0 else 1.0)
+            if step % 7 == 3:
+                x = parts[present[0]].copy()  # at a part: distance 0
+            e1 = fast.update(x, v, parts)
+            e2 = _general_update(ref, x, v, parts)
+            assert e1.part_ids == e2.part_ids and e1.target == e2.target
+            assert e1.probabilities.tobytes() == e2.probabilities.tobytes()
+            assert e1.confidence == e2.confidence and e1.entropy == e2.entropy
+            assert fast.prior.tobytes() == ref.prior.tobytes()
+            assert fast.likelihood.tobytes() == ref.likelihood.tobytes()
+            assert dict(e1.posterior) == dict(e2.posterior)
+        assert fast.n_updates == ref.n_updates
+
+
+def test_compiled_update_rejects_non_finite_input_like_the_numpy_path():
+    f = IntentFilter()
+    parts = {"gear": np.array([0.3, 0.0, 0.0]), "shaft": np.array([0.0, 0.3, 0.0])}
+    f.update(np.zeros(3), np.array([0.1, 0.0, 0.0]), parts)
+    before = f.belief
+    with pytest.raises(ParameterError, match="ee_position.*NaN"):
+        f.update(np.array([np.nan, 0.0, 0.0]), np.zeros(3), parts)
+    with pytest.raises(ParameterError, match="ee_velocity.*NaN"):
+        f.update(np.zeros(3), np.array([0.0, np.inf, 0.0]), parts)
+    with pytest.raises(ParameterError, match=r"part_positions\['shaft'\].*NaN"):
+        f.update(np.zeros(3), np.zeros(3), {"gear": parts["gear"], "shaft": np.array([0.0, np.nan, 0.0])},
+                 order=["shaft", "gear"])
+    with pytest.raises(ParameterError, match=r"part_positions\['gear'\] must have shape \(3,\)"):
+        f.update(np.zeros(3), np.zeros(3), {"gear": np.zeros(2), "shaft": parts["shaft"]})
+    assert f.n_updates == 1 and f.order == () and f.part_ids == ("gear", "shaft")
+    assert np.array_equal(f.belief, before)  # rejected inputs leave the belief untouched

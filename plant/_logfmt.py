@@ -20,6 +20,7 @@ C's and Python's. :func:`self_check` compares against Python on edge cases.
 
 from __future__ import annotations
 
+import itertools
 from fractions import Fraction
 
 import numpy as np
@@ -264,6 +265,30 @@ def _format_block(t_bytes, t_ends, values, is_int, prec, hi, lo, buf, row_ok):  
     return pos
 
 
+#: the last block's times as text: [t.tobytes(), bytes (uint8), row ends (int64)]
+_T_TEXT: list = [None, None, None]
+
+
+@njit
+def block_fault(t, values, int_idx):  # pragma: no cover - compiled
+    """The first fault of a row block, as SensorLogWriter.write_rows checks it: (1, row, 0) a
+    non-finite time, (2, row, 0) a time below the previous row's, (3, row, k) integer column
+    ``int_idx[k]`` not a finite whole number (first in row-major order); (0, 0, 0) none."""
+    n = t.shape[0]
+    for r in range(n):
+        if not np.isfinite(t[r]):
+            return 1, r, 0
+    for r in range(1, n):
+        if t[r] - t[r - 1] < 0.0:  # np.diff(t) < 0
+            return 2, r, 0
+    for r in range(n):
+        for k in range(int_idx.shape[0]):
+            x = values[r, int_idx[k]]
+            if not (np.isfinite(x) and x == np.trunc(x)):
+                return 3, r, k
+    return 0, 0, 0
+
+
 def format_rows(t: np.ndarray, values: np.ndarray, is_int: np.ndarray, prec: int, row_format: str) -> str:
     """The text of ``len(t)`` sensor-log rows (``repr`` times, ``%.{prec}g`` floats, integer
     columns of whole values as integers), identical to ``row_format % (t, *row)`` per row;
@@ -273,11 +298,15 @@ def format_rows(t: np.ndarray, values: np.ndarray, is_int: np.ndarray, prec: int
     if prec > MAX_PRECISION or not COMPILED:  # N >= 2**53: beyond the exact double-double rounding
         return "".join(row_format % (t.item(r), *[int(v) if is_int[c] else v for c, v in enumerate(vals[r].tolist())])
                        for r in range(n))
-    reprs = [repr(x) for x in t.tolist()]
-    tb = "".join(reprs).encode("ascii")
-    t_bytes = np.frombuffer(tb, dtype=np.uint8)
-    t_ends = np.cumsum([len(r) for r in reprs]).astype(np.int64)
-    buf = np.empty(len(tb) + n * (values.shape[1] * (prec + 8) + 2), dtype=np.uint8)
+    key = t.tobytes()
+    if key == _T_TEXT[0]:  # the sensor logs of one drain share their times: repr'd once
+        t_bytes, t_ends = _T_TEXT[1], _T_TEXT[2]
+    else:
+        reprs = [repr(x) for x in t.tolist()]
+        t_bytes = np.frombuffer("".join(reprs).encode("ascii"), dtype=np.uint8)
+        t_ends = np.array(list(itertools.accumulate(map(len, reprs))), dtype=np.int64)
+        _T_TEXT[:] = [key, t_bytes, t_ends]
+    buf = np.empty(t_bytes.shape[0] + n * (values.shape[1] * (prec + 8) + 2), dtype=np.uint8)
     row_ok = np.zeros(n, dtype=np.bool_)
     used = _format_block(t_bytes, t_ends, vals, is_int, prec, _P10_HI, _P10_LO, buf, row_ok)
     text = buf[:used].tobytes().decode("ascii")

@@ -410,6 +410,7 @@ class SensorLogWriter:
         self._out = _LineWriter(path, self.config, clock, overwrite, self._who)
         self._columns = schema.columns[1:]
         self._int_idx = [i for i, c in enumerate(self._columns) if c in schema.integer_columns]
+        self._int_idx_arr = np.array(self._int_idx, dtype=np.int64)
         # one precompiled format per row: t exact (repr), floats with float_digits
         # significant digits, integer columns as integers (a single % is ~3x faster than
         # repr per value, which dominated the cost of a 200 Hz row)
@@ -491,18 +492,18 @@ class SensorLogWriter:
             raise LogError(f"{self._who}: rows need shape ({n}, {len(self._columns)}) after t, got {v.shape}")
         if n == 0:
             return
-        if not np.isfinite(tt).all():
-            raise LogError(f"{self._who}: t = {tt[~np.isfinite(tt)][0]} is not finite (every row needs a time)")
         last = self._out._last_t
-        if (n > 1 and bool((np.diff(tt) < 0.0).any())) or (last is not None and tt[0] < last):
+        if _logfmt.COMPILED:  # the same checks in one compiled pass (numpy's cost ~70 us per block)
+            fault, r, c = _logfmt.block_fault(tt, v, self._int_idx_arr)
+        else:  # pragma: no cover
+            fault, r, c = _block_fault_numpy(tt, v, self._int_idx)
+        if fault == 1:
+            raise LogError(f"{self._who}: t = {tt[r]} is not finite (every row needs a time)")
+        if fault == 2 or (last is not None and tt[0] < last):
             raise LogError(f"{self._who}: row times must not decrease (previous row at {last} s)")
-        if self._int_idx:
-            iv = v[:, self._int_idx]
-            bad = ~(np.isfinite(iv) & (iv == np.trunc(iv)))
-            if bad.any():
-                r, c = np.argwhere(bad)[0]
-                name = self._columns[self._int_idx[c]]
-                raise LogError(f"{self._who}: integer column {name} = {iv[r, c]!r} must be a finite whole number")
+        if fault == 3:
+            name = self._columns[self._int_idx[c]]
+            raise LogError(f"{self._who}: integer column {name} = {v[r, self._int_idx[c]]!r} must be a finite whole number")
         if self._compiled_format:
             # compiled %.Ng (plant/_logfmt.py: byte for byte Python's %, near-ties handed back to it)
             text = _logfmt.format_rows(tt, v, self._is_int, self.config.float_digits, self._format)
@@ -528,6 +529,22 @@ class SensorLogWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _block_fault_numpy(tt: np.ndarray, v: np.ndarray, int_idx: list[int]) -> tuple[int, int, int]:
+    """:func:`~teleonudge.plant._logfmt.block_fault` in numpy (no numba)."""
+    bad_t = ~np.isfinite(tt)
+    if bad_t.any():
+        return 1, int(np.argmax(bad_t)), 0
+    if tt.shape[0] > 1 and bool((np.diff(tt) < 0.0).any()):
+        return 2, int(np.argmax(np.diff(tt) < 0.0)) + 1, 0
+    if int_idx:
+        iv = v[:, int_idx]
+        bad = ~(np.isfinite(iv) & (iv == np.trunc(iv)))
+        if bad.any():
+            r, c = np.argwhere(bad)[0]
+            return 3, int(r), int(c)
+    return 0, 0, 0
 
 
 def _as_int(who: str, name: str, v: Any) -> int:

@@ -14,22 +14,28 @@ at the mouth (``[receptacle] chamfer`` in configs/tasks/insertion.toml, :func:`a
 machined receptacles do: an offset within clearance + chamfer slides down the cone into the
 hole, a larger one lands on the flat top. Fixtures are static (welded to the world).
 
-**Receptacle holes are octagons** (``SceneOptions.receptacle_segments = 8``; the gearbox's
-seats, bores, holders and the peg racks keep ``ring_segments = 16``). Why: MuJoCo tests every
-box of the hole whose bounding box overlaps the peg's square one with the general convex
-collider (~1-2 us per pair, touching or not); with 16 segments ~37 wall, mouth and bevel boxes
-pass, and the peg in its hole cost ~106 us per 1 ms step against ~50 us in free space. The
-octagon's segments face the peg's box corners (segment k at 45 k degrees in the receptacle
-frame, the peg's frame has the receptacle's yaw), so ~4 boxes per ring pass: 108 -> 81 us per
-contact step on the benchmark's trajectory (benchmarks/plant.py, physics_us_per_step_contact;
-all three changes of this docstring together: 108 -> 64 us). What it changes: the
-smallest gap is still the configured clearance c (every face's apothem is the hole radius, 0.5
-mm); a peg's axis can move c towards a face and c / cos(22.5 deg) = 1.082 c (0.54 mm) towards
-a corner (16-gon: 0.51 mm); the largest gap of the opening around a centred peg, at a corner,
-is (r + c) / cos(22.5 deg) - r: 0.95, 1.20, 1.45 mm for the small, medium and large peg (16-gon:
-0.61, 0.67, 0.73 mm). The bevel is an octagonal funnel of the same 45 degrees and 1.5 mm. The
-peg-physics tests (funnel, rim, wedging depth against the closed form) hold for all three pegs;
-tests/plant/test_scenes.py.
+**Receptacle holes: octagonal walls under a 16-sided funnel** (``SceneOptions``:
+``receptacle_segments = 8`` boxes per straight-wall ring, ``receptacle_rim_segments = 16`` per
+mouth and bevel ring; the gearbox's seats, bores, holders and the peg racks keep
+``ring_segments = 16``). Why: MuJoCo tests every box of the hole whose bounding box overlaps
+the peg's square one (~0.5-2 us a pair, touching or not); with 16-sided walls 12 boxes per
+ring pass, with the octagon 4 (its segment k faces 45 k degrees in the receptacle frame, i.e.
+the corners of the peg's box, whose frame has the receptacle's yaw). What the octagon changes:
+the smallest gap is still the clearance c (every face's apothem is the hole radius, 0.5 mm);
+the peg's axis can move c towards a face and c / cos(22.5 deg) = 0.54 mm towards a corner
+(16-gon: 0.51 mm); the largest gap of the opening around a centred peg, at a corner, is
+(r + c) / cos(22.5 deg) - r: 0.95, 1.20, 1.45 mm for the small, medium and large peg (16-gon:
+0.61, 0.67, 0.73 mm); wall contact normals are one of 8 directions. Where the bevel meets the
+octagon, the 16-gon's lower edge overhangs the octagon's corners by (r + c)(1 / cos(22.5 deg) -
+1) = 0.45, 0.70, 0.95 mm (facing down: nothing moving into the hole meets it). The funnel stays 16-sided because it is where the
+follower and the insertion helper (contact torques) act: with an octagonal funnel too the
+follower (16 seeds, no recommender) took 11.1 s mean / +0.8 s median to insert against 9.4 s
+with the 16-gon; with this hybrid 10.3 s / +0.35 s median (12-gon everywhere: 10.1 s; 16-gon
+with the pegs below: 9.7 s). Cost per contact step on the benchmark's trajectory
+(benchmarks/plant.py, physics_us_per_step_contact, together with the pegs below): 16-gon 94,
+12-gon 84, this hybrid 77, octagon everywhere 63 us (``receptacle_rim_segments = 8``); 108 us
+before any of these changes. The peg-physics tests (funnel, rim, wedging depth against the
+closed form) hold for all three pegs; tests/plant/test_scenes.py.
 
 **Insertion pegs** collide as a capsule shaft plus a cylinder foot (``SceneOptions.peg_collision
 = "capsule_foot"``, :func:`_add_peg_geoms`; a visual-only cylinder shows them). The foot (radius
@@ -41,7 +47,7 @@ Nothing in the insertion task touches the top end (the palm is ~30 mm above it);
 13 mm (the cylinder: 18.5 mm each). Why: capsule-box pairs (the shaft against the hole
 boxes and the finger pads) have MuJoCo's analytic collider (~0.5 us a pair against ~1.1-2.3 us for the general convex
 one a cylinder needs); only the short foot still takes the convex path. Benchmark trajectory
-(with the octagonal holes): 80 -> 72 us per contact step. ``"cylinder"`` restores the single
+(with octagonal holes throughout): 80 -> 72 us per contact step. ``"cylinder"`` restores the single
 cylinder. The gearbox's shafts stay cylinders (a gear's bore slides over the shaft's top end).
 With pegs so built, the receptacle's mouth and bevel boxes (the top ``chamfer`` of each hole)
 collide with the pegs' feet and the robot but not with the shafts (collision bits ``RIM_*`` /
@@ -52,11 +58,12 @@ stopped by the straight wall's top edge (a wall box, which the shaft meets) befo
 cone. Beyond 45 degrees the shaft's side may pass the far bevel and rest on the wall top
 instead: at most the bevel's 1.5 mm lower (test: driven at 60 degrees the peg stops 0.7 mm
 lower than the plain cylinder; at 20 and 40 degrees within 0.3 mm), as may a peg lying across
-a mouth. Saves the ~8 shaft-rim box pairs a deep peg's bounding box overlaps: 72 -> 63 us
-per contact step on the benchmark's trajectory. What is left per contact step (~63 us): ~20
-dynamics, ~7 broadphase, ~8 peg-hole box pairs (4 shaft, 4 foot: the bottom edge needs the
-convex collider), the pads and their 24 solver rows (condim 6: with condim 4 the gearbox
-follower no longer seats its shaft), ~19 us in the constraint solver.
+a mouth. Saves the shaft-rim box pairs a deep peg's bounding box overlaps (octagon
+throughout: 72 -> 63 us per contact step). What is left per contact step: ~20 us dynamics,
+~7-9 broadphase, ~8 peg-wall box pairs (4 shaft, 4 foot: the bottom edge needs the convex
+collider), the 16-sided funnel's pairs with the foot at the mouth, the pads and their 24
+solver rows (condim 6: with condim 4 the gearbox follower no longer seats its shaft), ~19 us
+in the constraint solver.
 
 **Grasping** is by friction only: the fingers' pads (condim 6, friction from configs/robot.toml
 ``[gripper]``) squeeze with up to ``force_limit``; no weld is used for any part.
@@ -153,6 +160,8 @@ class SceneOptions:
     # Boxes per ring of the insertion receptacle's holes (wall, mouth and bevel rings): an
     # octagon by default, see "Receptacle holes" in the module docstring (cost and max gap).
     receptacle_segments: int = 8
+    # Boxes of the receptacle holes' mouth and bevel rings (the funnel): see the docstring.
+    receptacle_rim_segments: int = 16
     gear_disc_segments: int = 8  # boxes of a gear's disc (its bore is also the hub's 16-gon)
     fixture_wall: float = 0.012  # [m] largest ring wall of a fixture hole
     layout_margin: float = 0.012  # [m] least gap between part footprints when randomising
@@ -168,7 +177,7 @@ class SceneOptions:
     driver_mass: float = 2.0  # [kg] driver carriage (~ the Panda hand's effective mass)
 
     def __post_init__(self) -> None:
-        for name in ("ring_segments", "gear_disc_segments", "receptacle_segments"):
+        for name in ("ring_segments", "gear_disc_segments", "receptacle_segments", "receptacle_rim_segments"):
             if not 8 <= getattr(self, name) <= 64:
                 raise ParameterError(f"{name} = {getattr(self, name)} must be in [8, 64]")
         require_positive("fixture_wall", self.fixture_wall)
@@ -293,6 +302,7 @@ def add_block_with_holes(
     chamfer: float = 0.0,
     segments: int | None = None,
     rim_bits: bool = False,
+    rim_segments: int | None = None,
 ) -> None:
     """A block (``size`` x, y, z; bottom centre at the body origin) with blind vertical holes
     ``(x, y, radius)`` of ``depth`` from its top: a bottom slab, a ring of ``segments`` boxes
@@ -303,8 +313,10 @@ def add_block_with_holes(
     collision bits ``RIM_CONTYPE/RIM_CONAFFINITY`` (they meet the robot and the pegs' feet,
     not the pegs' capsule shafts; see "Insertion pegs" in the module docstring)."""
     segments = options.ring_segments if segments is None else int(segments)
-    if not 8 <= segments <= 64:
-        raise ParameterError(f"{name}: segments = {segments} must be in [8, 64]")
+    rim_segments = segments if rim_segments is None else int(rim_segments)
+    for label, n in (("segments", segments), ("rim_segments", rim_segments)):
+        if not 8 <= n <= 64:
+            raise ParameterError(f"{name}: {label} = {n} must be in [8, 64]")
     sx, sy, sz = (float(v) for v in size)
     require_range(f"{name}: chamfer", chamfer, 0.0, 0.5 * depth, hi_open=True)
     hx, hy = sx / 2, sy / 2
@@ -328,9 +340,9 @@ def add_block_with_holes(
         if chamfer > 0.0:
             mouth = add_ring(
                 body, f"{name}_hole{i}_mouth", r + chamfer, s, slab + depth - chamfer, chamfer,
-                segments=segments, friction=friction, rgba=rgba, options=options, centre=(x, y),
+                segments=rim_segments, friction=friction, rgba=rgba, options=options, centre=(x, y),
             )
-            bevel = add_chamfer(body, f"{name}_hole{i}_chamfer", r, chamfer, slab + depth, segments=segments,
+            bevel = add_chamfer(body, f"{name}_hole{i}_chamfer", r, chamfer, slab + depth, segments=rim_segments,
                                 friction=friction, rgba=rgba, options=options, centre=(x, y))
             if rim_bits:
                 for g in (*mouth, *bevel):
@@ -809,7 +821,8 @@ def build_insertion_scene(
     body = spec.worldbody.add_body(name="receptacle", pos=list(rc.position), quat=G.matrix_to_quat(rc.T_W_receptacle[:3, :3]).tolist())
     holes = [(p.hole[0], p.hole[1], task.hole_radius(p.name)) for p in task.pegs]
     add_block_with_holes(body, "receptacle", rc.size, holes, rc.hole_depth, friction=task.friction, rgba=_PART_RGBA["fixture"], options=options,
-                         chamfer=rc.chamfer, segments=options.receptacle_segments, rim_bits=options.peg_collision == "capsule_foot")
+                         chamfer=rc.chamfer, segments=options.receptacle_segments, rim_bits=options.peg_collision == "capsule_foot",
+                         rim_segments=options.receptacle_rim_segments)
     arm_q = None
     finger = robot.gripper.max_width / 2
     ctrl = robot.gripper.max_width

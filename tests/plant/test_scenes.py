@@ -307,7 +307,7 @@ def test_hole_rings_leave_exactly_the_configured_clearance() -> None:
 
 
 def test_receptacle_holes_are_octagons_with_the_stated_corner_gap() -> None:
-    """The receptacle's rings have ``receptacle_segments`` boxes; two neighbouring inner faces
+    """The receptacle's wall rings have ``receptacle_segments`` boxes; two neighbouring inner faces
     meet at (hole radius) / cos(pi / n) from the axis (the opening's largest gap, documented
     in plant/scenes.py), and segment k faces 2 pi k / n in the receptacle frame."""
     task = InsertionTask.from_config()
@@ -380,7 +380,7 @@ def test_rim_boxes_meet_feet_and_robot_but_not_peg_shafts() -> None:
     names = [m.geom(g).name for g in range(m.ngeom)]
     rim = [g for g, n in enumerate(names) if n.startswith("receptacle_hole") and ("_mouth_" in n or "_chamfer_" in n)]
     rest = [g for g, n in enumerate(names) if n.startswith("receptacle_") and g not in rim]
-    assert len(rim) == 3 * 2 * S.SceneOptions().receptacle_segments and rest
+    assert len(rim) == 3 * 2 * S.SceneOptions().receptacle_rim_segments and rest
     pad = m.geom("panda_leftfinger_collision3").id
     for p in scene.task.pegs:
         shaft, foot = m.geom(f"{p.name}_geom").id, m.geom(f"{p.name}_foot").id
@@ -426,7 +426,7 @@ def test_hole_mouths_are_bevelled_at_45_degrees() -> None:
     for i, p in enumerate(task.pegs):
         axis = task.hole_axis_pose(p.name)[:3, 3]
         r = task.hole_radius(p.name)
-        for k in range(S.SceneOptions().receptacle_segments):
+        for k in range(S.SceneOptions().receptacle_rim_segments):
             gid = m.geom(f"receptacle_hole{i}_chamfer_seg{k}").id
             R = d.geom_xmat[gid].reshape(3, 3)
             hx, _, hz = m.geom_size[gid]
@@ -474,6 +474,8 @@ def test_bad_scene_inputs_are_refused() -> None:
         S.SceneOptions(ring_segments=4)
     with pytest.raises(ParameterError, match="receptacle_segments"):
         S.SceneOptions(receptacle_segments=6)
+    with pytest.raises(ParameterError, match="receptacle_rim_segments"):
+        S.SceneOptions(receptacle_rim_segments=70)
     with pytest.raises(ParameterError, match="peg_collision"):
         S.SceneOptions(peg_collision="mesh")
     scene = S.build_arm_scene()

@@ -403,11 +403,16 @@ class BanditConfig:
 
     def digest(self) -> str:
         """A short fingerprint of everything that shapes the models (features, scales,
-        action sets, rewards, lambda) — stored with priors and logs."""
-        d = _plain(self)
-        d.pop("source", None)
-        blob = json.dumps(d, sort_keys=True, default=str).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        action sets, rewards, lambda) — stored with priors and logs. Computed once per
+        record (it is frozen; every recommender of a study shares one)."""
+        cached = self.__dict__.get("_digest")
+        if cached is None:
+            d = _plain(self)
+            d.pop("source", None)
+            blob = json.dumps(d, sort_keys=True, default=str).encode()
+            cached = hashlib.sha256(blob).hexdigest()[:16]
+            object.__setattr__(self, "_digest", cached)
+        return cached
 
     def as_dict(self) -> dict[str, Any]:
         d = _plain(self)

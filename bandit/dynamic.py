@@ -35,6 +35,11 @@ from .features import DynamicFeatures, FeatureVector
 from .lints import LinearTS
 from .records import BanditRecord
 
+#: (spec, ranges, config, current) -> per-action outcomes (DynamicChannel._outcomes)
+_OUTCOMES: dict[tuple[Any, ...], tuple[Any, ...]] = {}
+
+_ASSIST = ("guidance_scale", "workspace_scale", "haptic_resistance_scale", "insertion_helper_gain")
+
 __all__ = ["DynamicChooser", "ThompsonDynamicChooser", "DynamicChannel", "DynamicStep", "dynamic_reward"]
 
 
@@ -160,32 +165,56 @@ class DynamicChannel:
     def _in_force(self, snapshot: TaskSnapshot) -> AssistParams:
         return snapshot.assist if snapshot.assist is not None else self.current
 
-    def _candidates(self, spec: DynamicPhase, current: AssistParams, snapshot: TaskSnapshot, t: float):
-        allowed, rejected, outcomes = [], {}, []
+    def _outcomes(self, spec: DynamicPhase, current: AssistParams) -> list[tuple[Any, ...]]:
+        """Per action: (params, clamped names, groups with their cool-downs, saturated) — a
+        pure function of the action set and the parameters in force, memoised."""
+        fields = tuple(getattr(current, n) for n in _ASSIST)
+        # shared by all channels (a study runs many recommenders on one config); an entry keeps
+        # its spec and ranges alive, so their ids stay theirs; hex keeps -0.0 and 0.0 apart
+        key = (id(spec), id(self.ranges), id(self.config), tuple(float(v).hex() for v in fields))
+        hit = _OUTCOMES.get(key)
+        if hit is not None and hit[0] is spec and hit[1] is self.ranges and hit[2] is self.config:
+            return hit[3]
+        out = []
         for act in spec.actions:
-            values = {n: getattr(current, n) for n in ("guidance_scale", "workspace_scale", "haptic_resistance_scale", "insertion_helper_gain")}
+            values = dict(zip(_ASSIST, fields))
             for k, dv in act.delta.items():
                 values[k] = values[k] + dv
             params, clamped = AssistParams.clamped(values, self.ranges)
+            groups = tuple((g, self.config.dynamic.cooldown(g)) for g in act.groups)
+            saturated = bool(groups) and all(getattr(params, g) == getattr(current, g) for g, _ in groups)
+            out.append((params, clamped, groups, saturated))
+        if len(_OUTCOMES) >= 4096:
+            _OUTCOMES.clear()
+        _OUTCOMES[key] = (spec, self.ranges, self.config, out)
+        return out
+
+    def _candidates(self, spec: DynamicPhase, current: AssistParams, snapshot: TaskSnapshot, t: float):
+        allowed, rejected, outcomes = [], {}, []
+        ext_cool = snapshot.cooldowns
+        last_change = self.last_change
+        for act, (params, clamped, groups, saturated) in zip(spec.actions, self._outcomes(spec, current)):
             outcomes.append((params, clamped))
             reasons = []
-            for g in act.groups:
-                left = self.config.dynamic.cooldown(g) - (t - self.last_change.get(g, -math.inf))
+            for g, cooldown in groups:
+                left = cooldown - (t - last_change.get(g, -math.inf))
                 if left > 1e-12:
                     reasons.append(f"cooldown.{g} ({left:.2f} s left)")
-                ext = float(snapshot.cooldowns.get(g, 0.0))
+                ext = float(ext_cool.get(g, 0.0))
                 if ext > 0.0:
                     reasons.append(f"cooldown.{g} (snapshot: {ext:.2f} s left)")
-            if act.groups and all(getattr(params, g) == getattr(current, g) for g in act.groups):
+            if saturated:
                 reasons.append("saturated (at the safe-range limit)")
             allowed.append(not reasons)
             if reasons:
                 rejected[act.name] = reasons
         return np.array(allowed, dtype=bool), rejected, outcomes
 
-    def step(self, snapshot: TaskSnapshot, trial_done: bool = False, decide: bool = True) -> DynamicStep:
+    def step(self, snapshot: TaskSnapshot, trial_done: bool = False, decide: bool = True, *,
+             finite: bool = False) -> DynamicStep:
         """Process one snapshot: update features, score/close the episode and, if ``decide``
-        and no episode is running, start a new one.
+        and no episode is running, start a new one (``finite``: the caller checked the snapshot
+        for NaN/inf).
         Raises :class:`~teleonudge.bandit.features.FeatureError` on unusable input (the
         caller falls back)."""
         t = float(snapshot.t)
@@ -193,7 +222,7 @@ class DynamicChannel:
         if any(tc > t for tc in self.last_change.values()):
             self.last_change.clear()  # the clock restarted (a new trial after a fallback)
         current = self._in_force(snapshot)
-        fv = self.features.update(snapshot, current.workspace_scale)
+        fv = self.features.update(snapshot, current.workspace_scale, finite=finite)
         new_tick = self._last_t is None or t > self._last_t
         self._last_t = t
         diag: dict[str, Any] = {"features": fv.as_dict()}

@@ -115,14 +115,25 @@ def _finite(name: str, value: Any) -> np.ndarray:
     return a
 
 
-def target_position(snapshot: TaskSnapshot) -> np.ndarray | None:
+def _as_is(name: str, value: Any) -> Any:
+    """:func:`_finite` for a snapshot already checked finite (its arrays are float64)."""
+    return value
+
+
+def target_position(snapshot: TaskSnapshot, finite: bool = False) -> np.ndarray | None:
     """The current target position in {W} [m]: ``target_pose[:3]``, else the pose of the
-    ``target`` part, else ``None``."""
+    ``target`` part, else ``None``. ``finite``: the snapshot is known to hold no NaN/inf."""
+    check = _as_is if finite else _finite
     if snapshot.target_pose is not None:
-        return _finite("target_pose", snapshot.target_pose)[:3]
+        return check("target_pose", snapshot.target_pose)[:3]
     if snapshot.target is not None and snapshot.target in snapshot.object_poses:
-        return _finite(f"object_poses[{snapshot.target}]", snapshot.object_poses[snapshot.target])[:3]
+        return check(f"object_poses[{snapshot.target}]", snapshot.object_poses[snapshot.target])[:3]
     return None
+
+
+def _norm(a: np.ndarray) -> float:
+    """The Euclidean norm of a float 1-D array as numpy's norm computes it: sqrt(a.dot(a))."""
+    return math.sqrt(a.dot(a))
 
 
 def _clip(name: str, value: float, clipped: list[str]) -> float:
@@ -189,7 +200,8 @@ class DynamicFeatures(_Extractor):
         super().reset()
         self._prog_f = None
 
-    def update(self, snapshot: TaskSnapshot, workspace_scale: float) -> FeatureVector:
+    def update(self, snapshot: TaskSnapshot, workspace_scale: float, *, finite: bool = False) -> FeatureVector:
+        """``finite``: the caller checked the snapshot for NaN/inf (skip the per-field checks)."""
         t = float(snapshot.t)
         if not self._check_time(t):
             assert self._last is not None
@@ -197,24 +209,25 @@ class DynamicFeatures(_Extractor):
         sc = self.config.scales
         clipped: list[str] = []
         notes: list[str] = []
-        ee = _finite("ee_position", snapshot.ee_position)
-        v = _finite("ee_twist", snapshot.ee_twist)[:3]
-        f_hap = _finite("handle_wrench", snapshot.handle_wrench)[:3]
-        margin = float(_finite("handle_workspace_margin", snapshot.handle_workspace_margin))
+        check = _as_is if finite else _finite
+        ee = check("ee_position", snapshot.ee_position)
+        v = check("ee_twist", snapshot.ee_twist)[:3]
+        f_hap = check("handle_wrench", snapshot.handle_wrench)[:3]
+        margin = float(check("handle_workspace_margin", snapshot.handle_workspace_margin))
         room = _clip("room_handle", margin, clipped)
-        tgt = target_position(snapshot)
+        tgt = target_position(snapshot, finite)
         if tgt is None:
             notes.append("no target: dist_n = 1, prog_n = 0")
             dist = math.inf
             prog = 0.0
         else:
             delta = tgt - ee
-            dist = float(np.linalg.norm(delta))
+            dist = _norm(delta)
             prog = 0.0 if dist < sc.min_distance else float(v @ delta) / (dist * sc.speed_scale)
         dist_n = 1.0 if not math.isfinite(dist) else min(1.0, dist / sc.saturation_distance)
         prog = min(max(prog, -1.0), 1.0)
         reach = 1.0 if not math.isfinite(dist) else min(1.0, room * sc.handle_radius * workspace_scale / max(dist, sc.min_distance))
-        effort = min(1.0, float(np.linalg.norm(f_hap)) / sc.effort_saturation)
+        effort = min(1.0, _norm(f_hap) / sc.effort_saturation)
         # prog_dot_n from the filtered progress (its own filter is applied in _finish)
         if self.filters.t_last is not None and t - self.filters.t_last > self.filters.stale_after:
             self._prog_f = None
@@ -241,7 +254,7 @@ class DynamicFeatures(_Extractor):
 
 
 def _quat_angle(q1: np.ndarray, q2: np.ndarray, field: str) -> float:
-    n1, n2 = float(np.linalg.norm(q1)), float(np.linalg.norm(q2))
+    n1, n2 = _norm(q1), _norm(q2)
     if n1 < 1e-9 or n2 < 1e-9:
         raise FeatureError(f"TaskSnapshot.{field} is not a unit quaternion (norm {min(n1, n2):.3g})")
     c = abs(float(q1 @ q2)) / (n1 * n2)
@@ -262,6 +275,8 @@ class InfoFeatures(_Extractor):
         budget_fraction: Mapping[str, float],
         cue_load: float,
         c_max: float,
+        *,
+        finite: bool = False,
     ) -> FeatureVector:
         """``budget_fraction``: modality -> remaining / capacity; ``cue_load``: total cost of
         the cues active now; ``c_max``: the phase's maximum."""
@@ -272,20 +287,21 @@ class InfoFeatures(_Extractor):
         sc = self.config.scales
         clipped: list[str] = []
         notes: list[str] = []
-        v = _finite("ee_twist", snapshot.ee_twist)[:3]
-        w = _finite("contact_wrench", snapshot.contact_wrench)
-        ee = _finite("ee_position", snapshot.ee_position)
-        margin = float(_finite("handle_workspace_margin", snapshot.handle_workspace_margin))
-        entropy = float(_finite("intent_entropy", snapshot.intent_entropy))
-        subopt = float(_finite("suboptimality", snapshot.suboptimality))
-        tgt = target_position(snapshot)
+        check = _as_is if finite else _finite
+        v = check("ee_twist", snapshot.ee_twist)[:3]
+        w = check("contact_wrench", snapshot.contact_wrench)
+        ee = check("ee_position", snapshot.ee_position)
+        margin = float(check("handle_workspace_margin", snapshot.handle_workspace_margin))
+        entropy = float(check("intent_entropy", snapshot.intent_entropy))
+        subopt = float(check("suboptimality", snapshot.suboptimality))
+        tgt = target_position(snapshot, finite)
         if tgt is None:
             notes.append("no target: dist_n = 1")
             dist_n = 1.0
         else:
-            dist_n = min(1.0, float(np.linalg.norm(tgt - ee)) / sc.distance)
+            dist_n = min(1.0, _norm(tgt - ee) / sc.distance)
         if snapshot.target_pose is not None:
-            q_ee = _finite("ee_orientation", snapshot.ee_orientation)
+            q_ee = check("ee_orientation", snapshot.ee_orientation)
             ang = _quat_angle(q_ee, np.asarray(snapshot.target_pose[3:], float), "target_pose[3:]")
             orient = ang / math.pi
         else:
@@ -315,9 +331,9 @@ class InfoFeatures(_Extractor):
         for m in ("visual", "audio"):
             unfiltered[f"budget_{m}_n"] = _clip(f"budget_{m}_n", float(budget_fraction.get(m, 1.0)), clipped)
         raw = {
-            "speed_n": min(1.0, float(np.linalg.norm(v)) / sc.speed),
-            "force_n": min(1.0, float(np.linalg.norm(w[:3])) / sc.force),
-            "torque_n": min(1.0, float(np.linalg.norm(w[3:])) / sc.torque),
+            "speed_n": min(1.0, _norm(v) / sc.speed),
+            "force_n": min(1.0, _norm(w[:3]) / sc.force),
+            "torque_n": min(1.0, _norm(w[3:]) / sc.torque),
         }
         fv = self._finish(raw, t, clipped, notes, unfiltered)
         self.intent_map = best

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 from collections.abc import Callable, Mapping
 from typing import Any, Protocol
 
@@ -44,12 +45,14 @@ from teleonudge.models.vocabulary import Cue, CueCatalogue, CueSpec, Modality, T
 
 from .config import BanditConfig, InfoPhase
 from .features import FeatureVector, InfoFeatures
+from ._kernels import issue_counts
 from .lints import LinearTS
 from .records import BanditRecord
 
 __all__ = ["BudgetLedger", "InfoChooser", "ThompsonInfoChooser", "InfoChannel", "InfoStep", "ActiveCue"]
 
 _EPS = 1e-12
+_NOTHING: Mapping[str, float] = types.MappingProxyType({})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +76,7 @@ class BudgetLedger:
         self.last_modality: dict[Modality, float] = {}
         self.last_cue: dict[Cue, float] = {}
         self.active: list[ActiveCue] = []
+        self._spec_terms: dict[Cue, tuple[Any, ...]] = {}
 
     def reset(self) -> None:
         """Full budgets, no cool-downs, nothing shown (a new trial or a restarted clock)."""
@@ -104,32 +108,49 @@ class BudgetLedger:
     def load(self) -> float:
         return float(sum(a.cost for a in self.active))
 
-    def reasons(self, spec: CueSpec, t: float, phase: InfoPhase, snapshot: TaskSnapshot | None = None) -> list[str]:
-        """Why ``spec`` cannot be issued at ``t`` (empty list = it can)."""
+    def _terms(self, spec: CueSpec) -> tuple[Any, ...]:
+        """Per cue, fixed by the catalogue and config: (spec, cue value, total cost,
+        ((modality, its value, cost, modality cool-down), ...))."""
+        hit = self._spec_terms.get(spec.cue)
+        if hit is None or hit[0] is not spec:
+            mods = tuple((m, m.value, cost, self.budgets[m].cooldown) for m, cost in spec.cost.items())
+            hit = self._spec_terms[spec.cue] = (spec, spec.cue.value, spec.total_cost, mods)
+        return hit
+
+    def reasons(self, spec: CueSpec, t: float, phase: InfoPhase, snapshot: TaskSnapshot | None = None,
+                load: float | None = None) -> list[str]:
+        """Why ``spec`` cannot be issued at ``t`` (empty list = it can); ``load``: :meth:`load`
+        if the caller has it."""
         out = []
-        ext_budget = dict(snapshot.budgets) if snapshot is not None else {}
-        ext_cool = dict(snapshot.cooldowns) if snapshot is not None else {}
-        if any(a.cue == spec.cue for a in self.active):
-            out.append("active (already shown)")
-        for m, cost in spec.cost.items():
-            rem = self._remaining[m]
+        ext_budget = snapshot.budgets if snapshot is not None else _NOTHING
+        ext_cool = snapshot.cooldowns if snapshot is not None else _NOTHING
+        _, cue_value, total_cost, mods = self._terms(spec)
+        cue = spec.cue
+        for a in self.active:
+            if a.cue == cue:
+                out.append("active (already shown)")
+                break
+        remaining, last_modality = self._remaining, self.last_modality
+        for m, mv, cost, cooldown in mods:
+            rem = remaining[m]
             if cost > rem + _EPS:
-                out.append(f"budget.{m.value} (cost {cost:.2f} > remaining {rem:.2f})")
-            if m.value in ext_budget and cost > float(ext_budget[m.value]) + _EPS:
-                out.append(f"budget.{m.value} (cost {cost:.2f} > snapshot budget {float(ext_budget[m.value]):.2f})")
-            left = self.budgets[m].cooldown - (t - self.last_modality.get(m, -math.inf))
+                out.append(f"budget.{mv} (cost {cost:.2f} > remaining {rem:.2f})")
+            if mv in ext_budget and cost > float(ext_budget[mv]) + _EPS:
+                out.append(f"budget.{mv} (cost {cost:.2f} > snapshot budget {float(ext_budget[mv]):.2f})")
+            left = cooldown - (t - last_modality.get(m, -math.inf))
             if left > _EPS:
-                out.append(f"cooldown.{m.value} ({left:.2f} s left)")
-            if float(ext_cool.get(m.value, 0.0)) > 0.0:
-                out.append(f"cooldown.{m.value} (snapshot: {float(ext_cool[m.value]):.2f} s left)")
-        left = self.config.info.repeat_cooldown - (t - self.last_cue.get(spec.cue, -math.inf))
+                out.append(f"cooldown.{mv} ({left:.2f} s left)")
+            if float(ext_cool.get(mv, 0.0)) > 0.0:
+                out.append(f"cooldown.{mv} (snapshot: {float(ext_cool[mv]):.2f} s left)")
+        left = self.config.info.repeat_cooldown - (t - self.last_cue.get(cue, -math.inf))
         if left > _EPS:
             out.append(f"repeat ({left:.2f} s left)")
-        if float(ext_cool.get(spec.cue.value, 0.0)) > 0.0:
-            out.append(f"cooldown.{spec.cue.value} (snapshot)")
-        load = self.load()
-        if load + spec.total_cost > phase.c_max + _EPS:
-            out.append(f"c_max (active {load:.2f} + {spec.total_cost:.2f} > {phase.c_max:.2f})")
+        if float(ext_cool.get(cue_value, 0.0)) > 0.0:
+            out.append(f"cooldown.{cue_value} (snapshot)")
+        if load is None:
+            load = self.load()
+        if load + total_cost > phase.c_max + _EPS:
+            out.append(f"c_max (active {load:.2f} + {total_cost:.2f} > {phase.c_max:.2f})")
         return out
 
     def commit(self, spec: CueSpec, t: float) -> ActiveCue:
@@ -155,6 +176,19 @@ class InfoChooser(Protocol):
         ...
 
     def learn(self, phase: str, cue: int, x: np.ndarray, reward: float) -> None: ...
+
+
+class _Score:
+    """score_a = priority_a * q_a - cost_weight * cost_a (module docstring), for one phase;
+    ``priority`` and ``cost_term`` = cost_weight * cost are (K,) arrays."""
+
+    __slots__ = ("priority", "cost_term")
+
+    def __init__(self, priority: np.ndarray, cost_term: np.ndarray) -> None:
+        self.priority, self.cost_term = priority, cost_term
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        return self.priority * q - self.cost_term
 
 
 def _pick(scores: np.ndarray, feasible: np.ndarray, threshold: float) -> int | None:
@@ -191,12 +225,9 @@ class ThompsonInfoChooser:
             # Monte-Carlo over the whole selection rule, the decision's own draw pooled in
             mean, std = m.value_distribution(features.x)
             M = m.params.propensity_samples
-            Q = mean + std * self.rng.standard_normal((M, K))
-            S = np.where(feasible, score(Q), -np.inf)
-            best = np.argmax(S, axis=1)
-            issued = S[np.arange(M), best] > self.config.info.threshold
-            counts = np.bincount(best[issued], minlength=K).astype(float)
-            none = float(M - issued.sum())
+            # best of score(mean + std z) over the feasible cues, per draw (compiled: _kernels)
+            counts, none = issue_counts(mean, std, self.rng.standard_normal((M, K)), feasible, score.priority,
+                                        score.cost_term, self.config.info.threshold)
             if a is None:
                 none += 1.0
             else:
@@ -254,6 +285,7 @@ class InfoChannel:
         self.pending: list[_Pending] = []
         self.digest = config.digest()
         self._effort_n = 0.0
+        self._phase_cache: dict[str, tuple[InfoPhase, tuple[Cue, ...], list[CueSpec], _Score]] = {}
 
     # ----------------------------------------------------------------------------------------
     def reset(self, t: float, reason: str = "reset") -> list[BanditRecord]:
@@ -327,8 +359,19 @@ class InfoChannel:
         self.pending = [p for p in self.pending if p not in due]
         return [r for r in (self._score(p, t) for p in due) if r is not None]
 
+    def _phase_terms(self, phase: str, spec: InfoPhase) -> tuple[tuple[Cue, ...], list[CueSpec], _Score]:
+        """The phase's cues, their catalogue entries and the score (fixed by the config)."""
+        hit = self._phase_cache.get(phase)
+        if hit is None or hit[0] is not spec:
+            cues = spec.cues
+            specs = [self.catalogue[c] for c in cues]
+            priority = np.array([spec.priority[c.value] for c in cues])
+            cost = np.array([cs.total_cost for cs in specs])
+            hit = self._phase_cache[phase] = (spec, cues, specs, _Score(priority, self.config.info.cost_weight * cost))
+        return hit[1], hit[2], hit[3]
+
     def step(self, snapshot: TaskSnapshot, effort_n: float = 0.0, trial_done: bool = False,
-             decide: bool = True) -> InfoStep:
+             decide: bool = True, *, finite: bool = False) -> InfoStep:
         """Process one snapshot (see module docstring); issue a cue only if ``decide``.
         Raises ``FeatureError`` on unusable input (the caller falls back)."""
         t = float(snapshot.t)
@@ -336,7 +379,7 @@ class InfoChannel:
         self.ledger.advance(t)
         spec = self.config.info.phases.get(phase)
         c_max = spec.c_max if spec is not None else 1.0
-        fv = self.features.update(snapshot, self.ledger.fraction(), self.ledger.load(), c_max)
+        fv = self.features.update(snapshot, self.ledger.fraction(), self.ledger.load(), c_max, finite=finite)
         self._track(fv)
         records = self._close_due(t, force=trial_done)
         diag: dict[str, Any] = {"features": fv.as_dict()}
@@ -348,22 +391,16 @@ class InfoChannel:
             if spec is None:
                 diag["inactive"] = f"phase {phase!r} has no informational cue set"
             return InfoStep(frozenset(a.cue for a in self.ledger.active), None, diag, tuple(records))
-        cues = spec.cues
-        specs = [self.catalogue[c] for c in cues]
+        cues, specs, score = self._phase_terms(phase, spec)
         rejected = {}
         feasible = np.zeros(len(cues), dtype=bool)
+        reasons_of = self.ledger.reasons
+        load = self.ledger.load()
         for i, cs in enumerate(specs):
-            reasons = self.ledger.reasons(cs, t, spec, snapshot)
+            reasons = reasons_of(cs, t, spec, snapshot, load)
             feasible[i] = not reasons
             if reasons:
                 rejected[cs.cue.value] = reasons
-        priority = np.array([spec.priority[c.value] for c in cues])
-        cost = np.array([cs.total_cost for cs in specs])
-        kappa = self.config.info.cost_weight
-
-        def score(q: np.ndarray) -> np.ndarray:
-            return priority * q - kappa * cost
-
         diag.update({"phase": phase, "considered": [c.value for c in cues], "rejected": rejected,
                      "budgets": {m: round(self.ledger.remaining(m), 4) for m in ("visual", "audio")}})
         if not feasible.any():

@@ -63,6 +63,8 @@ import numpy as np
 
 from teleonudge.models.config import ConfigError, ParameterError, require_positive, require_range
 
+from ._kernels import argmax_counts
+
 __all__ = [
     "LinTSParams",
     "LinearTS",
@@ -208,6 +210,8 @@ class LinearTS:
         self._ones = np.ones(D)
         self._z = np.empty((0, K * D))
         self._z_next = 0
+        self._z_block: np.ndarray | None = None
+        self._z_draw: np.ndarray | None = None
         self.last_values: np.ndarray = np.zeros(K)
 
     def _reset_prior(self) -> None:
@@ -261,8 +265,12 @@ class LinearTS:
         j = self._z_next
         if j >= self._z.shape[0]:
             K, d, D = self._K, self._d, self._D
-            block = np.ones((self.NORMAL_BLOCK, K, D))
-            block[:, :, :d] = self._v * self.rng.standard_normal((self.NORMAL_BLOCK, K, d))
+            if self._z_block is None:  # reused: a row is consumed before the next refill
+                self._z_block = np.ones((self.NORMAL_BLOCK, K, D))
+                self._z_draw = np.empty((self.NORMAL_BLOCK, K, d))
+            block = self._z_block
+            self.rng.standard_normal(out=self._z_draw)  # the same stream as standard_normal(shape)
+            np.multiply(self._v, self._z_draw, out=block[:, :, :d])
             self._z = block.reshape(self.NORMAL_BLOCK, K * D)
             j = 0
         self._z_next = j + 1
@@ -360,9 +368,7 @@ class LinearTS:
             return p
         M = int(n_samples or self.params.propensity_samples)
         g = rng if rng is not None else self.rng
-        q = mean + scale * g.standard_normal((M, K))
-        q[:, ~m] = -np.inf
-        counts = np.bincount(np.argmax(q, axis=1), minlength=K).astype(float)
+        counts = argmax_counts(mean, scale, g.standard_normal((M, K)), m)  # arg-max of mean + scale z over m
         total = float(M)
         if chosen is not None:
             counts[self.index(chosen)] += 1.0

@@ -15,6 +15,7 @@ and closes the open episodes, and resets its filters; ``diagnostics["fallback"]`
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -58,6 +59,7 @@ class _ChannelRecommender:
         self.info = InfoChannel(config, info_chooser, self.catalogue, self._sink)
         self._last_t: float | None = None
         self._fallen_back = False
+        self._finite_snapshot: TaskSnapshot | None = None
 
     def _sink(self, record: BanditRecord) -> None:
         self.records.append(record)
@@ -85,7 +87,7 @@ class _ChannelRecommender:
             return f"supervisor state {snapshot.global_state!r} is not 'engaged'"
         if snapshot.phase not in self.config.dynamic.phases and snapshot.phase not in self.config.info.phases:
             return f"phase {snapshot.phase!r} is not configured"
-        if snapshot.has_nonfinite():
+        if snapshot is not self._finite_snapshot and _has_nonfinite(snapshot):
             bad = [n for n in ("ee_position", "ee_orientation", "ee_twist", "handle_position", "handle_twist",
                                "handle_wrench", "contact_wrench", "target_pose")
                    if getattr(snapshot, n) is not None and not np.isfinite(getattr(snapshot, n)).all()]
@@ -95,12 +97,16 @@ class _ChannelRecommender:
             return f"non-finite snapshot field(s) {bad}"
         if self._last_t is not None and snapshot.t < self._last_t:
             return f"snapshot time {snapshot.t} went backwards (previous {self._last_t})"
+        # snapshots are immutable (frozen, read-only arrays, private mappings): the observe()
+        # and decide() of one tick see the same object, checked once
+        self._finite_snapshot = snapshot
         return None
 
     def _process(self, snapshot: TaskSnapshot, trial_done: bool = False, decide: bool = True):
-        dyn = self.dynamic.step(snapshot, trial_done=trial_done, decide=decide)
+        # _unusable() checked the snapshot for NaN/inf just before
+        dyn = self.dynamic.step(snapshot, trial_done=trial_done, decide=decide, finite=True)
         effort = dyn.diagnostics.get("features", {}).get("effort_n", 0.0)
-        info = self.info.step(snapshot, effort_n=effort, trial_done=trial_done, decide=decide)
+        info = self.info.step(snapshot, effort_n=effort, trial_done=trial_done, decide=decide, finite=True)
         self._last_t = float(snapshot.t)
         self._fallen_back = False
         return dyn, info
@@ -143,6 +149,19 @@ class _ChannelRecommender:
             self.dynamic.reset(float(snap.t), "trial")
             self.info.reset(float(snap.t), "trial")
             self._last_t = None
+
+
+def _has_nonfinite(snapshot: TaskSnapshot) -> bool:
+    """``snapshot.has_nonfinite()`` with one numpy check over all its arrays."""
+    s = snapshot
+    if not (math.isfinite(s.handle_workspace_margin) and math.isfinite(s.intent_entropy)
+            and math.isfinite(s.suboptimality)):
+        return True
+    arrays = [s.ee_position, s.ee_orientation, s.ee_twist, s.handle_position, s.handle_twist, s.handle_wrench,
+              s.contact_wrench, *s.object_poses.values()]
+    if s.target_pose is not None:
+        arrays.append(s.target_pose)
+    return not np.isfinite(np.concatenate(arrays)).all()
 
 
 _FIELDS = ("guidance_scale", "workspace_scale", "haptic_resistance_scale", "insertion_helper_gain")

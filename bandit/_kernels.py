@@ -1,0 +1,107 @@
+"""Compiled Monte-Carlo counting for the logged propensities (thesis 4.3.3, 4.3.5).
+
+Both bandits estimate P(a | x) by re-sampling M posterior values per action and counting the
+arg-max (lints.LinearTS.propensities; info.ThompsonInfoChooser.choose). As numpy that is
+five to eight passes over an (M, K) array (M = 1000) plus a slow row-wise argmax for small K;
+the kernels below make one pass with the same float operations in the same order — q = mean +
+scale * z, score = priority * q - cost_term, masked entries -inf, first maximum of a row, NaN
+counting as the maximum like numpy's argmax — so the counts are exactly numpy's (tested in
+tests/bandit/test_bandit_kernels.py). The normals z are still drawn by the caller's numpy
+Generator, so the random stream is unchanged. Without numba the numpy formulas run instead.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+try:  # pragma: no cover - environment-dependent
+    if os.environ.get("TELEONUDGE_NO_JIT"):
+        raise ImportError("disabled by TELEONUDGE_NO_JIT")
+    import numba as _numba
+
+    COMPILED = True
+except ImportError:  # pragma: no cover
+    _numba = None
+    COMPILED = False
+
+__all__ = ["COMPILED", "argmax_counts", "issue_counts"]
+
+
+def _argmax_counts_numpy(mean: np.ndarray, scale: np.ndarray, z: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    q = mean + scale * z
+    q[:, ~allowed] = -np.inf
+    return np.bincount(np.argmax(q, axis=1), minlength=mean.shape[0]).astype(float)
+
+
+def _issue_counts_numpy(mean, scale, z, allowed, priority, cost_term, threshold):
+    Q = mean + scale * z
+    S = np.where(allowed, priority * Q - cost_term, -np.inf)
+    best = np.argmax(S, axis=1)
+    issued = S[np.arange(z.shape[0]), best] > threshold
+    counts = np.bincount(best[issued], minlength=mean.shape[0]).astype(float)
+    return counts, float(z.shape[0] - issued.sum())
+
+
+if _numba is not None:  # pragma: no cover - compiled
+
+    @_numba.njit(cache=True, nogil=True)
+    def _argmax_counts_kernel(mean, scale, z, allowed, counts):
+        m, k = z.shape
+        for i in range(m):
+            best = 0
+            bv = mean[0] + scale[0] * z[i, 0] if allowed[0] else -np.inf
+            if bv != bv:
+                counts[0] += 1.0
+                continue
+            for j in range(1, k):
+                v = mean[j] + scale[j] * z[i, j] if allowed[j] else -np.inf
+                if v != v:  # numpy's argmax: the first NaN
+                    best = j
+                    break
+                if v > bv:
+                    best, bv = j, v
+            counts[best] += 1.0
+
+    @_numba.njit(cache=True, nogil=True)
+    def _issue_counts_kernel(mean, scale, z, allowed, priority, cost_term, threshold, counts):
+        m, k = z.shape
+        none = 0.0
+        for i in range(m):
+            best = 0
+            bv = priority[0] * (mean[0] + scale[0] * z[i, 0]) - cost_term[0] if allowed[0] else -np.inf
+            if bv == bv:
+                for j in range(1, k):
+                    v = priority[j] * (mean[j] + scale[j] * z[i, j]) - cost_term[j] if allowed[j] else -np.inf
+                    if v != v:
+                        best, bv = j, v
+                        break
+                    if v > bv:
+                        best, bv = j, v
+            if bv > threshold:
+                counts[best] += 1.0
+            else:
+                none += 1.0
+        return none
+
+
+def argmax_counts(mean: np.ndarray, scale: np.ndarray, z: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    """(K,) float counts of the row-wise arg-max of ``mean + scale * z`` over the ``allowed``
+    actions; mean, scale (K,), z (M, K), allowed (K,) bool."""
+    if _numba is None:  # pragma: no cover
+        return _argmax_counts_numpy(mean, scale, z, allowed)
+    counts = np.zeros(mean.shape[0])
+    _argmax_counts_kernel(mean, scale, z, allowed, counts)
+    return counts
+
+
+def issue_counts(mean: np.ndarray, scale: np.ndarray, z: np.ndarray, allowed: np.ndarray, priority: np.ndarray,
+                 cost_term: np.ndarray, threshold: float) -> tuple[np.ndarray, float]:
+    """Row-wise best score ``priority * (mean + scale * z) - cost_term`` over ``allowed``;
+    returns ((K,) counts of rows whose best beats ``threshold``, number of rows that did not)."""
+    if _numba is None:  # pragma: no cover
+        return _issue_counts_numpy(mean, scale, z, allowed, priority, cost_term, threshold)
+    counts = np.zeros(mean.shape[0])
+    none = _issue_counts_kernel(mean, scale, z, allowed, priority, cost_term, float(threshold), counts)
+    return counts, none

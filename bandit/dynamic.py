@@ -79,7 +79,7 @@ class ThompsonDynamicChooser:
         a = m.decide(features.x, allowed)
         values = m.last_values
         p = m.propensities(features.x, allowed, chosen=a)
-        diag = {"values": {n: (round(float(v), 6) if math.isfinite(v) else None) for n, v in zip(m.actions, values)}}
+        diag = {"values": {n: (round(v, 6) if math.isfinite(v) else None) for n, v in zip(m.actions, values.tolist())}}
         return a, p, diag
 
     def learn(self, phase, action, x, reward):

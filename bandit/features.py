@@ -71,7 +71,7 @@ class FeatureVector:
         return float(self.x[self.names.index(name)])
 
     def as_dict(self) -> dict[str, float]:
-        return {n: float(v) for n, v in zip(self.names, self.x)}
+        return dict(zip(self.names, self.x.tolist()))  # tolist: the same Python floats
 
 
 def ema_step(previous: float, raw: float, dt: float, tau: float) -> float:

@@ -71,6 +71,7 @@ class BudgetLedger:
         self.config = config
         self.catalogue = catalogue
         self.budgets = {Modality(m): b for m, b in config.info.budgets.items()}
+        self._budget_items = tuple((m, m.value, b) for m, b in self.budgets.items())
         self._remaining = {m: b.capacity for m, b in self.budgets.items()}
         self._t: float | None = None
         self.last_modality: dict[Modality, float] = {}
@@ -103,7 +104,8 @@ class BudgetLedger:
         return self._remaining[Modality(modality)]
 
     def fraction(self) -> dict[str, float]:
-        return {m.value: self._remaining[m] / b.capacity for m, b in self.budgets.items()}
+        rem = self._remaining
+        return {mv: rem[m] / b.capacity for m, mv, b in self._budget_items}
 
     def load(self) -> float:
         return float(sum(a.cost for a in self.active))
@@ -234,8 +236,9 @@ class ThompsonInfoChooser:
                 counts[a] += 1.0
             p = counts / (M + 1)
             p_none = none / (M + 1)
-        diag = {"values": {c.value: round(float(v), 6) for c, v in zip(cues, q)},
-                "scores": {c.value: round(float(v), 6) for c, v in zip(cues, s)}}
+        names = [c.value for c in cues]
+        diag = {"values": {c: round(v, 6) for c, v in zip(names, q.tolist())},
+                "scores": {c: round(v, 6) for c, v in zip(names, s.tolist())}}
         return a, p, float(p_none), diag
 
     def learn(self, phase, cue, x, reward):

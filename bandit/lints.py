@@ -328,7 +328,9 @@ class LinearTS:
     def _scales(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(x^T mu_a, v ||R_a x||) for every a: the mean and std of q_a(x)."""
         w = self._products(x).reshape(self._K, self._D)
-        return w[:, self._d].copy(), self._v * np.linalg.norm(w[:, : self._d], axis=1)
+        r = w[:, : self._d]
+        # np.linalg.norm(r, axis=1) is sqrt(add.reduce(r * r, axis=1)) for real r: the same ops
+        return w[:, self._d].copy(), self._v * np.sqrt(np.add.reduce(r * r, axis=1))
 
     def value_distribution(self, x: Any) -> tuple[np.ndarray, np.ndarray]:
         """Mean and standard deviation of the sampled value q_a(x) of every action, (K,) each."""

@@ -168,7 +168,11 @@ _FIELDS = ("guidance_scale", "workspace_scale", "haptic_resistance_scale", "inse
 
 
 def _inside(p: AssistParams, ranges: AssistRanges) -> bool:
-    return all(getattr(ranges, n)[0] <= getattr(p, n) <= getattr(ranges, n)[1] for n in _FIELDS)
+    for n in _FIELDS:
+        lo, hi = getattr(ranges, n)
+        if not lo <= getattr(p, n) <= hi:
+            return False
+    return True
 
 
 class BanditRecommender(_ChannelRecommender):

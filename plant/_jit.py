@@ -11,6 +11,8 @@ tested). Without it the very same functions run as plain Python (correct, ~100x 
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -50,8 +52,49 @@ else:  # pragma: no cover
         return float(_Fraction(a) * _Fraction(b) + _Fraction(c))
 
 
+_PLANT_DIR = os.path.dirname(os.path.abspath(__file__))
+
+
+@functools.lru_cache(maxsize=None)
+def kernel_sources_digest(directory: str = _PLANT_DIR) -> bytes:
+    """SHA-256 over the ``*.py`` files of ``directory`` that define or use compiled kernels
+    (their text mentions ``njit``), in name order: the sources a cached kernel may have compiled
+    into itself. One digest per process (sources do not change under a running process)."""
+    h = hashlib.sha256()
+    for name in sorted(os.listdir(directory)):
+        if not name.endswith(".py"):
+            continue
+        with open(os.path.join(directory, name), "rb") as f:
+            text = f.read()
+        if b"njit" in text:
+            h.update(name.encode() + b"\0" + text + b"\0")
+    return h.digest()
+
+
+def keyed_on_sources(dispatcher: Any, directory: str = _PLANT_DIR) -> Any:
+    """Key ``dispatcher``'s on-disk cache on :func:`kernel_sources_digest` as well as its own file.
+
+    numba stamps a cached kernel with its *own* source file only, yet compiles the kernels it
+    calls (or inlines) from other files into it: after an edit of ``haptic.py`` the cached
+    ``teleop_tick`` would silently run the old law. With the stamp extended, any edit of a kernel
+    source in ``directory`` makes every cached kernel of it stale, so it recompiles once.
+    Where numba's cache internals differ from the tested ones, caching is switched off for the
+    dispatcher (correct, slower to start) rather than risk a stale kernel."""
+    cache = getattr(dispatcher, "_cache", None)
+    cache_file = getattr(cache, "_cache_file", None)
+    stamp = getattr(cache_file, "_source_stamp", None)
+    if stamp is None:  # pragma: no cover - other numba versions
+        from numba.core.caching import NullCache
+
+        dispatcher._cache = NullCache()
+        return dispatcher
+    cache_file._source_stamp = hashlib.sha256(repr(stamp).encode() + kernel_sources_digest(directory)).digest()
+    return dispatcher
+
+
 def njit(fn: F) -> F:
-    """``numba.njit(cache=True)`` when numba is available, else the function unchanged."""
+    """``numba.njit(cache=True)`` when numba is available (cache keyed on every kernel source
+    of the plant: :func:`keyed_on_sources`), else the function unchanged."""
     if _numba is None:  # pragma: no cover
         return fn
-    return _numba.njit(cache=True, nogil=True)(fn)  # type: ignore[return-value]
+    return keyed_on_sources(_numba.njit(cache=True, nogil=True)(fn))  # type: ignore[no-any-return]

@@ -25,14 +25,17 @@ from fractions import Fraction
 
 import numpy as np
 
-from ._jit import COMPILED, njit
+from ._jit import COMPILED, keyed_on_sources, njit
 
 try:  # pragma: no cover - environment-dependent
     import numba as _numba
 
     # the per-value helpers inlined into the block loop at the IR level: as calls, each passed
     # its array arguments with reference-count updates — 20 % of the block's time
-    _inline = _numba.njit(cache=True, nogil=True, inline="always") if COMPILED else njit
+    def _inline(fn):  # type: ignore[no-untyped-def]
+        if not COMPILED:
+            return njit(fn)
+        return keyed_on_sources(_numba.njit(cache=True, nogil=True, inline="always")(fn))
 except ImportError:  # pragma: no cover
     _inline = njit
 

@@ -178,8 +178,11 @@ def test_compiled_detector_and_tracker_equal_the_numpy_formulas_bit_for_bit() ->
     A, B = rng.normal(size=(4, 4)), rng.normal(size=(4, 4))
     C = np.empty((4, 4))
     P._mm(A, B, C)
-    if not np.array_equal(C, A @ B):
-        pytest.skip("this numpy's matrix products are not in-order FMAs: no bit-for-bit reference here")
+    exact = np.array_equal(C, A @ B)
+    # without in-order FMAs the two differ by rounding only: a few ulps of O(1) numbers
+    # through <= 3 chained 4x4 products (1e-12 relative is ~5000 ulps: ample, yet far below
+    # any formula error, which shows at 1e-3 and beyond)
+    same = np.array_equal if exact else (lambda a, b: np.allclose(a, b, rtol=1e-12, atol=1e-14))
     T_CW = G.transform_inverse(CAM.T_WC)
     cfg = P.PerceptionConfig()
     for i in range(400):
@@ -188,7 +191,7 @@ def test_compiled_detector_and_tracker_equal_the_numpy_formulas_bit_for_bit() ->
         dw = rng.normal(0.0, 1e-2 if i % 4 else 1e-9, 3)  # every 4th: the small-angle branch
         T_C = T_CW @ T_obj
         want = G.transform(T_C[:3, :3] @ G.exp_so3(dw), T_C[:3, 3] + dp)
-        assert np.array_equal(P._noisy_tag_pose(T_CW, T_obj, dp, dw), want)
+        assert same(P._noisy_tag_pose(T_CW, T_obj, dp, dw), want)
         # one tracker step from a random state (near: the slerp's linear branch)
         off = _pose(*rng.normal(0.0, 0.02, 3), rng.normal(0.0, 0.1, 3))
         q0 = G.quat_normalize(rng.normal(size=4))
@@ -201,8 +204,9 @@ def test_compiled_detector_and_tracker_equal_the_numpy_formulas_bit_for_bit() ->
                         st.published_quaternion, cfg.position_smoothing, cfg.orientation_smoothing, cfg.position_threshold,
                         cfg.angle_threshold, out)
         assert code in (0, 1)
-        assert np.array_equal(out[7:10], ref.position) and np.array_equal(out[10:14], ref.quaternion)
-        assert (code == 1) == (ref.published_position is not st.published_position)
+        assert same(out[7:10], ref.position) and same(out[10:14], ref.quaternion)
+        # the publish decision compares with thresholds: exact only where the numbers are
+        assert (code == 1) == (ref.published_position is not st.published_position) or not exact
         # and filter_pose itself equals the geometry module's functions
         p_m, q_m = (CAM.T_WC @ want @ off)[:3, 3], G.matrix_to_quat((CAM.T_WC @ want @ off)[:3, :3])
         assert np.array_equal(ref.position, st.position + cfg.position_smoothing * (p_m - st.position))

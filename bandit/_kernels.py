@@ -26,7 +26,7 @@ except ImportError:  # pragma: no cover
     _numba = None
     COMPILED = False
 
-__all__ = ["COMPILED", "argmax_counts", "issue_counts"]
+__all__ = ["COMPILED", "argmax_counts", "issue_counts", "mean_std"]
 
 
 def _argmax_counts_numpy(mean: np.ndarray, scale: np.ndarray, z: np.ndarray, allowed: np.ndarray) -> np.ndarray:
@@ -84,6 +84,64 @@ if _numba is not None:  # pragma: no cover - compiled
             else:
                 none += 1.0
         return none
+
+
+def _mean_std_numpy(w: np.ndarray, k: int, d: int, v: float) -> tuple[np.ndarray, np.ndarray]:
+    w = w.reshape(k, d + 1)
+    r = w[:, :d]
+    # np.linalg.norm(r, axis=1) is sqrt(add.reduce(r * r, axis=1)) for real r
+    return w[:, d].copy(), v * np.sqrt(np.add.reduce(r * r, axis=1))
+
+
+if _numba is not None:  # pragma: no cover - compiled
+
+    @_numba.njit(cache=True, nogil=True)
+    def _pairwise_sum(a, n):
+        """numpy's pairwise summation of a[:n] (loops_utils.h), n <= 128."""
+        if n < 8:
+            res = 0.0
+            for i in range(n):
+                res += a[i]
+            return res
+        r0, r1, r2, r3, r4, r5, r6, r7 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7]
+        i = 8
+        m = n - n % 8
+        while i < m:
+            r0 += a[i]
+            r1 += a[i + 1]
+            r2 += a[i + 2]
+            r3 += a[i + 3]
+            r4 += a[i + 4]
+            r5 += a[i + 5]
+            r6 += a[i + 6]
+            r7 += a[i + 7]
+            i += 8
+        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        while i < n:
+            res += a[i]
+            i += 1
+        return res
+
+    @_numba.njit(cache=True, nogil=True)
+    def _mean_std_kernel(w, k, d, v, mean, std, tmp):
+        dd = d + 1
+        for a in range(k):
+            base = a * dd
+            for j in range(d):
+                tmp[j] = w[base + j] * w[base + j]
+            mean[a] = w[base + d]
+            std[a] = v * np.sqrt(0.0 + _pairwise_sum(tmp, d))  # add.reduce starts from its identity 0
+
+
+def mean_std(w: np.ndarray, k: int, d: int, v: float) -> tuple[np.ndarray, np.ndarray]:
+    """From the scaled mat-vec ``w`` = [R_a x ; x^T mu_a] per action ((k * (d + 1),)), the mean
+    x^T mu_a and the standard deviation v ||R_a x|| of every action's sampled value, (k,) each
+    (lints.LinearTS._scales: the numpy expression's operations, sums in numpy's pairwise order)."""
+    if _numba is None or d > 128:  # pragma: no cover
+        return _mean_std_numpy(w, k, d, v)
+    mean, std = np.empty(k), np.empty(k)
+    _mean_std_kernel(w, k, d, float(v), mean, std, np.empty(d))
+    return mean, std
 
 
 def argmax_counts(mean: np.ndarray, scale: np.ndarray, z: np.ndarray, allowed: np.ndarray) -> np.ndarray:

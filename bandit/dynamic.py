@@ -76,9 +76,9 @@ class ThompsonDynamicChooser:
 
     def choose(self, phase, features, snapshot, actions, allowed):
         m = self.models[phase]
-        a = m.decide(features.x, allowed)
+        a = m.decide(features.x, allowed)  # raises on a non-finite context or an empty mask
         values = m.last_values
-        p = m.propensities(features.x, allowed, chosen=a)
+        p = m._propensities(features.x, allowed, a)  # so both are checked here
         diag = {"values": {n: (round(v, 6) if math.isfinite(v) else None) for n, v in zip(m.actions, values.tolist())}}
         return a, p, diag
 

@@ -63,7 +63,7 @@ import numpy as np
 
 from teleonudge.models.config import ConfigError, ParameterError, require_positive, require_range
 
-from ._kernels import argmax_counts
+from ._kernels import argmax_counts, mean_std
 
 __all__ = [
     "LinTSParams",
@@ -327,10 +327,7 @@ class LinearTS:
 
     def _scales(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(x^T mu_a, v ||R_a x||) for every a: the mean and std of q_a(x)."""
-        w = self._products(x).reshape(self._K, self._D)
-        r = w[:, : self._d]
-        # np.linalg.norm(r, axis=1) is sqrt(add.reduce(r * r, axis=1)) for real r: the same ops
-        return w[:, self._d].copy(), self._v * np.sqrt(np.add.reduce(r * r, axis=1))
+        return mean_std(self._products(x), self._K, self._d, self._v)  # compiled, numpy's operations
 
     def value_distribution(self, x: Any) -> tuple[np.ndarray, np.ndarray]:
         """Mean and standard deviation of the sampled value q_a(x) of every action, (K,) each."""
@@ -363,6 +360,13 @@ class LinearTS:
         m = np.ones(K, dtype=bool) if allowed is None else self._mask(allowed)
         if not m.any():
             raise ParameterError("allowed mask excludes every action")
+        return self._propensities(x, m, chosen, n_samples, rng)
+
+    def _propensities(self, x: np.ndarray, m: np.ndarray, chosen: int | None, n_samples: int | None = None,
+                      rng: np.random.Generator | None = None) -> np.ndarray:
+        """:meth:`propensities` for a checked context (finite, shape (d,)) and mask (bool (K,),
+        not all False) — e.g. right after :meth:`decide` succeeded on them."""
+        K = self._K
         mean, scale = self._scales(x)
         if self._exploit:
             p = np.zeros(K)

@@ -103,3 +103,17 @@ def test_config_digest_is_computed_once_and_unchanged():
     cfg = BanditConfig.load()
     first = cfg.digest()
     assert cfg.digest() is first and BanditConfig.load().digest() == first
+
+
+def test_mean_std_equal_the_norm_of_the_factor_rows():
+    """x^T mu_a and v ||R_a x|| (np.linalg.norm) from the scaled mat-vec, bit for bit, for
+    d < 8 (in-order sums) and d >= 8 (numpy's pairwise sums)."""
+    rng = np.random.default_rng(4)
+    for _ in range(300):
+        k, d = int(rng.integers(1, 13)), int(rng.integers(1, 40))
+        w = rng.normal(0.0, 1.0, k * (d + 1)) * 10.0 ** rng.uniform(-3, 3, k * (d + 1))
+        v = float(rng.uniform(0.1, 2.0))
+        rows = w.reshape(k, d + 1)
+        mean, std = K.mean_std(w, k, d, v)
+        assert np.array_equal(mean, rows[:, d])
+        assert np.array_equal(std, v * np.linalg.norm(rows[:, :d], axis=1))

@@ -8,7 +8,11 @@ A^-1 b) are compared. Times are the best over repeats of the mean per-call time.
     python benchmarks/bandit.py [--quick]
 
 The last line printed is one JSON object with the figures decide_us, update_us,
-mabwiser_decide_us, mabwiser_update_us, decide_speedup, update_speedup, max_mean_diff.
+mabwiser_decide_us, mabwiser_update_us, decide_speedup, update_speedup, max_mean_diff, and
+recommender_decide_us / recommender_observe_us: the whole BanditRecommender (features, cool-downs,
+budgets, both channels' Thompson draws and Monte-Carlo propensities, records) per call, as the
+nudge manager calls it at f_nudge (observe the last decision's outcome, then decide on its
+snapshot), on snapshots of the synthetic reaching world (no peer: MABWiser has no such layer).
 """
 
 from __future__ import annotations
@@ -22,7 +26,10 @@ from importlib import metadata
 
 import numpy as np
 
+from teleonudge.bandit.config import BanditConfig
 from teleonudge.bandit.lints import LinearTS, LinTSParams
+from teleonudge.bandit.recommender import BanditRecommender
+from teleonudge.bandit.synthetic import ReachingWorld
 
 D_FEATURES = 15
 K_ACTIONS = 12
@@ -39,6 +46,42 @@ def _per_call_us(fn, n: int, repeats: int) -> float:
         fn(n)
         out.append((time.perf_counter() - t0) / n * 1e6)
     return min(out)
+
+
+def recommender_costs(n_trials: int, repeats: int) -> tuple[float, float, int]:
+    """(decide us, observe us, calls) of BanditRecommender per call: snapshots recorded from
+    closed-loop trials in the reaching world, replayed on fresh recommenders with the same seeds
+    (the same decisions); best over ``repeats`` passes."""
+    config = BanditConfig.load()
+    trials = []
+    for k in range(n_trials):
+        world = ReachingWorld(np.random.default_rng(500 + k))
+        rec = BanditRecommender(config, np.random.default_rng(k))
+        snap, outcomes = world.snapshot(), []
+        for _ in range(60):
+            outcome = world.step(rec.decide(snap))
+            rec.observe(outcome)
+            outcomes.append(outcome)
+            snap = outcome.snapshot
+            if outcome.trial_done:
+                break
+        trials.append(outcomes)
+    best_d = best_o = float("inf")
+    n = sum(len(o) for o in trials)
+    for _ in range(repeats):
+        td = to = 0.0
+        for k, outcomes in enumerate(trials):
+            rec = BanditRecommender(config, np.random.default_rng(k))
+            for outcome in outcomes:
+                t0 = time.perf_counter()
+                rec.observe(outcome)
+                t1 = time.perf_counter()
+                rec.decide(outcome.snapshot)
+                t2 = time.perf_counter()
+                to += t1 - t0
+                td += t2 - t1
+        best_d, best_o = min(best_d, td / n * 1e6), min(best_o, to / n * 1e6)
+    return best_d, best_o, n
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -122,7 +165,12 @@ def main(argv: list[str] | None = None) -> int:
     peer_means = np.stack([peer._imp.arm_to_model[k].beta for k in range(K)])
     max_mean_diff = float(np.abs(ours.mean() - peer_means).max())
 
+    rec_decide_us, rec_observe_us, rec_calls = recommender_costs(2 if args.quick else 6, 2 if args.quick else 5)
+
     figures = {
+        "recommender_decide_us": round(rec_decide_us, 1),
+        "recommender_observe_us": round(rec_observe_us, 1),
+        "recommender_calls": rec_calls,
         "decide_us": round(decide_us, 2),
         "update_us": round(update_us, 2),
         "mabwiser_decide_us": round(peer_decide_us, 2),
@@ -135,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"d={d} K={K}: ours decide {decide_us:.1f} us (masked {decide_masked_us:.1f}), update {update_us:.1f} us; "
           f"MABWiser decide {peer_decide_us:.1f} us, update {peer_update_us:.1f} us; "
-          f"max |mu_ours - beta_mabwiser| = {max_mean_diff:.2e} after {n_warm + n_seen} observations")
+          f"max |mu_ours - beta_mabwiser| = {max_mean_diff:.2e} after {n_warm + n_seen} observations; "
+          f"BanditRecommender decide {rec_decide_us:.0f} us, observe {rec_observe_us:.0f} us per call ({rec_calls} calls)")
     versions = {
         "python": platform.python_version(),
         "numpy": np.__version__,

@@ -365,6 +365,10 @@ class IntentEstimate:
         return types.MappingProxyType(dict(zip(self.part_ids, self.probabilities.tolist())))
 
 
+def _new_estimate() -> IntentEstimate:
+    return object.__new__(IntentEstimate)
+
+
 class IntentFilter:
     """The intent filter of eq. 4.21 over a changing set of candidate parts.
 
@@ -449,11 +453,11 @@ class IntentFilter:
         ids = tuple(part_positions)
         k = len(ids)
         try:
-            pos = np.array([part_positions[pid] for pid in ids], dtype=float).reshape(k, -1)
+            pos = np.array(list(part_positions.values()), dtype=float)
         except (ValueError, TypeError):
             return None
         n = x.size
-        if pos.shape[1] != n:
+        if pos.ndim != 2 or pos.shape[1] != n:  # odd shapes: the general path reshapes or names them
             return None
         vv = float(v @ v)
         if not math.isfinite(vv):
@@ -461,7 +465,8 @@ class IntentFilter:
         saved = self._order, self._ids, self._belief
         if order is not None:
             self.set_order(order)
-        self._reconcile(ids)
+        if ids != self._ids:
+            self._reconcile(ids)
         if self._trans_key != (ids, self._order):  # rebuilt only when parts or order change
             self._trans = transition_matrix(ids, self.config, self._order)
             self._trans_key = (ids, self._order)
@@ -487,7 +492,10 @@ class IntentFilter:
         post.setflags(write=False)  # the estimate's array; the belief is replaced, never written, by updates
         self._belief = post
         self.n_updates += 1
-        return IntentEstimate(ids[best], float(post[best]), entropy, ids, post)
+        est = _new_estimate()  # the dataclass's fields, without its frozen __init__'s per-field setattr
+        est.__dict__.update(target=ids[best], confidence=float(post[best]), entropy=entropy, part_ids=ids,
+                            probabilities=post)
+        return est
 
     def _update_general(self, ee_position: Any, ee_velocity: Any, part_positions: Mapping[Hashable, Any],
                         order: Sequence[Hashable] | None) -> IntentEstimate:

@@ -403,12 +403,18 @@ if _numba is not None:
         return r_out.copy()
 
     @_njit
-    def compiled_update_command(addr, xb, thb, phib, h_out, c_out, r_out, mean, cov, y, r_in, have_r, theta, phi,
-                                x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force):  # pragma: no cover
+    def compiled_update_command(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, mean, cov, y, r_in, have_r, theta,
+                                phi, x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u,
+                                forward_theta, gain_factor):  # pragma: no cover
         """:func:`ekf_update` (Joseph form) with R, h, C from the compiled functions at ``mean``,
-        then FollowerOperator.command on the posterior. Returns (status, mean_post, cov_post,
-        innovation, S, K, nis, log_likelihood, u_cmd, alpha); status 1 = y not finite, 2 = S not
-        positive definite (nothing else is valid then)."""
+        then FollowerOperator.command on the posterior — or, with a forward model, on the
+        posterior mean predicted through the inputs ``forward_u`` (m, nu), oldest first, by the
+        compiled f_d at ``forward_theta`` (m = 0: no prediction; a Smith predictor over a
+        reaction delay passes its pending commands). alpha(Sigma) is the posterior's. With
+        ``gain_factor`` g != 1 the clipped command u becomes clip(u_ref + g (u - u_ref)).
+        Returns (status, mean_post, cov_post, innovation, S, K, nis, log_likelihood, u_cmd,
+        alpha); status 1 = y not finite, 2 = S not positive definite (nothing else is valid
+        then). Leaves theta (or forward_theta) in the theta buffer."""
         nx = mean.shape[0]
         ny = y.shape[0]
         for i in range(ny):
@@ -513,6 +519,18 @@ if _numba is not None:
             nis += innov[i] * wmat[i, nx]
             logdet += math.log(chol[i, i])
         loglik = -0.5 * (nis + 2.0 * logdet + ny * _LOG_2PI)
+        # the mean the command acts on: the posterior, or its prediction through forward_u
+        x_cmd = mean_post
+        if forward_u.shape[0] > 0:
+            for i in range(forward_theta.shape[0]):
+                thb[i] = forward_theta[i]
+            for step in range(forward_u.shape[0]):
+                for i in range(nx):
+                    xb[i] = x_cmd[i]
+                for i in range(forward_u.shape[1]):
+                    ub[i] = forward_u[step, i]
+                _eval_fn(addr, 3)
+                x_cmd = f_out[:nx].copy()
         # command: u_ref - alpha K (mu - x_ref), clipped (eq. 4.12; lqg.UncertaintyScaling)
         alpha = 1.0
         if scaling:
@@ -526,8 +544,11 @@ if _numba is not None:
         for i in range(nu):
             acc = 0.0
             for j in range(nx):
-                acc += gain_k[i, j] * (mean_post[j] - x_ref[j])
+                acc += gain_k[i, j] * (x_cmd[j] - x_ref[j])
             u[i] = min(max(u_ref[i] - alpha * acc, -max_force), max_force)
+        if gain_factor != 1.0:  # the feedback part scaled (a heeded speed warning), clipped again
+            for i in range(nu):
+                u[i] = min(max(u_ref[i] + gain_factor * (u[i] - u_ref[i]), -max_force), max_force)
         return 0, mean_post, cov_post, innov, s, gain, nis, loglik, u, alpha
 
     @_njit
@@ -562,14 +583,14 @@ if _numba is not None:
 
     @_njit
     def compiled_step(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, a_out, mean, cov, y, r_in, have_r, theta, phi,
-                      x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, q, noise, noise_std,
-                      noise_fraction):  # pragma: no cover - compiled
+                      x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u, forward_theta,
+                      gain_factor, q, noise, noise_std, noise_fraction):  # pragma: no cover - compiled
         """:func:`compiled_update_command` then :func:`compiled_predict` with the command itself
         (no reaction delay), in one call. Returns (status, mean_post, cov_post, innovation, S,
         K, nis, log_likelihood, u_cmd, alpha, mean_prior, cov_prior, u_applied)."""
         status, mp, cp, innov, s, gain, nis, loglik, u, alpha = compiled_update_command(
-            addr, xb, thb, phib, h_out, c_out, r_out, mean, cov, y, r_in, have_r, theta, phi, x_ref, u_ref, gain_k,
-            rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force)
+            addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, mean, cov, y, r_in, have_r, theta, phi, x_ref, u_ref,
+            gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u, forward_theta, gain_factor)
         if status != 0:
             return status, mp, cp, innov, s, gain, nis, loglik, u, alpha, mp, cp, u
         m1, c1, applied = compiled_predict(addr, xb, ub, thb, f_out, a_out, mp, cp, u, theta, q, noise, noise_std, noise_fraction)

@@ -144,6 +144,7 @@ class FollowerOperator:
         #: this model and observation model; None: the numpy reference path). Same numbers to round-off.
         self.compiled = compiled
         self._rp = model.layout["robot_position"]
+        self._no_forward = np.zeros((0, model.nu))
 
     def _prior_cov(self) -> np.ndarray:
         lay, p = self.model.layout, self.params
@@ -167,6 +168,18 @@ class FollowerOperator:
         u = u_ref - alpha * (k @ (self.belief.mean - x_ref))
         return np.clip(u, -self.params.max_force, self.params.max_force)
 
+    #: the :meth:`command` the compiled kernel reproduces (with :meth:`compiled_command_inputs`).
+    #: A subclass that overrides ``command`` runs the numpy path unless it sets this to its own
+    #: ``command`` (and overrides :meth:`compiled_command_inputs` to match it).
+    compiled_command = command
+
+    def compiled_command_inputs(self, theta: np.ndarray) -> tuple[np.ndarray, float]:
+        """What the compiled kernel needs to reproduce :meth:`command` at ``theta`` (its target
+        entries set): the inputs (m, nu) [N], oldest first, to predict the posterior mean
+        through with the model's f_d before the LQG law (0 rows: the posterior itself), and the
+        feedback gain factor g [-] (u = clip(u_ref + g (u_lqg - u_ref)); 1: none)."""
+        return self._no_forward, 1.0
+
     def _reference(self, phase: str, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(x_ref, u_ref, K) of a phase at theta (whose target entries are set), recomputed only
         when the phase or theta changes."""
@@ -185,7 +198,7 @@ class FollowerOperator:
 
         ``noise_var``: diag R (ny,) at the current belief mean, theta and phi if the caller has
         it already (the plant's driver samples its observation noise from it); else computed."""
-        if self.compiled is not None and type(self).command is FollowerOperator.command:  # a subclass's own command: numpy path
+        if self.compiled is not None and type(self).command is type(self).compiled_command:  # else a subclass's own command: numpy
             return self._act_compiled(y, theta, phi, phase, target, noise_var)
         self.belief.theta = np.asarray(theta, dtype=float).copy()
         self.belief.phi = np.asarray(phi, dtype=float).copy()
@@ -221,7 +234,9 @@ class FollowerOperator:
         have_r = noise_var is not None
         unc = self.gains.phases.uncertainty
         r_arg = np.asarray(noise_var, dtype=float) if have_r else y
-        common = (float(unc.kappa), float(unc.sigma_ref), bool(p.uncertainty_scaling), float(p.max_force))
+        forward_u, gain_factor = self.compiled_command_inputs(thc)
+        common = (float(unc.kappa), float(unc.sigma_ref), bool(p.uncertainty_scaling), float(p.max_force),
+                  np.ascontiguousarray(forward_u, dtype=float).reshape(-1, self.model.nu), thc, float(gain_factor))
         if not self.reaction_steps:
             # one call: the motor noise is the next draw after the caller's, as in the numpy path
             noise = self.rng.standard_normal(self.model.nu)
@@ -231,8 +246,8 @@ class FollowerOperator:
                                         *common, b.process_noise(), noise, float(p.motor_noise_std), float(p.motor_noise_fraction))
         else:
             status, mean, cov, innov, s, gain, nis, loglik, u_cmd, alpha = compiled_update_command(
-                F.addresses, F.x, F.theta, F.phi, F.out[0], F.out[1], F.out[2], b.mean, b.cov, y, r_arg, have_r, th, ph,
-                x_ref, u_ref, k, self._rp.start, self._rp.stop, *common)
+                F.addresses, F.x, F.u, F.theta, F.phi, F.out[0], F.out[1], F.out[2], F.out[3], b.mean, b.cov, y, r_arg,
+                have_r, th, ph, x_ref, u_ref, k, self._rp.start, self._rp.stop, *common)
         if status == 1:
             bad = [self.observation.row_names()[i] for i in np.nonzero(~np.isfinite(y))[0]]
             raise ParameterError(f"observation has non-finite entries: {bad}")

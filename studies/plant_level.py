@@ -62,16 +62,14 @@ class PlantParticipant:
 
     def _own_follower(self) -> None:
         """The driver's follower as the participant's :class:`~teleonudge.studies.trial._Follower`
-        (its forward model over the reaction delay). With a delay the follower runs its numpy
-        path: the compiled EKF kernel fuses the update and the command in one call and would
-        bypass the forward model (a 60 ms delay then makes the follower's gains oscillate and the
-        peg never reaches the hole). Checked at every step, since the driver makes a fresh
-        follower after a clutch."""
+        (its forward model over the reaction delay; without it a 60 ms delay makes the follower's
+        gains oscillate and the peg never reaches the hole). The driver's compiled EKF step stays:
+        the kernel predicts the posterior mean through the pending commands itself
+        (:meth:`_Follower.compiled_command_inputs`). Checked at every step, since the driver
+        makes a fresh follower after a clutch."""
         fo = self.driver.follower
         if fo is not None and type(fo) is not _Follower:
             fo.__class__ = _Follower
-            if fo.reaction_steps:
-                fo.compiled = None
 
     def reset(self, obs: Any) -> None:
         self.driver.reset(self._filtered(obs))

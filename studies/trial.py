@@ -137,6 +137,14 @@ class _Follower(FollowerOperator):
         _, u_ref, _ = self._reference(phase, th)
         return np.clip(u_ref + self.gain_factor * (u - u_ref), -self.params.max_force, self.params.max_force)
 
+    # the compiled EKF step (FollowerOperator.compiled) reproduces this command: the posterior
+    # mean predicted through the pending commands, then the LQG law and the gain factor
+    compiled_command = command
+
+    def compiled_command_inputs(self, theta: np.ndarray) -> tuple[np.ndarray, float]:
+        pending = np.array(self._pending, dtype=float) if self.reaction_steps and self._pending else self._no_forward
+        return pending, float(self.gain_factor)
+
 
 class SimulatedParticipant:
     """A participant in one trial (module docstring): a :class:`FollowerOperator` plus the

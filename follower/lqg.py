@@ -331,9 +331,28 @@ def design_phase(model: TeleopModel, theta: np.ndarray, phase: PhaseSpec, target
 
 def derive_gains(params: TeleopParams, phases: TaskPhases, grid: Sequence[AssistParams] | None = None,
                  backend: str = "scipy") -> GainSet:
-    """K_p for every phase and every AssistParams of ``grid`` (default: the base parameters)."""
+    """K_p for every phase and every AssistParams of ``grid`` (default: the base parameters).
+
+    A pure function of frozen inputs, so a process derives each set once (~1 s of Riccati
+    solves for the plant's 6 x 9 grid; every lockstep trial of a study asks for the same set):
+    the result is memoised and its arrays are read-only, so no caller can alter the shared copy."""
+    grid = tuple(grid) if grid else (AssistParams.base(),)
+    try:
+        return _derive_gains_memo(params, phases, grid, backend)
+    except TypeError:  # an unhashable input (e.g. a hand-built phase with array fields)
+        return _derive_gains(params, phases, grid, backend)
+
+
+@functools.lru_cache(maxsize=16)
+def _derive_gains_memo(params: TeleopParams, phases: TaskPhases, grid: tuple[AssistParams, ...], backend: str) -> GainSet:
+    gs = _derive_gains(params, phases, grid, backend)
+    for a in (gs.grid, gs.gains, gs.costs, gs.residuals, gs.closed_loop_radii):
+        a.setflags(write=False)
+    return gs
+
+
+def _derive_gains(params: TeleopParams, phases: TaskPhases, grid: tuple[AssistParams, ...], backend: str) -> GainSet:
     model = design_model(params)
-    grid = list(grid) if grid else [AssistParams.base()]
     n_p, n_g = len(phases.phases), len(grid)
     gains = np.zeros((n_p, n_g, model.nu, model.nx))
     costs = np.zeros((n_p, n_g, model.nx, model.nx))

@@ -132,3 +132,18 @@ def test_gains_cli(tmp_path, teleonudge_cmd):
     r = subprocess.run([exe, *pre, "gains", "derive", "--task", "insertion", "--grid", "speed=1", "--out", str(out)],
                        cwd=tmp_path, capture_output=True, text=True)
     assert r.returncode == 2 and "FIELD one of" in r.stderr
+
+
+def test_derive_gains_is_memoised_per_process_and_read_only() -> None:
+    """derive_gains is a pure function of frozen inputs: the second call returns the very set
+    the first derived (the plant builds one per trial), and its arrays cannot be altered."""
+    from teleonudge.follower.lqg import TaskPhases, derive_gains
+    from teleonudge.models.params import TeleopParams
+
+    params, phases = TeleopParams(), TaskPhases.from_config("insertion")
+    first = derive_gains(params, phases)
+    assert derive_gains(params, phases) is first
+    with pytest.raises(ValueError, match="read-only"):
+        first.gains[0, 0, 0, 0] = 1.0
+    other = derive_gains(dataclasses.replace(params, delay=0.03), phases)
+    assert other is not first and not np.array_equal(other.gains, first.gains)

@@ -15,7 +15,6 @@ and closes the open episodes, and resets its filters; ``diagnostics["fallback"]`
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -87,7 +86,7 @@ class _ChannelRecommender:
             return f"supervisor state {snapshot.global_state!r} is not 'engaged'"
         if snapshot.phase not in self.config.dynamic.phases and snapshot.phase not in self.config.info.phases:
             return f"phase {snapshot.phase!r} is not configured"
-        if snapshot is not self._finite_snapshot and _has_nonfinite(snapshot):
+        if snapshot is not self._finite_snapshot and snapshot.has_nonfinite():
             bad = [n for n in ("ee_position", "ee_orientation", "ee_twist", "handle_position", "handle_twist",
                                "handle_wrench", "contact_wrench", "target_pose")
                    if getattr(snapshot, n) is not None and not np.isfinite(getattr(snapshot, n)).all()]
@@ -149,19 +148,6 @@ class _ChannelRecommender:
             self.dynamic.reset(float(snap.t), "trial")
             self.info.reset(float(snap.t), "trial")
             self._last_t = None
-
-
-def _has_nonfinite(snapshot: TaskSnapshot) -> bool:
-    """``snapshot.has_nonfinite()`` with one numpy check over all its arrays."""
-    s = snapshot
-    if not (math.isfinite(s.handle_workspace_margin) and math.isfinite(s.intent_entropy)
-            and math.isfinite(s.suboptimality)):
-        return True
-    arrays = [s.ee_position, s.ee_orientation, s.ee_twist, s.handle_position, s.handle_twist, s.handle_wrench,
-              s.contact_wrench, *s.object_poses.values()]
-    if s.target_pose is not None:
-        arrays.append(s.target_pose)
-    return not np.isfinite(np.concatenate(arrays)).all()
 
 
 _FIELDS = ("guidance_scale", "workspace_scale", "haptic_resistance_scale", "insertion_helper_gain")

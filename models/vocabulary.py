@@ -403,13 +403,15 @@ class TaskSnapshot:
 
     def has_nonfinite(self) -> bool:
         """True if any numeric field holds NaN or inf (stale or broken sensor data)."""
+        if not (math.isfinite(self.handle_workspace_margin) and math.isfinite(self.intent_entropy)
+                and math.isfinite(self.suboptimality)):
+            return True
         arrays = [self.ee_position, self.ee_orientation, self.ee_twist, self.handle_position,
-                  self.handle_twist, self.handle_wrench, self.contact_wrench]
-        arrays += list(self.object_poses.values())
+                  self.handle_twist, self.handle_wrench, self.contact_wrench, *self.object_poses.values()]
         if self.target_pose is not None:
             arrays.append(self.target_pose)
-        scalars = [self.handle_workspace_margin, self.intent_entropy, self.suboptimality]
-        return not (all(np.isfinite(a).all() for a in arrays) and all(map(math.isfinite, scalars)))
+        # one check over one concatenated array: called per snapshot by every recommender
+        return not np.isfinite(np.concatenate([np.ravel(a) for a in arrays])).all()
 
 
 @dataclasses.dataclass(frozen=True)

@@ -218,7 +218,8 @@ def run_batch(jobs: list[TrialJob], context: StudyContext = StudyContext(), capa
     a time (a finished trial's slot is refilled from the queue); returns the summaries in the
     order of ``jobs``. Every trial draws its noise from its own seeded streams, so its result
     does not depend on its batch companions (nor on the capacity). ``compiled = False`` steps the
-    trials with the numpy fallback (the same operations; used without a C compiler)."""
+    trials with the numpy fallback (the same operations; used without a C compiler). Every
+    summary's ``kernel`` says which ran ("compiled" or "numpy")."""
     if not jobs:
         return []
     key = {(j.spec.task, j.spec.peg, j.spec.mode) for j in jobs}
@@ -323,6 +324,9 @@ class _Batch:
         if len(si) != 3 or any(self.A[n].shape[1:] != (3,) for n in ("REF",)) or self.nu != 3:
             raise ParameterError("the batched engine needs a 3-D robot (n = 3)")
         self.fused = _fused(self.model, obs, dims, self.obs_key) if compiled else None
+        #: which implementation steps the trials (in every summary): "compiled" (the fused C loop) or
+        #: "numpy" (asked for with ``compiled = False``, or no compiler / a failed build, which warns)
+        self.kernel = "compiled" if self.fused is not None else "numpy"
         self.table = np.array([self.A[n].ctypes.data for n in FUSED_ARRAYS], dtype=np.uint64)
 
     # -- admitting a trial into a slot ------------------------------------------------------------
@@ -635,7 +639,7 @@ class _Batch:
             summary = {
                 "trial_id": spec.trial_id, "key": tr.job.key, "participant": spec.participant, "task": spec.task,
                 "mode": spec.mode, "recommender": tr.job.recommender, "arm": tr.job.arm or tr.job.recommender,
-                "fidelity": "model", "engine": "batched", "index": spec.index, "seed": spec.seed, "success": success,
+                "fidelity": "model", "engine": "batched", "kernel": self.kernel, "index": spec.index, "seed": spec.seed, "success": success,
                 "completion_time": (tr.success_at if success else min(t_end, spec.time_limit)),
                 "end_reason": reason, "simulated_time": t_end,
                 "wall_time": _time.perf_counter() - self.wall_start[ji],  # shared with its batch companions

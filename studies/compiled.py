@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import ctypes
 import subprocess
+import warnings
 
 import numpy as np
 
@@ -433,19 +434,32 @@ class FusedTrials:
                .replace("@EVENT@", str(STATUS_EVENT)).replace("@BOUNDARY@", str(STATUS_BOUNDARY)))
         src = src.replace('#include "' + stem + '.h"\n', '#include "' + stem + '.h"\n' + defines, 1)
         self._fn = None
+        #: why there is no compiled loop (None when there is one): the batched engine then steps
+        #: the trials with its numpy fallback, about 3x slower
+        self.failure: str | None = None
         try:
             lib_path = compile_library(fns, stem, header=True, extra_sources={"fused.c": src},
                                        flags=("-O2", "-shared", "-fPIC"))
-        except (OSError, RuntimeError, subprocess.SubprocessError):
-            lib_path = None
-        if lib_path is not None:
-            lib = _LIBS.get(str(lib_path))
-            if lib is None:
-                lib = _LIBS[str(lib_path)] = ctypes.CDLL(str(lib_path))
-            fn = getattr(lib, f"{stem}_advance")
-            fn.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]
-            fn.restype = ctypes.c_int
-            self._fn = fn
+            if lib_path is None:
+                self.failure = "no C compiler (none on PATH or $CC, or TELEONUDGE_JIT=0)"
+            else:
+                lib = _LIBS.get(str(lib_path))
+                if lib is None:
+                    lib = _LIBS[str(lib_path)] = ctypes.CDLL(str(lib_path))
+                fn = getattr(lib, f"{stem}_advance")
+                fn.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]
+                fn.restype = ctypes.c_int
+                self._fn = fn
+        except (OSError, RuntimeError, AttributeError, subprocess.SubprocessError) as exc:
+            # a compiler that is there but fails is a defect to see, not a silent 3x slowdown
+            detail = getattr(exc, "stderr", None)
+            if isinstance(detail, bytes):
+                detail = detail.decode(errors="replace")
+            tail = f"; compiler said: {detail.strip()[-800:]}" if detail else ""
+            self.failure = f"{type(exc).__name__}: {exc}{tail}"
+            warnings.warn(f"could not build the fused trial loop {stem!r} ({self.failure}); the batched engine "
+                          "steps the trials with its numpy fallback (the same numbers, about 3x slower)",
+                          RuntimeWarning, stacklevel=2)
         self.compiled = self._fn is not None
 
     def advance(self, rows: np.ndarray, table: np.ndarray) -> None:

@@ -159,8 +159,8 @@ def _rows(path):
 def test_fused_c_loop_equals_the_numpy_steps(tmp_path, task, mode, rec):
     """The compiled per-trial loop (studies/compiled.py FusedTrials) and the numpy fallback are
     two implementations of the same step: same events, rows and completion times; the logged
-    numbers (12 significant digits) differ by at most a unit in the last digit (measured 1e-10
-    at most), from round-off (the gain products are summed in another order)."""
+    numbers (12 significant digits) differ by round-off (the gain products are summed in another
+    order), at most 1e-11 of each column's magnitude (measured 4.7e-12)."""
     if find_compiler() is None:
         pytest.skip("no C compiler: only the numpy steps exist")
     people = draw_participants(2, np.random.default_rng(5), mismatch=1.0)
@@ -170,6 +170,9 @@ def test_fused_c_loop_equals_the_numpy_steps(tmp_path, task, mode, rec):
     for name, compiled in (("c", True), ("np", False)):
         js = [dataclasses.replace(j, out=str(tmp_path / name / str(i))) for i, j in enumerate(jobs)]
         out[name] = run_batch(js, compiled=compiled)
+    # a compiler is present: the C loop must actually have run (a failed build falls back to numpy,
+    # which would make this comparison numpy against numpy)
+    assert all(r["kernel"] == "compiled" for r in out["c"]) and all(r["kernel"] == "numpy" for r in out["np"])
     for i in range(len(jobs)):
         assert out["c"][i]["completion_time"] == out["np"][i]["completion_time"]
         assert out["c"][i]["success"] == out["np"][i]["success"]
@@ -178,4 +181,31 @@ def test_fused_c_loop_equals_the_numpy_steps(tmp_path, task, mode, rec):
             hn, n = _rows(tmp_path / "np" / str(i) / name)
             assert hc == hn and c.shape == n.shape
             assert np.array_equal(np.isnan(c), np.isnan(n))
-            assert np.nanmax(np.abs(c - n)) < 1e-9
+            # relative to each column's magnitude (its largest |value| over the trial): round-off
+            # of a position of ~0.5 m is the same absolute size when the velocity column crosses
+            # zero, so an element-wise rtol is meaningless there (measured up to 9e-10 at crossings)
+            # while 1e-11 of the column's scale is a unit in the 11th-12th significant digit
+            # (measured worst 4.7e-12); a column that is 0 throughout must be 0 in both
+            scale = np.nanmax(np.abs(n), axis=0, initial=0.0)
+            assert np.all(np.nan_to_num(np.abs(c - n)) <= 1e-11 * scale), name
+
+
+def test_a_failed_fused_build_warns_and_reports_the_numpy_kernel(monkeypatch, tmp_path):
+    """A compiler that fails does not silently slow the batched engine down: a warning names the
+    cause and the batch says it steps with numpy."""
+    import subprocess
+
+    from teleonudge.studies import batch, compiled
+    from teleonudge.studies.trial import StudyContext
+
+    def broken(*args, **kwargs):
+        raise subprocess.CalledProcessError(1, ["cc"], stderr=b"fused.c:1: error: boom")
+
+    monkeypatch.setattr(batch, "_FUNCS", {})  # no cached loop from an earlier test
+    monkeypatch.setattr(compiled, "compile_library", broken)
+    p = draw_participants(1, np.random.default_rng(5), mismatch=1.0)[0]
+    job = TrialJob(TrialSpec(p.participant_id, 1, "insertion", "base", 180.0, 700, peg="peg_medium"), p, "none",
+                   str(tmp_path / "t"))
+    with pytest.warns(RuntimeWarning, match="fused trial loop.*CalledProcessError.*boom"):
+        b = batch._Batch([job], StudyContext(), 1)
+    assert b.fused is None and b.kernel == "numpy"

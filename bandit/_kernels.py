@@ -12,19 +12,10 @@ Generator, so the random stream is unchanged. Without numba the numpy formulas r
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
-try:  # pragma: no cover - environment-dependent
-    if os.environ.get("TELEONUDGE_NO_JIT"):
-        raise ImportError("disabled by TELEONUDGE_NO_JIT")
-    import numba as _numba
-
-    COMPILED = True
-except ImportError:  # pragma: no cover
-    _numba = None
-    COMPILED = False
+from teleonudge.models.jit import COMPILED, njit, pairwise_sum
+from teleonudge.models.jit import numba as _numba
 
 __all__ = ["COMPILED", "argmax_counts", "issue_counts", "mean_std"]
 
@@ -46,7 +37,7 @@ def _issue_counts_numpy(mean, scale, z, allowed, priority, cost_term, threshold)
 
 if _numba is not None:  # pragma: no cover - compiled
 
-    @_numba.njit(cache=True, nogil=True)
+    @njit
     def _argmax_counts_kernel(mean, scale, z, allowed, counts):
         m, k = z.shape
         for i in range(m):
@@ -64,7 +55,7 @@ if _numba is not None:  # pragma: no cover - compiled
                     best, bv = j, v
             counts[best] += 1.0
 
-    @_numba.njit(cache=True, nogil=True)
+    @njit
     def _issue_counts_kernel(mean, scale, z, allowed, priority, cost_term, threshold, counts):
         m, k = z.shape
         none = 0.0
@@ -95,34 +86,7 @@ def _mean_std_numpy(w: np.ndarray, k: int, d: int, v: float) -> tuple[np.ndarray
 
 if _numba is not None:  # pragma: no cover - compiled
 
-    @_numba.njit(cache=True, nogil=True)
-    def _pairwise_sum(a, n):
-        """numpy's pairwise summation of a[:n] (loops_utils.h), n <= 128."""
-        if n < 8:
-            res = 0.0
-            for i in range(n):
-                res += a[i]
-            return res
-        r0, r1, r2, r3, r4, r5, r6, r7 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7]
-        i = 8
-        m = n - n % 8
-        while i < m:
-            r0 += a[i]
-            r1 += a[i + 1]
-            r2 += a[i + 2]
-            r3 += a[i + 3]
-            r4 += a[i + 4]
-            r5 += a[i + 5]
-            r6 += a[i + 6]
-            r7 += a[i + 7]
-            i += 8
-        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-        while i < n:
-            res += a[i]
-            i += 1
-        return res
-
-    @_numba.njit(cache=True, nogil=True)
+    @njit
     def _mean_std_kernel(w, k, d, v, mean, std, tmp):
         dd = d + 1
         for a in range(k):
@@ -130,7 +94,7 @@ if _numba is not None:  # pragma: no cover - compiled
             for j in range(d):
                 tmp[j] = w[base + j] * w[base + j]
             mean[a] = w[base + d]
-            std[a] = v * np.sqrt(0.0 + _pairwise_sum(tmp, d))  # add.reduce starts from its identity 0
+            std[a] = v * np.sqrt(0.0 + pairwise_sum(tmp, 0, d))  # add.reduce starts from its identity 0
 
 
 def mean_std(w: np.ndarray, k: int, d: int, v: float) -> tuple[np.ndarray, np.ndarray]:

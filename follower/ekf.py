@@ -232,12 +232,12 @@ class BeliefEKF:
 # to 1e-12 in tests/follower/test_follower_compiled_ekf.py). Exact zeros of the Jacobians
 # (the delay registers' shift rows, unobserved states) are skipped: adding 0 * x changes no bit.
 
-try:  # pragma: no cover - environment-dependent
-    import os as _os
+from teleonudge.models.jit import njit as _njit
+from teleonudge.models.jit import numba as _numba
 
-    if _os.environ.get("TELEONUDGE_NO_JIT"):
-        raise ImportError("disabled by TELEONUDGE_NO_JIT")
-    import numba as _numba
+try:  # pragma: no cover - environment-dependent
+    if _numba is None:
+        raise ImportError("numba unavailable or disabled (TELEONUDGE_NO_JIT)")
     from llvmlite import ir as _ir
     from numba.extending import intrinsic as _intrinsic
 
@@ -258,8 +258,6 @@ try:  # pragma: no cover - environment-dependent
                                     builder.inttoptr(ww, p8), _ir.Constant(_ir.IntType(32), 0)])
 
         return sig, codegen
-
-    _njit = _numba.njit(cache=True, nogil=True)
 except ImportError:  # pragma: no cover
     _numba = None
 

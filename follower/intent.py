@@ -218,47 +218,13 @@ def shannon_entropy(probabilities: np.ndarray) -> float:
 # belief @ T) stay numpy calls. tests/follower/test_intent.py holds the kernel to the numpy core
 # bit for bit.
 
-try:  # pragma: no cover - environment-dependent
-    import os as _os
+from teleonudge.models.jit import njit as _jit
+from teleonudge.models.jit import numba as _numba
+from teleonudge.models.jit import pairwise_sum as _pairwise_sum
 
-    if _os.environ.get("TELEONUDGE_NO_JIT"):
-        raise ImportError("disabled by TELEONUDGE_NO_JIT")
-    import numba as _numba
-
-    _njit = _numba.njit(cache=True, nogil=True, error_model="numpy")
-except ImportError:  # pragma: no cover
-    _numba = None
+_njit = _jit(error_model="numpy")
 
 if _numba is not None:  # pragma: no cover - compiled
-
-    @_njit
-    def _pairwise_sum(a, lo, n):  # numpy's pairwise_sum (loops_utils.h) over a[lo:lo+n], n <= 128
-        if n < 8:
-            res = 0.0
-            for i in range(n):
-                res += a[lo + i]
-            return res
-        if n <= 128:
-            r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-            r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
-            i = 8
-            m = n - n % 8
-            while i < m:
-                r0 += a[lo + i]
-                r1 += a[lo + i + 1]
-                r2 += a[lo + i + 2]
-                r3 += a[lo + i + 3]
-                r4 += a[lo + i + 4]
-                r5 += a[lo + i + 5]
-                r6 += a[lo + i + 6]
-                r7 += a[lo + i + 7]
-                i += 8
-            res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-            while i < n:
-                res += a[lo + i]
-                i += 1
-            return res
-        return math.nan  # n > 128: recursive halves in numpy; callers keep n <= 128
 
     @_njit
     def _np_sum(a):  # == a.sum() for a contiguous 1-D float64 array

@@ -1,8 +1,8 @@
-"""The plant's on-disk kernel cache follows edits of *called* kernels in other files.
+"""The package's on-disk kernel cache follows edits of *called* kernels in other files.
 
 numba stamps a cached kernel with its own source file only; a kernel that calls (or inlines) a
 kernel of another file would keep running the old callee after that file is edited.
-``plant._jit.keyed_on_sources`` extends the stamp with a digest of every kernel source of the
+``models.jit.keyed_on_sources`` extends the stamp with a digest of every kernel source of the
 directory. Checked end to end: two processes, an edit of the callee's file in between.
 """
 
@@ -16,14 +16,14 @@ from pathlib import Path
 
 import pytest
 
-from teleonudge.plant import _jit
+from teleonudge.models import jit as _jit
 
 pytestmark = pytest.mark.skipif(not _jit.COMPILED, reason="numba not available: nothing is cached")
 
 CALLER = textwrap.dedent(
     """
     import os, sys
-    from teleonudge.plant._jit import keyed_on_sources
+    from teleonudge.models.jit import keyed_on_sources
     import numba
     from callee import gain
 
@@ -32,7 +32,7 @@ CALLER = textwrap.dedent(
         return gain(x)
 
     if os.environ.get("KEYED") == "1":
-        keyed_on_sources(scaled, os.path.dirname(os.path.abspath(__file__)))
+        keyed_on_sources(scaled, (os.path.dirname(os.path.abspath(__file__)),))
     print(scaled(1.0), len(scaled.stats.cache_hits))
     """
 )
@@ -65,11 +65,25 @@ def test_edit_of_a_called_kernel_recompiles_the_caller(tmp_path: Path, keyed: bo
 def test_digest_covers_kernel_sources_only(tmp_path: Path) -> None:
     (tmp_path / "a.py").write_text("from numba import njit\n")
     (tmp_path / "notes.py").write_text("x = 1\n")
-    d0 = _jit.kernel_sources_digest(str(tmp_path))
+    d0 = _jit.kernel_sources_digest((str(tmp_path),))
     _jit.kernel_sources_digest.cache_clear()
     (tmp_path / "notes.py").write_text("x = 2\n")
-    assert _jit.kernel_sources_digest(str(tmp_path)) == d0
+    assert _jit.kernel_sources_digest((str(tmp_path),)) == d0
     _jit.kernel_sources_digest.cache_clear()
     (tmp_path / "a.py").write_text("from numba import njit  # edited\n")
-    assert _jit.kernel_sources_digest(str(tmp_path)) != d0
+    assert _jit.kernel_sources_digest((str(tmp_path),)) != d0
     _jit.kernel_sources_digest.cache_clear()
+
+
+def test_default_digest_covers_every_room_and_pairwise_sum_is_numpys() -> None:
+    """The default key spans the rooms whose kernels call each other's (plant -> models, ...);
+    pairwise_sum equals numpy's add.reduce bit for bit (the sums kernels must repeat)."""
+    import numpy as np
+
+    dirs = _jit.room_directories()
+    assert {os.path.basename(d) for d in dirs} >= {"models", "follower", "leader", "bandit", "plant"}
+    rng = np.random.default_rng(3)
+    for n in (0, 1, 7, 8, 9, 15, 16, 63, 127, 128):
+        a = rng.normal(size=n) * 10.0 ** rng.integers(-8, 8, size=n)
+        assert 0.0 + _jit.pairwise_sum(a, 0, n) == np.add.reduce(a)
+    assert np.isnan(_jit.pairwise_sum(np.ones(200), 0, 200))  # numpy recurses there: refused

@@ -14,10 +14,13 @@ a damping ratio and the joint inertias; torques clipped to the drive limits.
 Conventions: joint vectors are ``[pan, tilt]`` in rad (rad/s, N m); positive tilt looks up;
 HMD yaw/pitch in rad, yaw wrapped to (-pi, pi].
 
+One implementation (functional core + thin class): the law is a set of compiled kernels on
+packed parameters and state (:func:`pack_params`, :func:`new_state`; :func:`head_set_reference`,
+:func:`head_update`, :func:`head_tick` = both, as the lockstep runtime's fused loop runs it).
 The pure functions (:func:`desired_angles`, :func:`plan_step`, :func:`filter_velocity`,
-:func:`stiffness`, :func:`damping`, :func:`head_torque`) hold the law; :class:`HeadController`
-is the thin stateful wrapper for the 1 kHz loop (planner reference, previous angle,
-filtered velocity) with the 200 Hz HMD input in :meth:`HeadController.set_reference`.
+:func:`stiffness`, :func:`damping`, :func:`head_torque`) are validated wrappers around the same
+kernels; :class:`HeadController` is the thin stateful class for the 1 kHz loop (the live avatar)
+holding a packed state, with the 200 Hz HMD input in :meth:`HeadController.set_reference`.
 
 Bad input: a NaN/inf joint angle or velocity raises :class:`HeadInputError` naming the
 field (the device should go to its error state; there is no safe torque to compute from an
@@ -43,6 +46,8 @@ from teleonudge.models.config import (
     require_range,
 )
 
+from ._jit import njit
+
 __all__ = [
     "HeadParams",
     "HeadInputError",
@@ -55,6 +60,14 @@ __all__ = [
     "head_torque",
     "HeadController",
     "fit_to_joints",
+    "pack_params",
+    "new_state",
+    "head_set_reference",
+    "head_reset",
+    "head_hold",
+    "head_update",
+    "head_tick",
+    "look_at_tool",
 ]
 
 
@@ -149,259 +162,8 @@ def fit_to_joints(params: HeadParams, inertia: Any, joint_ranges: Any, torque_li
 
 
 # --------------------------------------------------------------------------------------------
-# the law: pure functions
+# packed parameters and state of the kernels
 # --------------------------------------------------------------------------------------------
-
-
-def desired_angles(params: HeadParams, hmd_yaw: float, hmd_pitch: float) -> np.ndarray:
-    """Goal ``[pan, tilt]`` [rad] from the HMD yaw and pitch [rad]: pan = yaw wrapped to
-    (-pi, pi], tilt = pitch + pitch_offset, both clipped to the joint bounds.
-    Raises :class:`HeadInputError` for a non-finite angle (the wrapper holds instead)."""
-    if not (math.isfinite(hmd_yaw) and math.isfinite(hmd_pitch)):
-        raise HeadInputError(f"HMD yaw/pitch = ({hmd_yaw}, {hmd_pitch}) is not finite")
-    pan = math.atan2(math.sin(hmd_yaw), math.cos(hmd_yaw))
-    tilt = hmd_pitch + params.pitch_offset
-    return np.array(
-        [
-            min(max(pan, params.pan_limits[0]), params.pan_limits[1]),
-            min(max(tilt, params.tilt_limits[0]), params.tilt_limits[1]),
-        ]
-    )
-
-
-def plan_step(params: HeadParams, q_ref: np.ndarray, q_goal: np.ndarray, dt: float) -> np.ndarray:
-    """Advance the reference ``q_ref`` towards ``q_goal`` by one period ``dt`` [s].
-
-    The step is a straight line in joint space, scaled so that no joint moves faster than
-    ``max_velocity`` (both joints arrive together); ``dt`` is capped at ``max_dt`` so a gap
-    never makes the reference jump. The result is clipped to the joint bounds."""
-    return np.array(_plan(params, float(q_ref[0]), float(q_ref[1]), float(q_goal[0]), float(q_goal[1]), dt))
-
-
-def _plan(params: HeadParams, r0: float, r1: float, g0: float, g1: float, dt: float) -> tuple[float, float]:
-    dt = min(dt, params.max_dt)
-    d0, d1 = g0 - r0, g1 - r1
-    scale = 1.0
-    reach0, reach1 = params.max_velocity[0] * dt, params.max_velocity[1] * dt
-    if abs(d0) > reach0:
-        scale = reach0 / abs(d0)
-    if abs(d1) > reach1:
-        scale = min(scale, reach1 / abs(d1))
-    lo0, hi0 = params.pan_limits
-    lo1, hi1 = params.tilt_limits
-    return (min(max(r0 + scale * d0, lo0), hi0), min(max(r1 + scale * d1, lo1), hi1))
-
-
-def filter_velocity(
-    params: HeadParams, q: np.ndarray, q_prev: np.ndarray, qdot_prev: np.ndarray, dt: float
-) -> np.ndarray:
-    """Joint velocity [rad/s]: finite difference (q - q_prev)/dt (forward Euler) through a
-    first-order low-pass with cut-off ``velocity_cutoff_hz``: alpha = dt / (dt + 1/(2 pi f_c))."""
-    tau_f = 1.0 / (2.0 * math.pi * params.velocity_cutoff_hz)  # [s] filter time constant
-    alpha = dt / (dt + tau_f)
-    return np.asarray(qdot_prev, dtype=float) + alpha * (
-        (np.asarray(q, dtype=float) - np.asarray(q_prev, dtype=float)) / dt - np.asarray(qdot_prev, dtype=float)
-    )
-
-
-def _stiffness1(k0: float, kf: float, es: float, e: float) -> float:
-    a = abs(e)
-    if a <= es:
-        return k0
-    return (k0 * es + kf * (a - es)) / a
-
-
-def stiffness(params: HeadParams, error: np.ndarray) -> np.ndarray:
-    """Error-dependent (secant) stiffness diag K(e) [N m/rad].
-
-    K0 for |e| <= e_s; beyond, the spring torque grows with slope K_far only:
-    K(e) |e| = K0 e_s + K_far (|e| - e_s). Continuous, monotone torque, softer for large e."""
-    k0, kf, es = params.stiffness, params.stiffness_far, params.soft_error
-    return np.array([_stiffness1(k0[i], kf[i], es[i], float(error[i])) for i in range(2)])
-
-
-def damping(params: HeadParams, k: np.ndarray) -> np.ndarray:
-    """Damping diag D = 2 zeta sqrt(K I) [N m s/rad] for stiffness ``k`` [N m/rad] and the
-    joint inertias I [kg m^2]: damping ratio zeta on each decoupled joint."""
-    z, inertia = params.damping_ratio, params.inertia
-    return np.array([2.0 * z * math.sqrt(float(k[i]) * inertia[i]) for i in range(2)])
-
-
-def head_torque(params: HeadParams, q: np.ndarray, qdot: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
-    """Eq. 3.7: tau = K(e) (q_ref - q) - D(e) qdot, clipped to +-torque_limit [N m].
-
-    ``q`` [rad] and ``qdot`` [rad/s] are the head state (measured angle, filtered velocity),
-    ``q_ref`` [rad] the planner's reference; all shape (2,). Raises :class:`HeadInputError`
-    on NaN/inf input."""
-    q0, q1 = _pair_in("q", q)
-    v0, v1 = _pair_in("qdot", qdot)
-    r0, r1 = _pair_in("q_ref", q_ref)
-    (t0, t1), _, _ = _law(params, q0, q1, v0, v1, r0, r1)
-    return np.array([t0, t1])
-
-
-def _law(
-    params: HeadParams, q0: float, q1: float, v0: float, v1: float, r0: float, r1: float
-) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
-    """Eq. 3.7 per joint on validated floats: ((tau), (K), (D)). Plain floats: numpy costs
-    ~100 us per tick on 2-vectors (np.clip, np.where), this ~3 us."""
-    k0, kf, es = params.stiffness, params.stiffness_far, params.soft_error
-    inertia, z, limit = params.inertia, params.damping_ratio, params.torque_limit
-    e0, e1 = r0 - q0, r1 - q1
-    ka = _stiffness1(k0[0], kf[0], es[0], e0)  # [N m/rad]
-    kb = _stiffness1(k0[1], kf[1], es[1], e1)
-    da = 2.0 * z * math.sqrt(ka * inertia[0])  # [N m s/rad]
-    db = 2.0 * z * math.sqrt(kb * inertia[1])
-    ta = min(max(ka * e0 - da * v0, -limit[0]), limit[0])  # [N m]
-    tb = min(max(kb * e1 - db * v1, -limit[1]), limit[1])
-    return (ta, tb), (ka, kb), (da, db)
-
-
-def _pair_in(name: str, value: Any) -> tuple[float, float]:
-    """Two finite floats from a shape-(2,) input, or :class:`HeadInputError` naming it."""
-    try:
-        n = len(value)
-    except TypeError:
-        n = -1
-    if n != 2 or (isinstance(value, np.ndarray) and value.ndim != 1):
-        raise HeadInputError(f"{name} must be a [pan, tilt] vector of shape (2,), got {value!r}")
-    try:
-        a, b = float(value[0]), float(value[1])
-    except (TypeError, ValueError) as exc:
-        raise HeadInputError(f"{name} must hold two numbers, got {value!r}") from exc
-    if not (math.isfinite(a) and math.isfinite(b)):
-        raise HeadInputError(f"{name} = [{a}, {b}] is not finite (NaN or inf)")
-    return a, b
-
-
-# --------------------------------------------------------------------------------------------
-# stateful wrapper for the 1 kHz loop
-# --------------------------------------------------------------------------------------------
-
-
-class HeadCommand(NamedTuple):
-    """One control tick's output; pairs ``(pan, tilt)`` of floats (tuples, not arrays: at
-    1 kHz six small ndarrays would cost more than the law itself)."""
-
-    torque: tuple[float, float]  # [N m], within +-torque_limit
-    q_ref: tuple[float, float]  # [rad] interpolated reference used by the law
-    q_goal: tuple[float, float]  # [rad] goal from the HMD (held on a bad HMD sample)
-    qdot: tuple[float, float]  # [rad/s] filtered joint velocity
-    stiffness: tuple[float, float]  # [N m/rad] K(e) in force
-    damping: tuple[float, float]  # [N m s/rad] D(e) in force
-    reference_held: bool  # the latest HMD sample was NaN/inf and the previous goal is held
-
-
-class HeadController:
-    """Planner + velocity filter state around the law of :func:`head_torque`.
-
-    ``set_reference(yaw, pitch)`` at the data rate (200 Hz), ``update(q, t)`` at the control
-    rate (1 kHz); ``hold()`` freezes the goal at the current reference (pause, standby);
-    ``reset(q, t)`` starts the reference at the measured angles so engagement is smooth."""
-
-    def __init__(self, params: HeadParams | None = None) -> None:
-        self.params = params if params is not None else HeadParams.from_config()
-        self._alpha_tau = 1.0 / (2.0 * math.pi * self.params.velocity_cutoff_hz)  # [s]
-        self._started = False
-        self._ref = (0.0, 0.0)  # interpolated reference [rad]
-        self._goal: tuple[float, float] | None = None  # goal from the HMD [rad]
-        self._prev = (0.0, 0.0)  # previous measured angle [rad]
-        self._qdot = (0.0, 0.0)  # filtered velocity [rad/s]
-        self._t_prev = 0.0
-        self._held = False
-        #: number of HMD samples rejected (NaN/inf) and held over
-        self.held_samples = 0
-
-    @property
-    def q_ref(self) -> np.ndarray | None:
-        """Current interpolated reference [rad] (None before the first update)."""
-        return np.array(self._ref) if self._started else None
-
-    @property
-    def q_goal(self) -> np.ndarray | None:
-        """Current goal [rad] (None before the first valid HMD sample or update)."""
-        return None if self._goal is None else np.array(self._goal)
-
-    def reset(self, q: np.ndarray, t: float) -> None:
-        """Start at the measured angles ``q`` [rad] at time ``t`` [s] (velocity filter zeroed)."""
-        q0, q1 = _pair_in("q", q)
-        t = _finite_time(t)
-        p = self.params
-        self._ref = (min(max(q0, p.pan_limits[0]), p.pan_limits[1]), min(max(q1, p.tilt_limits[0]), p.tilt_limits[1]))
-        if self._goal is None:
-            self._goal = self._ref
-        self._prev = (q0, q1)
-        self._qdot = (0.0, 0.0)
-        self._t_prev = t
-        self._started = True
-
-    def set_reference(self, hmd_yaw: float, hmd_pitch: float) -> bool:
-        """New HMD orientation [rad]; returns False (and holds the previous goal) if it is
-        NaN/inf. Before any valid sample the goal is the reference itself (no motion)."""
-        try:
-            yaw, pitch = float(hmd_yaw), float(hmd_pitch)
-        except (TypeError, ValueError) as exc:
-            raise HeadInputError(f"HMD yaw/pitch must be numbers, got ({hmd_yaw!r}, {hmd_pitch!r})") from exc
-        if not (math.isfinite(yaw) and math.isfinite(pitch)):
-            self._held = True
-            self.held_samples += 1
-            return False
-        g = desired_angles(self.params, yaw, pitch)
-        self._goal = (float(g[0]), float(g[1]))
-        self._held = False
-        return True
-
-    def hold(self) -> None:
-        """Freeze the goal at the current reference (no further motion)."""
-        if self._started:
-            self._goal = self._ref
-
-    def update(self, q: np.ndarray, t: float) -> HeadCommand:
-        """One control tick: measured angles ``q`` [rad] at time ``t`` [s] -> torque.
-
-        The first call (without :meth:`reset`) starts at ``q``. Raises :class:`HeadInputError`
-        for NaN/inf angles or a time that does not increase."""
-        q0, q1 = _pair_in("q", q)
-        t = _finite_time(t)
-        p = self.params
-        if not self._started:
-            self.reset((q0, q1), t)
-        else:
-            dt = t - self._t_prev
-            if dt <= 0.0:
-                raise HeadInputError(f"update time t = {t} s does not increase (previous {self._t_prev} s)")
-            if dt > p.max_dt:
-                self._qdot = (0.0, 0.0)  # a finite difference over a gap means nothing
-            else:
-                alpha = dt / (dt + self._alpha_tau)  # first-order low-pass, as filter_velocity()
-                v0, v1 = self._qdot
-                p0, p1 = self._prev
-                self._qdot = (v0 + alpha * ((q0 - p0) / dt - v0), v1 + alpha * ((q1 - p1) / dt - v1))
-            g = self._goal if self._goal is not None else self._ref
-            self._ref = _plan(p, self._ref[0], self._ref[1], g[0], g[1], dt)
-        self._prev = (q0, q1)
-        self._t_prev = t
-        r0, r1 = self._ref
-        tau, k, d = _law(p, q0, q1, self._qdot[0], self._qdot[1], r0, r1)
-        goal = self._goal if self._goal is not None else self._ref
-        return HeadCommand(tau, self._ref, goal, self._qdot, k, d, self._held)
-
-
-def _finite_time(t: Any) -> float:
-    try:
-        x = float(t)
-    except (TypeError, ValueError) as exc:
-        raise HeadInputError(f"time t must be a number, got {t!r}") from exc
-    if not math.isfinite(x):
-        raise HeadInputError(f"time t = {x} is not finite")
-    return x
-
-
-# --------------------------------------------------------------------------------------------
-# the same controller as a compiled kernel (the lockstep runtime's fused loop)
-# --------------------------------------------------------------------------------------------
-
-from ._jit import njit  # noqa: E402
 
 #: packed parameters (:func:`pack_params`)
 (HP_PITCH_OFFSET, HP_PAN_LO, HP_PAN_HI, HP_TILT_LO, HP_TILT_HI, HP_MAX_DT, HP_VMAX0, HP_VMAX1, HP_TAU_F, HP_K0, HP_K1,
@@ -427,7 +189,7 @@ def pack_params(params: HeadParams) -> np.ndarray:
     out[HP_TILT_LO], out[HP_TILT_HI] = p.tilt_limits
     out[HP_MAX_DT] = p.max_dt
     out[HP_VMAX0], out[HP_VMAX1] = p.max_velocity
-    out[HP_TAU_F] = 1.0 / (2.0 * math.pi * p.velocity_cutoff_hz)  # [s], as HeadController._alpha_tau
+    out[HP_TAU_F] = 1.0 / (2.0 * math.pi * p.velocity_cutoff_hz)  # [s] velocity filter time constant, as filter_velocity()
     out[HP_K0], out[HP_K1] = p.stiffness
     out[HP_KF0], out[HP_KF1] = p.stiffness_far
     out[HP_ES0], out[HP_ES1] = p.soft_error
@@ -509,8 +271,15 @@ def py_hypot(x, y):  # pragma: no cover - compiled
     return h / scale
 
 
+# --------------------------------------------------------------------------------------------
+# the law: compiled kernels on packed parameters and state (the one implementation: the
+# lockstep runtime's fused loop calls head_tick, HeadController calls the same kernels)
+# --------------------------------------------------------------------------------------------
+
+
 @njit
-def _stiffness1c(k0, kf, es, e):  # pragma: no cover - compiled
+def _stiffness1(k0, kf, es, e):  # pragma: no cover - compiled
+    """Secant stiffness K(e) [N m/rad] of one joint: K0 within e_s, slope K_far beyond."""
     a = abs(e)
     if a <= es:
         return k0
@@ -518,86 +287,147 @@ def _stiffness1c(k0, kf, es, e):  # pragma: no cover - compiled
 
 
 @njit
-def head_tick(hp, hs, q0, q1, hmd_yaw, hmd_pitch, t, out):  # pragma: no cover - compiled
-    """:meth:`HeadController.set_reference` (``hmd_yaw``, ``hmd_pitch`` [rad]) then
-    :meth:`HeadController.update` (angles ``q0``, ``q1`` [rad] at ``t`` [s]) on the packed
-    parameters ``hp`` and state ``hs`` — the same operations in the same order, bit for bit.
-    Writes ``out`` (N_HOUT: qdot, q_ref, q_goal, torque, stiffness, hmd, held, damping) and
-    returns True; a NaN/inf angle sets ``hs[HS_FAULT]`` and returns False (nothing applied)."""
-    # set_reference
+def _damping1(zeta, k, inertia):  # pragma: no cover - compiled
+    """D = 2 zeta sqrt(K I) [N m s/rad] of one joint."""
+    return 2.0 * zeta * math.sqrt(k * inertia)
+
+
+@njit
+def _lowpass1(v, q, q_prev, dt, tau_f):  # pragma: no cover - compiled
+    """One joint's filtered velocity [rad/s]: finite difference through a first-order low-pass."""
+    alpha = dt / (dt + tau_f)
+    return v + alpha * ((q - q_prev) / dt - v)
+
+
+@njit
+def _goal(hp, hmd_yaw, hmd_pitch):  # pragma: no cover - compiled
+    """Goal (pan, tilt) [rad] from finite HMD yaw/pitch [rad] (wrapped, offset, clipped)."""
+    pan = math.atan2(math.sin(hmd_yaw), math.cos(hmd_yaw))
+    tilt = hmd_pitch + hp[HP_PITCH_OFFSET]
+    return (_pymin(_pymax(pan, hp[HP_PAN_LO]), hp[HP_PAN_HI]), _pymin(_pymax(tilt, hp[HP_TILT_LO]), hp[HP_TILT_HI]))
+
+
+@njit
+def _plan(hp, r0, r1, g0, g1, dt):  # pragma: no cover - compiled
+    """The reference (pan, tilt) [rad] one period ``dt`` [s] on from (r0, r1) towards (g0, g1)."""
+    dtp = _pymin(dt, hp[HP_MAX_DT])
+    d0, d1 = g0 - r0, g1 - r1
+    scale = 1.0
+    reach0, reach1 = hp[HP_VMAX0] * dtp, hp[HP_VMAX1] * dtp
+    if abs(d0) > reach0:
+        scale = reach0 / abs(d0)
+    if abs(d1) > reach1:
+        scale = _pymin(scale, reach1 / abs(d1))
+    return (_pymin(_pymax(r0 + scale * d0, hp[HP_PAN_LO]), hp[HP_PAN_HI]),
+            _pymin(_pymax(r1 + scale * d1, hp[HP_TILT_LO]), hp[HP_TILT_HI]))
+
+
+@njit
+def _law(hp, q0, q1, v0, v1, r0, r1):  # pragma: no cover - compiled
+    """Eq. 3.7 per joint: (tau0, tau1 [N m], K0, K1 [N m/rad], D0, D1 [N m s/rad])."""
+    e0, e1 = r0 - q0, r1 - q1
+    ka = _stiffness1(hp[HP_K0], hp[HP_KF0], hp[HP_ES0], e0)
+    kb = _stiffness1(hp[HP_K1], hp[HP_KF1], hp[HP_ES1], e1)
+    da = _damping1(hp[HP_ZETA], ka, hp[HP_I0])
+    db = _damping1(hp[HP_ZETA], kb, hp[HP_I1])
+    lim0, lim1 = hp[HP_LIM0], hp[HP_LIM1]
+    ta = _pymin(_pymax(ka * e0 - da * v0, -lim0), lim0)
+    tb = _pymin(_pymax(kb * e1 - db * v1, -lim1), lim1)
+    return ta, tb, ka, kb, da, db
+
+
+@njit
+def head_set_reference(hp, hs, hmd_yaw, hmd_pitch):  # pragma: no cover - compiled
+    """A new HMD sample (yaw, pitch [rad]) into state ``hs``: the goal, or (NaN/inf: tracking
+    lost) the previous goal held and counted. Returns whether the sample was accepted."""
     if math.isfinite(hmd_yaw) and math.isfinite(hmd_pitch):
-        pan = math.atan2(math.sin(hmd_yaw), math.cos(hmd_yaw))
-        tilt = hmd_pitch + hp[HP_PITCH_OFFSET]
-        hs[HS_GOAL0] = _pymin(_pymax(pan, hp[HP_PAN_LO]), hp[HP_PAN_HI])
-        hs[HS_GOAL1] = _pymin(_pymax(tilt, hp[HP_TILT_LO]), hp[HP_TILT_HI])
+        hs[HS_GOAL0], hs[HS_GOAL1] = _goal(hp, hmd_yaw, hmd_pitch)
         hs[HS_GOAL_SET] = 1.0
         hs[HS_HELD] = 0.0
-    else:
-        hs[HS_HELD] = 1.0
-        hs[HS_HELD_SAMPLES] += 1.0
-    # update
+        return True
+    hs[HS_HELD] = 1.0
+    hs[HS_HELD_SAMPLES] += 1.0
+    return False
+
+
+@njit
+def head_reset(hp, hs, q0, q1, t):  # pragma: no cover - compiled
+    """Start at the measured angles (q0, q1) [rad] at ``t`` [s]: reference there (clipped),
+    goal too unless one is set, velocity filter zeroed."""
+    hs[HS_REF0] = _pymin(_pymax(q0, hp[HP_PAN_LO]), hp[HP_PAN_HI])
+    hs[HS_REF1] = _pymin(_pymax(q1, hp[HP_TILT_LO]), hp[HP_TILT_HI])
+    if hs[HS_GOAL_SET] == 0.0:
+        hs[HS_GOAL0], hs[HS_GOAL1] = hs[HS_REF0], hs[HS_REF1]
+        hs[HS_GOAL_SET] = 1.0
+    hs[HS_QD0] = 0.0
+    hs[HS_QD1] = 0.0
+    hs[HS_PREV0] = q0
+    hs[HS_PREV1] = q1
+    hs[HS_T_PREV] = t
+    hs[HS_STARTED] = 1.0
+
+
+@njit
+def head_hold(hs):  # pragma: no cover - compiled
+    """Freeze the goal at the current reference (once started)."""
+    if hs[HS_STARTED] != 0.0:
+        hs[HS_GOAL0], hs[HS_GOAL1] = hs[HS_REF0], hs[HS_REF1]
+        hs[HS_GOAL_SET] = 1.0
+
+
+@njit
+def head_update(hp, hs, q0, q1, t, out):  # pragma: no cover - compiled
+    """One control tick on state ``hs``: measured angles (q0, q1) [rad] at ``t`` [s] -> the
+    velocity filter, the planner step and eq. 3.7. Writes ``out`` (N_HOUT; its HMD slots 10-11
+    untouched) and returns True; a NaN/inf angle (``hs[HS_FAULT]`` = 1) or a time that does
+    not increase (2) returns False with nothing else changed. The first call starts at (q0, q1)."""
     if not (math.isfinite(q0) and math.isfinite(q1)):
         hs[HS_FAULT] = 1.0
         return False
-    if hs[HS_STARTED] == 0.0:  # reset(q, t)
-        hs[HS_REF0] = _pymin(_pymax(q0, hp[HP_PAN_LO]), hp[HP_PAN_HI])
-        hs[HS_REF1] = _pymin(_pymax(q1, hp[HP_TILT_LO]), hp[HP_TILT_HI])
-        if hs[HS_GOAL_SET] == 0.0:
-            hs[HS_GOAL0], hs[HS_GOAL1] = hs[HS_REF0], hs[HS_REF1]
-            hs[HS_GOAL_SET] = 1.0
-        hs[HS_QD0] = 0.0
-        hs[HS_QD1] = 0.0
-        hs[HS_STARTED] = 1.0
+    if hs[HS_STARTED] == 0.0:
+        head_reset(hp, hs, q0, q1, t)
     else:
         dt = t - hs[HS_T_PREV]
         if dt <= 0.0:
             hs[HS_FAULT] = 2.0
             return False
-        if dt > hp[HP_MAX_DT]:
+        if dt > hp[HP_MAX_DT]:  # a finite difference over a gap means nothing
             hs[HS_QD0] = 0.0
             hs[HS_QD1] = 0.0
         else:
-            alpha = dt / (dt + hp[HP_TAU_F])
-            v0, v1 = hs[HS_QD0], hs[HS_QD1]
-            hs[HS_QD0] = v0 + alpha * ((q0 - hs[HS_PREV0]) / dt - v0)
-            hs[HS_QD1] = v1 + alpha * ((q1 - hs[HS_PREV1]) / dt - v1)
-        # _plan
-        r0, r1 = hs[HS_REF0], hs[HS_REF1]
-        g0, g1 = hs[HS_GOAL0], hs[HS_GOAL1]  # the goal is set: by the HMD or at reset
-        dtp = _pymin(dt, hp[HP_MAX_DT])
-        d0, d1 = g0 - r0, g1 - r1
-        scale = 1.0
-        reach0, reach1 = hp[HP_VMAX0] * dtp, hp[HP_VMAX1] * dtp
-        if abs(d0) > reach0:
-            scale = reach0 / abs(d0)
-        if abs(d1) > reach1:
-            scale = _pymin(scale, reach1 / abs(d1))
-        hs[HS_REF0] = _pymin(_pymax(r0 + scale * d0, hp[HP_PAN_LO]), hp[HP_PAN_HI])
-        hs[HS_REF1] = _pymin(_pymax(r1 + scale * d1, hp[HP_TILT_LO]), hp[HP_TILT_HI])
+            hs[HS_QD0] = _lowpass1(hs[HS_QD0], q0, hs[HS_PREV0], dt, hp[HP_TAU_F])
+            hs[HS_QD1] = _lowpass1(hs[HS_QD1], q1, hs[HS_PREV1], dt, hp[HP_TAU_F])
+        # the goal is set: by the HMD or at reset
+        hs[HS_REF0], hs[HS_REF1] = _plan(hp, hs[HS_REF0], hs[HS_REF1], hs[HS_GOAL0], hs[HS_GOAL1], dt)
     hs[HS_PREV0] = q0
     hs[HS_PREV1] = q1
     hs[HS_T_PREV] = t
-    # _law
     r0, r1 = hs[HS_REF0], hs[HS_REF1]
     v0, v1 = hs[HS_QD0], hs[HS_QD1]
-    e0, e1 = r0 - q0, r1 - q1
-    ka = _stiffness1c(hp[HP_K0], hp[HP_KF0], hp[HP_ES0], e0)
-    kb = _stiffness1c(hp[HP_K1], hp[HP_KF1], hp[HP_ES1], e1)
-    z = hp[HP_ZETA]
-    da = 2.0 * z * math.sqrt(ka * hp[HP_I0])
-    db = 2.0 * z * math.sqrt(kb * hp[HP_I1])
-    lim0, lim1 = hp[HP_LIM0], hp[HP_LIM1]
-    ta = _pymin(_pymax(ka * e0 - da * v0, -lim0), lim0)
-    tb = _pymin(_pymax(kb * e1 - db * v1, -lim1), lim1)
+    ta, tb, ka, kb, da, db = _law(hp, q0, q1, v0, v1, r0, r1)
     out[0], out[1] = v0, v1
     out[2], out[3] = r0, r1
     out[4], out[5] = hs[HS_GOAL0], hs[HS_GOAL1]
     out[6], out[7] = ta, tb
     out[8], out[9] = ka, kb
-    out[10], out[11] = hmd_yaw, hmd_pitch
     out[12] = hs[HS_HELD]
     out[13], out[14] = da, db
     return True
+
+
+@njit
+def head_tick(hp, hs, q0, q1, hmd_yaw, hmd_pitch, t, out):  # pragma: no cover - compiled
+    """:func:`head_set_reference` (``hmd_yaw``, ``hmd_pitch`` [rad]) then :func:`head_update`
+    (angles ``q0``, ``q1`` [rad] at ``t`` [s]) on the packed parameters ``hp`` and state
+    ``hs``: what :class:`HeadController` does with the same calls. Writes ``out`` (N_HOUT:
+    qdot, q_ref, q_goal, torque, stiffness, hmd, held, damping) and returns True; a NaN/inf
+    angle sets ``hs[HS_FAULT]`` and returns False (nothing applied)."""
+    head_set_reference(hp, hs, hmd_yaw, hmd_pitch)
+    if not head_update(hp, hs, q0, q1, t, out):
+        return False
+    out[10], out[11] = hmd_yaw, hmd_pitch
+    return True
+
 
 
 @njit
@@ -609,3 +439,185 @@ def look_at_tool(site_xpos, site_xmat, site, tool_offset, cam):  # pragma: no co
     dy = site_xpos[site, 1] + tool_offset * site_xmat[site, 5] - cam[1]
     dz = site_xpos[site, 2] + tool_offset * site_xmat[site, 8] - cam[2]
     return math.atan2(dy, dx), math.atan2(dz, py_hypot(dx, dy))
+
+
+# --------------------------------------------------------------------------------------------
+# the law as pure functions (validated wrappers around the kernels above)
+# --------------------------------------------------------------------------------------------
+
+
+def desired_angles(params: HeadParams, hmd_yaw: float, hmd_pitch: float) -> np.ndarray:
+    """Goal ``[pan, tilt]`` [rad] from the HMD yaw and pitch [rad]: pan = yaw wrapped to
+    (-pi, pi], tilt = pitch + pitch_offset, both clipped to the joint bounds.
+    Raises :class:`HeadInputError` for a non-finite angle (the wrapper holds instead)."""
+    if not (math.isfinite(hmd_yaw) and math.isfinite(hmd_pitch)):
+        raise HeadInputError(f"HMD yaw/pitch = ({hmd_yaw}, {hmd_pitch}) is not finite")
+    return np.array(_goal(pack_params(params), float(hmd_yaw), float(hmd_pitch)))
+
+
+def plan_step(params: HeadParams, q_ref: np.ndarray, q_goal: np.ndarray, dt: float) -> np.ndarray:
+    """Advance the reference ``q_ref`` towards ``q_goal`` by one period ``dt`` [s].
+
+    The step is a straight line in joint space, scaled so that no joint moves faster than
+    ``max_velocity`` (both joints arrive together); ``dt`` is capped at ``max_dt`` so a gap
+    never makes the reference jump. The result is clipped to the joint bounds."""
+    r0, r1 = _pair_in("q_ref", q_ref)
+    g0, g1 = _pair_in("q_goal", q_goal)
+    return np.array(_plan(pack_params(params), r0, r1, g0, g1, float(dt)))
+
+
+def filter_velocity(
+    params: HeadParams, q: np.ndarray, q_prev: np.ndarray, qdot_prev: np.ndarray, dt: float
+) -> np.ndarray:
+    """Joint velocity [rad/s]: finite difference (q - q_prev)/dt (forward Euler) through a
+    first-order low-pass with cut-off ``velocity_cutoff_hz``: alpha = dt / (dt + 1/(2 pi f_c))."""
+    tau_f = 1.0 / (2.0 * math.pi * params.velocity_cutoff_hz)  # [s] filter time constant
+    q0, q1 = _pair_in("q", q)
+    p0, p1 = _pair_in("q_prev", q_prev)
+    v0, v1 = _pair_in("qdot_prev", qdot_prev)
+    dt = float(dt)
+    return np.array([_lowpass1(v0, q0, p0, dt, tau_f), _lowpass1(v1, q1, p1, dt, tau_f)])
+
+
+def stiffness(params: HeadParams, error: np.ndarray) -> np.ndarray:
+    """Error-dependent (secant) stiffness diag K(e) [N m/rad].
+
+    K0 for |e| <= e_s; beyond, the spring torque grows with slope K_far only:
+    K(e) |e| = K0 e_s + K_far (|e| - e_s). Continuous, monotone torque, softer for large e."""
+    e = _pair_in("error", error)
+    k0, kf, es = params.stiffness, params.stiffness_far, params.soft_error
+    return np.array([_stiffness1(float(k0[i]), float(kf[i]), float(es[i]), e[i]) for i in range(2)])
+
+
+def damping(params: HeadParams, k: np.ndarray) -> np.ndarray:
+    """Damping diag D = 2 zeta sqrt(K I) [N m s/rad] for stiffness ``k`` [N m/rad] and the
+    joint inertias I [kg m^2]: damping ratio zeta on each decoupled joint."""
+    kk = _pair_in("stiffness", k)
+    z, inertia = float(params.damping_ratio), params.inertia
+    return np.array([_damping1(z, kk[i], float(inertia[i])) for i in range(2)])
+
+
+def head_torque(params: HeadParams, q: np.ndarray, qdot: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """Eq. 3.7: tau = K(e) (q_ref - q) - D(e) qdot, clipped to +-torque_limit [N m].
+
+    ``q`` [rad] and ``qdot`` [rad/s] are the head state (measured angle, filtered velocity),
+    ``q_ref`` [rad] the planner's reference; all shape (2,). Raises :class:`HeadInputError`
+    on NaN/inf input."""
+    q0, q1 = _pair_in("q", q)
+    v0, v1 = _pair_in("qdot", qdot)
+    r0, r1 = _pair_in("q_ref", q_ref)
+    t0, t1, _, _, _, _ = _law(pack_params(params), q0, q1, v0, v1, r0, r1)
+    return np.array([t0, t1])
+
+
+def _pair_in(name: str, value: Any) -> tuple[float, float]:
+    """Two finite floats from a shape-(2,) input, or :class:`HeadInputError` naming it."""
+    try:
+        n = len(value)
+    except TypeError:
+        n = -1
+    if n != 2 or (isinstance(value, np.ndarray) and value.ndim != 1):
+        raise HeadInputError(f"{name} must be a [pan, tilt] vector of shape (2,), got {value!r}")
+    try:
+        a, b = float(value[0]), float(value[1])
+    except (TypeError, ValueError) as exc:
+        raise HeadInputError(f"{name} must hold two numbers, got {value!r}") from exc
+    if not (math.isfinite(a) and math.isfinite(b)):
+        raise HeadInputError(f"{name} = [{a}, {b}] is not finite (NaN or inf)")
+    return a, b
+
+
+# --------------------------------------------------------------------------------------------
+# stateful wrapper for the 1 kHz loop
+# --------------------------------------------------------------------------------------------
+
+
+class HeadCommand(NamedTuple):
+    """One control tick's output; pairs ``(pan, tilt)`` of floats (tuples, not arrays: at
+    1 kHz six small ndarrays would cost more than the law itself)."""
+
+    torque: tuple[float, float]  # [N m], within +-torque_limit
+    q_ref: tuple[float, float]  # [rad] interpolated reference used by the law
+    q_goal: tuple[float, float]  # [rad] goal from the HMD (held on a bad HMD sample)
+    qdot: tuple[float, float]  # [rad/s] filtered joint velocity
+    stiffness: tuple[float, float]  # [N m/rad] K(e) in force
+    damping: tuple[float, float]  # [N m s/rad] D(e) in force
+    reference_held: bool  # the latest HMD sample was NaN/inf and the previous goal is held
+
+
+class HeadController:
+    """Thin class around the kernels: packed parameters :attr:`packed` (:func:`pack_params`)
+    and state :attr:`state` (:func:`new_state`: planner reference, goal, previous angle,
+    filtered velocity), validated input, :class:`HeadCommand` output.
+
+    ``set_reference(yaw, pitch)`` at the data rate (200 Hz), ``update(q, t)`` at the control
+    rate (1 kHz); ``hold()`` freezes the goal at the current reference (pause, standby);
+    ``reset(q, t)`` starts the reference at the measured angles so engagement is smooth.
+    The same calls on the same inputs give what :func:`head_tick` gives (the lockstep loop)."""
+
+    def __init__(self, params: HeadParams | None = None) -> None:
+        self.params = params if params is not None else HeadParams.from_config()
+        #: the kernels' packed parameters (N_HP,) and state (N_HS,)
+        self.packed = pack_params(self.params)
+        self.state = new_state()
+        self._out = np.zeros(N_HOUT)
+
+    @property
+    def held_samples(self) -> int:
+        """Number of HMD samples rejected (NaN/inf) and held over."""
+        return int(self.state[HS_HELD_SAMPLES])
+
+    @property
+    def q_ref(self) -> np.ndarray | None:
+        """Current interpolated reference [rad] (None before the first update)."""
+        hs = self.state
+        return np.array([hs[HS_REF0], hs[HS_REF1]]) if hs[HS_STARTED] != 0.0 else None
+
+    @property
+    def q_goal(self) -> np.ndarray | None:
+        """Current goal [rad] (None before the first valid HMD sample or update)."""
+        hs = self.state
+        return np.array([hs[HS_GOAL0], hs[HS_GOAL1]]) if hs[HS_GOAL_SET] != 0.0 else None
+
+    def reset(self, q: np.ndarray, t: float) -> None:
+        """Start at the measured angles ``q`` [rad] at time ``t`` [s] (velocity filter zeroed)."""
+        q0, q1 = _pair_in("q", q)
+        head_reset(self.packed, self.state, q0, q1, _finite_time(t))
+
+    def set_reference(self, hmd_yaw: float, hmd_pitch: float) -> bool:
+        """New HMD orientation [rad]; returns False (and holds the previous goal) if it is
+        NaN/inf. Before any valid sample the goal is the reference itself (no motion)."""
+        try:
+            yaw, pitch = float(hmd_yaw), float(hmd_pitch)
+        except (TypeError, ValueError) as exc:
+            raise HeadInputError(f"HMD yaw/pitch must be numbers, got ({hmd_yaw!r}, {hmd_pitch!r})") from exc
+        return bool(head_set_reference(self.packed, self.state, yaw, pitch))
+
+    def hold(self) -> None:
+        """Freeze the goal at the current reference (no further motion)."""
+        head_hold(self.state)
+
+    def update(self, q: np.ndarray, t: float) -> HeadCommand:
+        """One control tick: measured angles ``q`` [rad] at time ``t`` [s] -> torque.
+
+        The first call (without :meth:`reset`) starts at ``q``. Raises :class:`HeadInputError`
+        for NaN/inf angles or a time that does not increase (the state is left as it was)."""
+        q0, q1 = _pair_in("q", q)
+        t = _finite_time(t)
+        hs = self.state
+        if not head_update(self.packed, hs, q0, q1, t, self._out):
+            hs[HS_FAULT] = 0.0  # nothing was applied: the controller goes on from its last state
+            raise HeadInputError(f"update time t = {t} s does not increase (previous {hs[HS_T_PREV]} s)")
+        o = self._out.tolist()
+        return HeadCommand((o[6], o[7]), (o[2], o[3]), (o[4], o[5]), (o[0], o[1]), (o[8], o[9]), (o[13], o[14]),
+                           o[12] != 0.0)
+
+
+def _finite_time(t: Any) -> float:
+    try:
+        x = float(t)
+    except (TypeError, ValueError) as exc:
+        raise HeadInputError(f"time t must be a number, got {t!r}") from exc
+    if not math.isfinite(x):
+        raise HeadInputError(f"time t = {x} is not finite")
+    return x

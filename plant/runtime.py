@@ -12,7 +12,7 @@ sensor logs            200 Hz         rows captured inside the compiled loop
                                       (:class:`~teleonudge.plant.teleop.LoopRecorder`), written
                                       in blocks every ``log_drain_interval``
 head control, HMD      200 Hz         inside the compiled loop (:func:`~teleonudge.plant.head.head_tick`,
-                                      the HeadController law bit for bit; torque held for 5 ms:
+                                      the kernels HeadController runs too; torque held for 5 ms:
                                       the pan-tilt loop is ~9 Hz)
 state machines         100 Hz         supervisor + operator/avatar/haptic device machines,
                                       scripted protocol events (:attr:`TrialSpec.events`)
@@ -239,7 +239,7 @@ class LockstepRuntime:
         from teleonudge.models.params import TeleopParams
         from teleonudge.models.robot import RobotConfig
 
-        from .head import HeadController, HeadParams, fit_to_joints
+        from .head import HeadParams, fit_to_joints
         from .mujoco_plant import MujocoPlant
         from .state_machines import DEVICES, Device, DeviceInputs, DeviceStateMachine, GlobalState, LocalState, Supervisor, SupervisorConfig
 
@@ -307,10 +307,11 @@ class LockstepRuntime:
         self._mode_of = {GlobalState.handshake: MODE_HANDSHAKE, GlobalState.awaiting_engagement: MODE_HANDSHAKE,
                          GlobalState.home: MODE_HANDSHAKE, GlobalState.engaged: MODE_ENGAGED, GlobalState.pause: MODE_PAUSE}
         self._connected = (True, True, True)
-        # head
-        # damping from the simulated head's own joint-side inertia; bounds checked against its joints
+        # head: its parameters only; the controller's state lives in the compiled loop
+        # (core.head_state, its last command core.head_out) and advances there alone.
+        # Damping from the simulated head's own joint-side inertia; bounds checked against its joints
         head = HeadParams.from_config()
-        self.head = HeadController(fit_to_joints(head, *self.plant.head_joint_model()) if self.scene.head_qadr.size else head)
+        self.head_params = fit_to_joints(head, *self.plant.head_joint_model()) if self.scene.head_qadr.size else head
         # coordination and nudging
         self.logs: Any = None
         if spec.out is not None:
@@ -339,20 +340,20 @@ class LockstepRuntime:
         self._head_qadr = (int(hq[0]), int(hq[1])) if len(hq) == 2 else None
         self._cam_xpos = d.cam_xpos[self.plant._camera_id] if self.plant._camera_id >= 0 else None
         self._gripper_act = self.scene.gripper_act
-        # head torque straight into the actuator controls (HeadController clips them to the drive
-        # limits and raises on NaN input, so MujocoPlant.set_head_torque's checks would be redundant)
+        # head torque straight into the actuator controls (the head kernel clips them to the drive
+        # limits and stops on NaN input, so MujocoPlant.set_head_torque's checks would be redundant)
         self._ctrl = d.ctrl
         ha = self.plant._head_act
         self._head_act = (int(ha[0]), int(ha[1])) if len(ha) == 2 else None
         self._grip_open = float(self.robot.gripper.max_width)
         self._m = m
-        # the head controller runs inside the compiled loop (plant/head.py head_tick: the
-        # HeadController's law bit for bit), at the start of every head tick
+        # the head controller runs inside the compiled loop (plant/head.py head_tick: the kernels
+        # HeadController runs as well), at the start of every head tick
         self._head_on = self._head_qadr is not None and self._cam_xpos is not None and self._head_act is not None
         if self._head_on:
             from .head import pack_params
 
-            self.core.attach_head(self.div_head, pack_params(self.head.params), self._head_qadr, self._head_act, self._cam_xpos,
+            self.core.attach_head(self.div_head, pack_params(self.head_params), self._head_qadr, self._head_act, self._cam_xpos,
                                   self.tool_offset)
         # bookkeeping
         self.tick = 0

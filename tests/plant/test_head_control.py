@@ -356,19 +356,84 @@ def test_controller_bounds_beyond_the_plant_are_refused():
         fit_to_joints(P, [0.17, 0.0], ranges, [4.0, 4.0])
 
 
-def test_compiled_head_tick_is_the_controller_bit_for_bit():
-    """The lockstep loop's compiled kernel (head_tick, look_at_tool with CPython's hypot) against
-    HeadController + the runtime's Python HMD on random sequences: NaN HMD samples (held),
-    large goals (planner saturates), gaps beyond max_dt (velocity reset). Exact equality: the
-    kernel is meant to repeat the same float operations."""
+class _ReferenceHead:
+    """Eq. 3.7 with its planner and velocity filter written out in plain Python floats: the
+    implementation HeadController had before the kernels became the only one (same float
+    operations in the same order, Python's min/max/abs/math), kept here as the independent
+    reference both the kernel (head_tick) and HeadController are checked against."""
+
+    def __init__(self, p):
+        self.p = p
+        self.started, self.ref, self.goal = False, (0.0, 0.0), None
+        self.prev, self.qdot, self.t_prev, self.held = (0.0, 0.0), (0.0, 0.0), 0.0, False
+
+    def set_reference(self, yaw, pitch):
+        p = self.p
+        if not (math.isfinite(yaw) and math.isfinite(pitch)):
+            self.held = True
+            return
+        pan = math.atan2(math.sin(yaw), math.cos(yaw))
+        tilt = pitch + p.pitch_offset
+        self.goal = (min(max(pan, p.pan_limits[0]), p.pan_limits[1]), min(max(tilt, p.tilt_limits[0]), p.tilt_limits[1]))
+        self.held = False
+
+    def update(self, q0, q1, t):
+        p = self.p
+        if not self.started:
+            self.ref = (min(max(q0, p.pan_limits[0]), p.pan_limits[1]), min(max(q1, p.tilt_limits[0]), p.tilt_limits[1]))
+            if self.goal is None:
+                self.goal = self.ref
+            self.qdot, self.started = (0.0, 0.0), True
+        else:
+            dt = t - self.t_prev
+            if dt > p.max_dt:
+                self.qdot = (0.0, 0.0)
+            else:
+                alpha = dt / (dt + 1.0 / (2.0 * math.pi * p.velocity_cutoff_hz))
+                (v0, v1), (p0, p1) = self.qdot, self.prev
+                self.qdot = (v0 + alpha * ((q0 - p0) / dt - v0), v1 + alpha * ((q1 - p1) / dt - v1))
+            dtp = min(dt, p.max_dt)
+            (r0, r1), (g0, g1) = self.ref, self.goal
+            d0, d1 = g0 - r0, g1 - r1
+            scale = 1.0
+            reach0, reach1 = p.max_velocity[0] * dtp, p.max_velocity[1] * dtp
+            if abs(d0) > reach0:
+                scale = reach0 / abs(d0)
+            if abs(d1) > reach1:
+                scale = min(scale, reach1 / abs(d1))
+            self.ref = (min(max(r0 + scale * d0, p.pan_limits[0]), p.pan_limits[1]),
+                        min(max(r1 + scale * d1, p.tilt_limits[0]), p.tilt_limits[1]))
+        self.prev, self.t_prev = (q0, q1), t
+
+        def k_of(i, e):
+            a = abs(e)
+            if a <= p.soft_error[i]:
+                return p.stiffness[i]
+            return (p.stiffness[i] * p.soft_error[i] + p.stiffness_far[i] * (a - p.soft_error[i])) / a
+
+        e = (self.ref[0] - q0, self.ref[1] - q1)
+        k = [k_of(i, e[i]) for i in range(2)]
+        d = [2.0 * p.damping_ratio * math.sqrt(k[i] * p.inertia[i]) for i in range(2)]
+        tau = [min(max(k[i] * e[i] - d[i] * self.qdot[i], -p.torque_limit[i]), p.torque_limit[i]) for i in range(2)]
+        return [*self.qdot, *self.ref, *self.goal, *tau, *k, float(self.held), *d]
+
+
+def test_compiled_head_tick_and_controller_are_the_reference_law_bit_for_bit():
+    """The lockstep loop's compiled kernel (head_tick, look_at_tool with CPython's hypot) and
+    HeadController (the live avatar's) against the plain-Python reference of eq. 3.7 above on
+    random sequences: NaN HMD samples (held), large goals (planner saturates), gaps beyond max_dt
+    (velocity reset), a fitted (large) pan inertia. Exact equality: the kernels are meant to
+    repeat the same float operations."""
+    import dataclasses
     import math as m
 
     from teleonudge.plant.head import HS_FAULT, N_HOUT, head_tick, look_at_tool, new_state, pack_params, py_hypot
 
     rng = np.random.default_rng(7)
     for trial in range(20):
-        ctl = HeadController(P)
-        hp, hs, out = pack_params(P), new_state(), np.zeros(N_HOUT)
+        params = P if trial % 2 == 0 else dataclasses.replace(P, inertia=(0.17, 0.014))
+        ref, ctl = _ReferenceHead(params), HeadController(params)
+        hp, hs, out = pack_params(params), new_state(), np.zeros(N_HOUT)
         t = 0.0
         q = rng.uniform(-0.5, 0.5, 2)
         for _ in range(300):
@@ -385,17 +450,36 @@ def test_compiled_head_tick_is_the_controller_bit_for_bit():
             if rng.random() < 0.05:
                 yaw = float("nan")
             assert look_at_tool(site, R, 0, o, cam) == (m.atan2(dy, dx), m.atan2(dz, m.hypot(dx, dy)))
+            ref.set_reference(yaw, pitch)
+            want = ref.update(float(q[0]), float(q[1]), t)
             ctl.set_reference(yaw, pitch)
             cmd = ctl.update(q, t)
             assert head_tick(hp, hs, float(q[0]), float(q[1]), yaw, pitch, t, out)
-            want = [*cmd.qdot, *cmd.q_ref, *cmd.q_goal, *cmd.torque, *cmd.stiffness, yaw, pitch, float(cmd.reference_held),
-                    *cmd.damping]
             got = out.tolist()
-            assert all(a == b or (a != a and b != b) for a, b in zip(got, want)), (trial, got, want)
+            want_tick = want[:10] + [yaw, pitch] + want[10:]
+            assert all(a == b or (a != a and b != b) for a, b in zip(got, want_tick)), (trial, got, want_tick)
+            got_ctl = [*cmd.qdot, *cmd.q_ref, *cmd.q_goal, *cmd.torque, *cmd.stiffness, float(cmd.reference_held),
+                       *cmd.damping]
+            assert got_ctl == want, (trial, got_ctl, want)
         assert hs[HS_FAULT] == 0.0
+        np.testing.assert_array_equal(ctl.state, hs)  # the controller's packed state is the loop's
     # a NaN joint angle is a fault (the loop stops; the runtime raises HeadInputError)
     assert not head_tick(hp, hs, float("nan"), 0.0, 0.0, 0.0, t + 0.005, out) and hs[HS_FAULT] == 1.0
     # CPython's hypot, not libm's (they differ in the last bit for ~0.2 % of arguments)
     xy = rng.standard_normal((20000, 2)) * 10.0 ** rng.integers(-6, 6, (20000, 2))
     assert all(py_hypot(x, y) == m.hypot(x, y) for x, y in xy.tolist())
     assert py_hypot(0.0, -0.0) == 0.0 and py_hypot(float("inf"), float("nan")) == float("inf")
+
+
+def test_controller_time_fault_leaves_its_state_as_it_was():
+    c = HeadController(P)
+    c.reset([0.1, 0.0], 0.0)
+    c.set_reference(0.5, 0.0)
+    c.update([0.1, 0.0], 0.001)
+    before = c.state.copy()
+    with pytest.raises(HeadInputError, match="does not increase"):
+        c.update([0.1, 0.0], 0.001)
+    np.testing.assert_array_equal(c.state, before)  # fault flag cleared, nothing applied
+    c.update([0.1, 0.0], 0.002)  # and it goes on
+    c.hold()
+    np.testing.assert_array_equal(c.q_goal, c.q_ref)

@@ -109,78 +109,16 @@ def _pose(T: np.ndarray, field: str) -> np.ndarray:
     return T
 
 
-# Exact replicas of the geometry helpers the filter uses (models/geometry.py: quat_normalize,
-# matrix_to_quat, quat_slerp, quat_angle, exp_so3), the same numpy / math operations in the
-# same order — bit-for-bit the same results — without the argument coercion and the
-# intermediate calls, which cost more than the arithmetic on 3- and 4-vectors.
+#: models.geometry's threshold for a zero quaternion (quat_normalize), for the compiled replica
 _EPS = 1e-12
-
-
-def _unit_q(q: np.ndarray, field: str = "quaternion") -> np.ndarray:
-    n = math.sqrt(float(q.dot(q)))  # = np.linalg.norm of a 1-D float array
-    if not math.isfinite(n) or n < _EPS:
-        raise ParameterError(f"{field} must be a finite non-zero 4-vector (w, x, y, z), got {q.tolist()}")
-    q = q / n
-    return -q if q[0] < 0.0 else q
-
-
-def _quat_of(R: np.ndarray) -> np.ndarray:
-    """G.matrix_to_quat of a 3x3 float array."""
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0.0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s])
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s])
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s])
-    return _unit_q(q)
-
-
-def _slerp(a: np.ndarray, b: np.ndarray, fraction: float) -> np.ndarray:
-    """G.quat_slerp of two float 4-vectors."""
-    a = _unit_q(a)
-    b = _unit_q(b)
-    d = float(np.dot(a, b))
-    if d < 0.0:
-        b, d = -b, -d
-    if d > 1.0 - 1e-12:
-        return _unit_q(a + fraction * (b - a))
-    theta = math.acos(d)
-    s = math.sin(theta)
-    return _unit_q((math.sin((1.0 - fraction) * theta) * a + math.sin(fraction * theta) * b) / s)
-
-
-def _angle(a: np.ndarray, b: np.ndarray) -> float:
-    """G.quat_angle of two float 4-vectors."""
-    d = abs(float(np.dot(_unit_q(a), _unit_q(b))))
-    return 2.0 * math.acos(min(1.0, d))
-
-
-_EYE3 = np.eye(3)
-_EYE3.flags.writeable = False
 _EYE4 = np.eye(4)
 _EYE4.flags.writeable = False
 
 
-def _exp_so3(w: np.ndarray) -> np.ndarray:
-    """G.exp_so3 of a float 3-vector."""
-    th2 = float(w @ w)
-    x, y, z = w
-    W = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    if th2 < 1e-16:
-        return _EYE3 + W + 0.5 * W @ W
-    th = math.sqrt(th2)
-    return _EYE3 + (math.sin(th) / th) * W + ((1.0 - math.cos(th)) / th2) * (W @ W)
-
-
-# Compiled forms of the detector's and the tracker's arithmetic, bit for bit the numpy code
-# above (tests/plant/test_perception.py compares them): numpy's small float64 matrix products
+# Compiled forms of the detector's and the tracker's arithmetic, bit for bit the numpy code of
+# models/geometry.py (exp_so3, transform, quat_normalize, matrix_to_quat, quat_slerp, quat_angle;
+# tests/plant/test_perception.py compares them): the only replicas — the error path
+# (filter_pose) calls the geometry functions themselves. numpy's small float64 matrix products
 # (OpenBLAS gemm) sum the products in order with fused multiply-adds, its 1-D dot products
 # add them in order without; elementwise operations and libm's sqrt/sin/cos/acos are the same
 # in both. ~300 us of numpy calls per perception frame become a few compiled calls.
@@ -199,7 +137,7 @@ def _mm(A, B, out):  # pragma: no cover - compiled
 
 @njit
 def _unit_qc(q, out):  # pragma: no cover - compiled
-    """_unit_q into out; False for a zero or non-finite quaternion."""
+    """G.quat_normalize into out; False for a zero or non-finite quaternion."""
     n = math.sqrt(((q[0] * q[0] + q[1] * q[1]) + q[2] * q[2]) + q[3] * q[3])
     if not math.isfinite(n) or n < _EPS:
         return False
@@ -213,7 +151,7 @@ def _unit_qc(q, out):  # pragma: no cover - compiled
 
 @njit
 def _quat_ofc(R, out):  # pragma: no cover - compiled
-    """_quat_of (Shepperd) of a 3x3 into out; False for a degenerate result."""
+    """G.matrix_to_quat (Shepperd) of a 3x3 into out; False for a degenerate result."""
     q = np.empty(4)
     tr = R[0, 0] + R[1, 1] + R[2, 2]
     if tr > 0.0:
@@ -362,16 +300,16 @@ def filter_pose(state: FilterState | None, T_W_meas: np.ndarray, t: float, confi
     """
     T_W_meas = np.asarray(T_W_meas, dtype=float)
     p_m = T_W_meas[:3, 3].copy()
-    q_m = _quat_of(T_W_meas[:3, :3])
+    q_m = G.matrix_to_quat(T_W_meas[:3, :3])
     if state is None:
         return FilterState(p_m, q_m, p_m.copy(), q_m.copy(), t, t, 1)
     if t < state.t_detected:
         raise ParameterError(f"detection time t = {t} is earlier than the last one ({state.t_detected})")
     p = state.position + config.position_smoothing * (p_m - state.position)
-    q = _slerp(state.quaternion, q_m, config.orientation_smoothing)
+    q = G.quat_slerp(state.quaternion, q_m, config.orientation_smoothing)
     dp = p - state.published_position
     moved = math.sqrt(float(dp.dot(dp))) > config.position_threshold  # |dp| as np.linalg.norm
-    turned = _angle(q, state.published_quaternion) > config.angle_threshold
+    turned = G.quat_angle(q, state.published_quaternion) > config.angle_threshold
     if moved or turned:
         return FilterState(p, q, p.copy(), q.copy(), t, t, state.detections + 1)
     return FilterState(p, q, state.published_position, state.published_quaternion, t, state.t_updated, state.detections + 1)

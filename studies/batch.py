@@ -52,6 +52,7 @@ from teleonudge.models.vocabulary import Cue, TaskEvent
 
 from . import cache
 from .compiled import (FUSED_ARRAYS, FUSED_PARAMS, STATUS_BOUNDARY, STATUS_EVENT, STATUS_FINISHED, STATUS_NONFINITE,
+                       STATUS_ROWS_FULL,
                        BatchObservation, BatchOutputs, BatchStep, FusedTrials)
 from .trial import StudyContext, TrialJob, _ModelTrial
 
@@ -181,7 +182,8 @@ def _compiled(obj: Any, key: str, kind: str) -> Any:
     return _FUNCS[k]
 
 
-_ROW_CAPACITY = 200  # buffered sensor rows per trial (written in blocks when fewer than _MAX_CHUNK + 1 are left)
+_ROW_CAPACITY = 200  # buffered sensor rows per trial (written in blocks when fewer than _MAX_CHUNK + 1 are left;
+#                     the loop itself stops at a full buffer, STATUS_ROWS_FULL, so any capacity >= 1 is safe)
 _MAX_CHUNK = 64  # at most this many steps per trial per call of the fused loop
 _ARM_WIDTH, _HAP_WIDTH = 58, 51  # plant arm / haptic sensor columns after t
 _TOP_DOWN = (0.0, 1.0, 0.0, 0.0)
@@ -263,7 +265,7 @@ class _Batch:
                         for j in self.jobs)
         self.dmax = int(round(self.dmax / self.dt))
         nx, nu, nth, ny, nw = self.nx, self.nu, self.nth, obs.ny, self.nw
-        cap = _ROW_CAPACITY
+        cap = self.row_capacity = _ROW_CAPACITY
         shapes: dict[str, tuple[tuple[int, ...], Any]] = {
             "X": ((nx,), float), "MU": ((nx,), float), "U": ((nu,), float), "PEND": ((max(1, self.dmax), nu), float),
             "DELAY": ((), np.int64), "TH_INT": ((nth,), float), "TH_OBS": ((nth,), float), "TH_DYN": ((nth,), float),
@@ -456,12 +458,15 @@ class _Batch:
             for d in divs:
                 np.minimum(nxt, (ks // d + 1) * d, out=nxt)
             self.NEXT[idx] = nxt
-            for i in idx[self.NROW[idx] + _MAX_CHUNK + 1 > _ROW_CAPACITY]:
-                self._flush(int(i))
-            if self.fused is not None:
-                self.fused.advance(idx, self.table)
-            else:
-                self._advance_numpy(idx)
+            for i in idx[self.NROW[idx] + _MAX_CHUNK + 1 > self.row_capacity]:
+                self._flush(int(i))  # usually enough room for a whole chunk: one block per flush
+            self._advance(idx)
+            full = idx[self.STATUS[idx] == STATUS_ROWS_FULL]
+            while full.size:  # a buffer filled mid-chunk: write it out, go on from the same step
+                for i in full:
+                    self._flush(int(i))
+                self._advance(full)
+                full = full[self.STATUS[full] == STATUS_ROWS_FULL]
             st = self.STATUS[idx]
             for i in idx[st == STATUS_NONFINITE]:
                 raise ParameterError(f"trial {self.trials[i].job.spec.trial_id}: the model state became non-finite "
@@ -473,6 +478,12 @@ class _Batch:
                 if self.next_job < len(self.jobs):
                     self._admit(int(i))  # its first step is in the next round
         return [r for r in self.results]
+
+    def _advance(self, idx: np.ndarray) -> None:
+        if self.fused is not None:
+            self.fused.advance(idx, self.table)
+        else:
+            self._advance_numpy(idx)
 
     def _boundary(self, i: int, kk: int) -> None:
         """The per-trial Python at step ``kk``: decisions, coordination (or the indicators a mode
@@ -524,12 +535,17 @@ class _Batch:
         ks = self.KS[idx]
         tl = ks * dt
         self.STATUS[idx] = STATUS_BOUNDARY
-        sel = idx[ks % self.cfg.sensor_log_decimation == 0]
+        logs = ks % self.cfg.sensor_log_decimation == 0
+        full = logs & (self.NROW[idx] >= self.row_capacity)
+        if full.any():  # as the fused loop: nothing of this step runs before the rows are written out
+            self.STATUS[idx[full]] = STATUS_ROWS_FULL
+            idx, ks, tl, logs = idx[~full], ks[~full], tl[~full], logs[~full]
+        sel = idx[logs]
         if sel.size:
             x = self.X[sel]
             cmd, rendered, cf, _, _ = outputs(x, self.TH_DYN[sel])
             nr = self.NROW[sel]
-            self.ROWT[sel, nr] = tl[ks % self.cfg.sensor_log_decimation == 0]
+            self.ROWT[sel, nr] = tl[logs]
             self.ARM[sel, nr, 30:33] = x[:, self.rp] + self.shift
             self.ARM[sel, nr, 37:40] = x[:, self.rv]
             self.ARM[sel, nr, 43:46] = cf

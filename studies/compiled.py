@@ -173,8 +173,10 @@ FUSED_PARAMS = (
     "stall_time", "insertion", "mouth0", "mouth1", "mouth2", "p_bh0", "p_bh1", "p_bh2", "tool0", "tool1", "tool2",
     "insertion_depth", "insertion_lateral", "shift0", "shift1", "shift2", "lever_arm", "row_capacity", "pend_depth",
 )
-#: Status codes the kernel leaves per row.
-STATUS_BOUNDARY, STATUS_EVENT, STATUS_FINISHED, STATUS_NONFINITE = 1, 2, 3, 4
+#: Status codes the kernel leaves per row. ``STATUS_ROWS_FULL``: the row's sensor-row buffers
+#: (``row_capacity`` rows) are full at a step that logs a row; nothing of that step has run, so the
+#: caller writes the buffered rows out (``NROW = 0``) and calls ``advance`` again for the row.
+STATUS_BOUNDARY, STATUS_EVENT, STATUS_FINISHED, STATUS_NONFINITE, STATUS_ROWS_FULL = 1, 2, 3, 4, 5
 
 _KERNEL = r"""
 #include <math.h>
@@ -388,7 +390,11 @@ static int run_row(ws_t* s, void** P, int64_t r) {
   for (;;) {
     int64_t ks = I(KS)[r];
     double tl = (double)ks * dt;
-    if (ks % dec == 0) write_row(s, P, r, tl);
+    if (ks % dec == 0) {
+      /* never past the buffers' end, whatever the caller's flush rule: stop before this step */
+      if (I(NROW)[r] >= (int64_t)par[Q_row_capacity]) return @ROWS_FULL@;
+      write_row(s, P, r, tl);
+    }
     double succ = D(SUCC)[r];
     if ((isfinite(succ) && tl >= succ + par[Q_success_hold] - 1e-9) || ks >= I(LIMIT)[r]) return @FINISHED@;
     if (numeric_step(s, P, r, tl)) return @NONFINITE@;
@@ -431,7 +437,8 @@ class FusedTrials:
                .replace("@F_STEP@", fns[0].name()).replace("@F_OUT@", fns[1].name())
                .replace("@F_H@", fns[2].name()).replace("@F_R@", fns[3].name())
                .replace("@FINISHED@", str(STATUS_FINISHED)).replace("@NONFINITE@", str(STATUS_NONFINITE))
-               .replace("@EVENT@", str(STATUS_EVENT)).replace("@BOUNDARY@", str(STATUS_BOUNDARY)))
+               .replace("@EVENT@", str(STATUS_EVENT)).replace("@BOUNDARY@", str(STATUS_BOUNDARY))
+               .replace("@ROWS_FULL@", str(STATUS_ROWS_FULL)))
         src = src.replace('#include "' + stem + '.h"\n', '#include "' + stem + '.h"\n' + defines, 1)
         self._fn = None
         #: why there is no compiled loop (None when there is one): the batched engine then steps

@@ -209,3 +209,23 @@ def test_a_failed_fused_build_warns_and_reports_the_numpy_kernel(monkeypatch, tm
     with pytest.warns(RuntimeWarning, match="fused trial loop.*CalledProcessError.*boom"):
         b = batch._Batch([job], StudyContext(), 1)
     assert b.fused is None and b.kernel == "numpy"
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_full_row_buffers_are_written_out_mid_chunk(tmp_path, monkeypatch, compiled):
+    """The loop never writes past its sensor-row buffers: with 3 rows per trial (a chunk logs up
+    to 64) it stops at a full buffer, the rows are written out and it goes on from the same step;
+    the logs are byte for byte those of the normal capacity."""
+    from teleonudge.studies import batch
+
+    if compiled and find_compiler() is None:
+        pytest.skip("no C compiler: only the numpy steps exist")
+    p = draw_participants(1, np.random.default_rng(5), mismatch=1.0)[0]
+    job = TrialJob(TrialSpec(p.participant_id, 1, "insertion", "full", 180.0, 701, peg="peg_medium"), p, "heuristic", "")
+    normal = run_batch([dataclasses.replace(job, out=str(tmp_path / "n"))], compiled=compiled)
+    monkeypatch.setattr(batch, "_ROW_CAPACITY", 3)
+    tiny = run_batch([dataclasses.replace(job, out=str(tmp_path / "t"))], compiled=compiled)
+    assert tiny[0]["kernel"] == normal[0]["kernel"] == ("compiled" if compiled else "numpy")
+    assert tiny[0]["completion_time"] == normal[0]["completion_time"]
+    for name in ("arm.csv", "haptic.csv", "recommender.jsonl"):
+        assert (tmp_path / "t" / name).read_bytes() == (tmp_path / "n" / name).read_bytes(), name

@@ -268,8 +268,10 @@ def _format_block(t_bytes, t_ends, values, is_int, prec, hi, lo, buf, row_ok):  
     return pos
 
 
-#: the last block's times as text: [t.tobytes(), bytes (uint8), row ends (int64)]
-_T_TEXT: list = [None, None, None]
+#: the last block's times as text: one immutable tuple (t.tobytes(), bytes (uint8, read-only),
+#: row ends (int64, read-only)), replaced whole and read once — live processes format logs from
+#: several threads, and a cache read in steps could pair one block's key with another's text
+_T_CACHE: tuple[bytes, np.ndarray, np.ndarray] | None = None
 
 
 @njit
@@ -301,14 +303,17 @@ def format_rows(t: np.ndarray, values: np.ndarray, is_int: np.ndarray, prec: int
     if prec > MAX_PRECISION or not COMPILED:  # N >= 2**53: beyond the exact double-double rounding
         return "".join(row_format % (t.item(r), *[int(v) if is_int[c] else v for c, v in enumerate(vals[r].tolist())])
                        for r in range(n))
+    global _T_CACHE
     key = t.tobytes()
-    if key == _T_TEXT[0]:  # the sensor logs of one drain share their times: repr'd once
-        t_bytes, t_ends = _T_TEXT[1], _T_TEXT[2]
+    c = _T_CACHE  # one read: key, text and row ends of the same block
+    if c is not None and c[0] == key:  # the sensor logs of one drain share their times: repr'd once
+        t_bytes, t_ends = c[1], c[2]
     else:
         reprs = [repr(x) for x in t.tolist()]
-        t_bytes = np.frombuffer("".join(reprs).encode("ascii"), dtype=np.uint8)
+        t_bytes = np.frombuffer("".join(reprs).encode("ascii"), dtype=np.uint8)  # read-only (bytes)
         t_ends = np.array(list(itertools.accumulate(map(len, reprs))), dtype=np.int64)
-        _T_TEXT[:] = [key, t_bytes, t_ends]
+        t_ends.flags.writeable = False
+        _T_CACHE = (key, t_bytes, t_ends)
     buf = np.empty(t_bytes.shape[0] + n * (values.shape[1] * (prec + 8) + 2), dtype=np.uint8)
     row_ok = np.zeros(n, dtype=np.bool_)
     used = _format_block(t_bytes, t_ends, vals, is_int, prec, _P10_HI, _P10_LO, buf, row_ok)

@@ -79,3 +79,37 @@ def test_block_write_refuses_what_the_row_write_refuses(tmp_path) -> None:  # no
     with pytest.raises(LogError, match="must not decrease"):
         w.write_rows([0.0], v[:1])
     w.close()
+
+
+def test_block_times_cache_is_one_immutable_entry_safe_across_threads() -> None:
+    """The block-times cache is one tuple read once (live processes format logs from several
+    threads): threads formatting blocks with different times, each a few hundred times,
+    always get Python's text for their own times (a cache read in steps could pair one block's
+    key with another block's times), and the cached arrays cannot be altered."""
+    import threading
+
+    fmt = "%r;%.12g;%d\n"
+    is_int = np.array([False, True])
+    blocks = []
+    for k in range(4):
+        t = (np.arange(50) + 1000 * k) * 0.005 + k * 1e-7
+        v = np.column_stack([np.sin(t), np.arange(50) % 3]).astype(float)
+        want = "".join(fmt % (a, b, int(c)) for a, (b, c) in zip(t.tolist(), v.tolist()))
+        blocks.append((t, v, want))
+    bad: list[int] = []
+
+    def work(k: int) -> None:
+        for i in range(300):
+            t, v, want = blocks[(k + i) % len(blocks)]
+            if F.format_rows(t, v, is_int, 12, fmt) != want:
+                bad.append(k)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert bad == []
+    c = F._T_CACHE
+    assert isinstance(c, tuple) and len(c) == 3
+    assert not c[1].flags.writeable and not c[2].flags.writeable

@@ -11,6 +11,12 @@ removed first). Trials are deterministic functions of their job (seeds, particip
 recommender), so the order, the executor and interruptions change nothing in the results; the
 local and the Ray executor share this driver-side code and therefore write identical files.
 
+Scratch directories (``teleonudge-trial-<owner pid>-<worker pid>-*`` under /dev/shm when it
+exists) belong to the process that removes them: the worker when it packs the logs, else the
+driver, which removes every handed-over one whatever happens (a failed store, Ctrl-C, results of
+units not yet stored); those of a killed run are swept when the next run starts
+(:func:`sweep_scratch`: only directories whose owner and worker processes are both gone).
+
 Progress goes to stderr as one line per finished unit (done/total, rate, ETA).
 """
 
@@ -20,6 +26,7 @@ import dataclasses
 import io
 import json
 import os
+import re
 import shutil
 import sys
 import tarfile
@@ -39,6 +46,7 @@ __all__ = [
     "pending",
     "run_unit",
     "store",
+    "sweep_scratch",
     "Progress",
     "LocalExecutor",
     "RayExecutor",
@@ -95,11 +103,89 @@ def _unpack(data: bytes, directory: Path) -> None:
         tar.extractall(directory, filter="data")
 
 
-def run_unit(unit: WorkUnit, context: Any, packed: bool = True) -> list[tuple[dict[str, Any], bytes | str]]:
+_SCRATCH_PREFIX = "teleonudge-trial-"
+_SCRATCH_NAME = re.compile(r"^teleonudge-trial-(\d+)-(\d+)-[A-Za-z0-9_]+$")
+_LEGACY_NAME = re.compile(r"^teleonudge-trial-[A-Za-z0-9_]{8}$")  # before owners were named: no pid
+
+
+def _scratch_base() -> str:
+    from .cache import scratch_root
+
+    return scratch_root() or tempfile.gettempdir()
+
+
+def _alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def _newest_mtime(path: Path) -> float:
+    newest = path.stat().st_mtime
+    for dirpath, dirnames, filenames in os.walk(path):
+        for name in dirnames + filenames:
+            try:
+                newest = max(newest, os.lstat(os.path.join(dirpath, name)).st_mtime)
+            except OSError:
+                pass
+    return newest
+
+
+def sweep_scratch(base: str | Path | None = None, legacy_age: float = 3600.0) -> list[Path]:
+    """Remove the trial scratch directories under ``base`` (default: where :func:`run_unit` puts
+    them) left by runs that were killed: those whose owner (the process that was to remove it)
+    and worker processes are both gone — never a live process's. Directories named before owners
+    were recorded (no pid) are removed when nothing in them changed for ``legacy_age`` seconds.
+    Returns the directories removed. (Process ids are this machine's; a dead pid reused by another
+    process only keeps a stale directory a while longer.)"""
+    base = Path(_scratch_base() if base is None else base)
+    removed = []
+    try:
+        entries = list(base.iterdir())
+    except OSError:
+        return removed
+    now = time.time()
+    for d in entries:
+        if not d.name.startswith(_SCRATCH_PREFIX) or d.is_symlink() or not d.is_dir():
+            continue
+        m = _SCRATCH_NAME.match(d.name)
+        try:
+            if m:
+                stale = not _alive(int(m.group(1))) and not _alive(int(m.group(2)))
+            else:
+                stale = bool(_LEGACY_NAME.match(d.name)) and now - _newest_mtime(d) > legacy_age
+        except OSError:
+            continue
+        if stale:
+            shutil.rmtree(d, ignore_errors=True)
+            removed.append(d)
+    return removed
+
+
+def _discard(results: Iterable[tuple[Any, bytes | str]]) -> None:
+    """Remove the scratch directories of handed-over logs (paths; packed bytes need nothing):
+    the driver's cleanup for results it did not (or not completely) store."""
+    for _, logs in results:
+        if isinstance(logs, str):
+            trial = Path(logs)
+            unit = trial.parent
+            shutil.rmtree(unit if unit.name.startswith(_SCRATCH_PREFIX) else trial, ignore_errors=True)
+
+
+def run_unit(unit: WorkUnit, context: Any, packed: bool = True,
+             owner: int | None = None) -> list[tuple[dict[str, Any], bytes | str]]:
     """Worker side: run every trial of ``unit`` in a scratch directory; return (summary, logs)
     per trial, in order: the logs packed as bytes (for a worker on another machine), or with
     ``packed = False`` the path of the trial's scratch directory, left for the driver on the same
-    machine to copy into the study (:func:`store`) — no compression on either side."""
+    machine to copy into the study (:func:`store`) — no compression on either side. ``owner``:
+    the pid of the process that removes the directory (default this one; with ``packed = False``
+    the driver's), recorded in its name for :func:`sweep_scratch`."""
     from .trial import run_model_trial
 
     out: list[tuple[dict[str, Any], bytes | str]] = []
@@ -109,9 +195,8 @@ def run_unit(unit: WorkUnit, context: Any, packed: bool = True) -> list[tuple[di
         for job in unit.jobs:
             prepare_trial(job, context)
         return out
-    from .cache import scratch_root
-
-    scratch = tempfile.mkdtemp(prefix="teleonudge-trial-", dir=scratch_root())
+    own = os.getpid() if (packed or owner is None) else int(owner)
+    scratch = tempfile.mkdtemp(prefix=f"{_SCRATCH_PREFIX}{own}-{os.getpid()}-", dir=_scratch_base())
     try:
         dirs = [Path(scratch) / f"t{i}" for i in range(unit.size)]
         jobs = [dataclasses.replace(j, out=str(d)) for j, d in zip(unit.jobs, dirs)]
@@ -227,10 +312,11 @@ def _pin_numeric_threads() -> None:
         _PINNED = pin_numeric_threads()
 
 
-def _unit_worker(unit: WorkUnit, context: Any, packed: bool = True) -> list[tuple[dict[str, Any], bytes | str]]:
+def _unit_worker(unit: WorkUnit, context: Any, packed: bool = True,
+                 owner: int | None = None) -> list[tuple[dict[str, Any], bytes | str]]:
     """The function a pool or Ray worker process runs (not used in this process)."""
     _pin_numeric_threads()
-    return run_unit(unit, context, packed)
+    return run_unit(unit, context, packed, owner)
 
 
 class LocalExecutor:
@@ -256,20 +342,28 @@ class LocalExecutor:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")  # no inherited CasADi/BLAS state; the same start as on any OS
-        with ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx) as pool:
-            # the workers share this machine's scratch directory: logs are handed over as paths
-            futures = {pool.submit(_unit_worker, u, context, False): u for u in units}
-            try:
-                while futures:
-                    finished, _ = wait(futures, return_when=FIRST_COMPLETED)
-                    for f in finished:
-                        u = futures.pop(f)
-                        on_result(u, f.result())
-                        progress.update(u.size)
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                raise
+        futures: dict[Any, WorkUnit] = {}
+        try:
+            with ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx) as pool:
+                # the workers share this machine's scratch directory: logs are handed over as paths,
+                # in directories this process owns (and removes, see _drive and the finally below)
+                futures = {pool.submit(_unit_worker, u, context, False, os.getpid()): u for u in units}
+                try:
+                    while futures:
+                        finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+                        for f in finished:
+                            u = futures.pop(f)
+                            on_result(u, f.result())
+                            progress.update(u.size)
+                except BaseException:
+                    for f in futures:
+                        f.cancel()  # pending ones; running ones finish while the pool shuts down
+                    raise
+        finally:
+            # units that finished but were never stored (an error or Ctrl-C stopped the loop)
+            for f in futures:
+                if f.done() and not f.cancelled() and f.exception() is None:
+                    _discard(f.result())
 
     def run(self, root: str | Path, jobs: Sequence[Any], context: Any, engine: str = "exact", batch_size: int = 64,
             label: str = "trials") -> dict[str, dict[str, Any]]:
@@ -336,6 +430,7 @@ def _drive(executor: Any, root: str | Path, jobs: Sequence[Any], context: Any, e
     keys = [j.key for j in jobs]
     if len(set(keys)) != len(keys):
         raise ParameterError("study jobs must have distinct (arm, trial id) keys")
+    sweep_scratch()  # scratch directories of earlier runs that were killed
     todo = pending(root, jobs)
     for j in todo:  # partial logs of an interrupted run
         for d in (log_dir(root, j), log_dir(root, j).with_name(log_dir(root, j).name + ".partial")):
@@ -345,8 +440,11 @@ def _drive(executor: Any, root: str | Path, jobs: Sequence[Any], context: Any, e
     progress = Progress(len(todo), label, enabled=executor.progress and bool(todo))
 
     def on_result(unit: WorkUnit, results: list) -> None:
-        for job, (summary, packed) in zip(unit.jobs, results):
-            store(root, job, summary, packed)
+        try:
+            for job, (summary, packed) in zip(unit.jobs, results):
+                store(root, job, summary, packed)
+        finally:
+            _discard(results)  # what store() did not remove (it failed partway, or was interrupted)
 
     if units:
         executor.map_units(units, context, on_result, progress)

@@ -3,8 +3,9 @@ executor's speed-up.
 
 - ``model_level_rtf``: model-level trials (insertion and gearbox, modes without a recommender
   and ``full`` with the bandit; a bounded-rational and a model-matched participant) in one
-  process (= one core; BLAS limited to one thread, as in the engines' worker processes, see
-  ``model_level_blas_threads``): simulated trial time / wall time, with logs. The batched engine when
+  process (= one core; BLAS limited to one thread by the in-process executor itself —
+  ``LocalExecutor(workers=0)``, what ``teleonudge study --workers 0`` runs — as in the engines'
+  pool and Ray workers, see ``model_level_blas_threads``): simulated trial time / wall time, with logs. The batched engine when
   it is available (``--engine batched``), else the exact engine (one FollowerOperator per
   trial). Peer, in the same run: the follower room's plain closed loop
   (``teleonudge.follower.simulate.simulate_follower``, no task coordination, no recommender,
@@ -52,22 +53,6 @@ def _versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             pass
     return out
-
-
-def one_blas_thread():
-    """A context in which every loaded BLAS runs one thread (threadpoolctl, from the ``bench``
-    extra), restored afterwards: the model-level figures are per core, and an OpenBLAS thread
-    spin-waiting on the second core would both borrow it and, when that core is busy, slow the
-    small matrix products down (a 48 x 48 expm: 0.22 ms on one thread, 5.7 ms with two on two busy
-    cores). Without threadpoolctl, a null context (the JSON says so)."""
-    import contextlib
-
-    try:
-        import scipy.linalg  # noqa: F401 - scipy's own OpenBLAS loaded, so that it is limited too
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return contextlib.nullcontext(None)
-    return threadpool_limits(limits=1)
 
 
 def model_level(engine: str, quick: bool, scratch: Path) -> dict:
@@ -217,10 +202,15 @@ def main(argv: list[str] | None = None) -> dict:
     scratch = Path(tempfile.mkdtemp(prefix="teleonudge-bench-study-"))
     load_start = [round(v, 2) for v in os.getloadavg()]
     try:
-        with one_blas_thread() as limited:
-            ml = model_level(engine, args.quick, scratch)
+        from teleonudge.studies.executors import one_numeric_thread
+
+        # the executor limits BLAS to one thread for its run (and restores it): no limit around it
+        # here, so the figure is what the CLI's in-process run gets
+        ml = model_level(engine, args.quick, scratch)
+        with one_numeric_thread() as limited:  # the peer on one core too (it runs outside an executor)
             peer = follower_peer(args.quick)
-        blas = "one thread" if limited is not None else "unlimited (no threadpoolctl)"
+        blas = (f"one thread ({limited}; set by LocalExecutor(workers=0) itself, as in the CLI and in pool/Ray workers)"
+                if limited is not None else "unlimited (neither threadpoolctl nor an OpenBLAS found)")
         print(f"model level ({engine}): {ml['trials']} trials, {ml['simulated_s']:.1f} s simulated in {ml['wall_s']:.1f} s "
               f"-> {ml['rtf']:.1f} trial-s per wall-s (one core; {ml['rtf_cpu']:.1f} per CPU-s); writing the sensor "
               f"logs alone allows {ml['sensor_log_ceiling']:.0f}", file=sys.stderr)

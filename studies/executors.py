@@ -22,6 +22,7 @@ Progress goes to stderr as one line per finished unit (done/total, rate, ETA).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import json
@@ -47,6 +48,7 @@ __all__ = [
     "run_unit",
     "store",
     "sweep_scratch",
+    "one_numeric_thread",
     "Progress",
     "LocalExecutor",
     "RayExecutor",
@@ -312,6 +314,63 @@ def _pin_numeric_threads() -> None:
         _PINNED = pin_numeric_threads()
 
 
+_OPENBLAS_GETTERS = ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads",
+                     "openblas_get_num_threads64_", "openblas_get_num_threads")
+
+
+def _openblas_controls() -> list[tuple[Any, Any]]:
+    """(get, set) thread-count functions of every OpenBLAS loaded in this process (Linux)."""
+    import ctypes
+
+    from teleonudge.plant.live import _OPENBLAS_SETTERS
+
+    try:
+        with open("/proc/self/maps") as f:
+            paths = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and ln.split()[-1].startswith("/")})
+    except OSError:
+        return []
+    out = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        get = next((getattr(lib, n) for n in _OPENBLAS_GETTERS if hasattr(lib, n)), None)
+        put = next((getattr(lib, n) for n in _OPENBLAS_SETTERS if hasattr(lib, n)), None)
+        if get is not None and put is not None:
+            out.append((get, put))
+    return out
+
+
+@contextlib.contextmanager
+def one_numeric_thread():
+    """A context in which every loaded BLAS / OpenMP pool of this process runs one thread,
+    restored afterwards; yields what was limited ("threadpoolctl", "openblas" or None when
+    nothing could be). Why: the in-process executor (``workers = 0``) is one core, as a pool or
+    Ray worker (:func:`_pin_numeric_threads`), so the CLI's in-process run gets the per-core speed
+    the benchmark measures. threadpoolctl (``bench`` extra) when installed, else OpenBLAS's own
+    get/set functions (the libraries :func:`teleonudge.plant.live.pin_numeric_threads` pins)."""
+    import scipy.linalg  # noqa: F401 - scipy's own OpenBLAS is loaded, so it is limited too
+
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        threadpool_limits = None
+    if threadpool_limits is not None:
+        with threadpool_limits(limits=1):
+            yield "threadpoolctl"
+        return
+    controls = _openblas_controls()
+    saved = [int(get()) for get, _ in controls]
+    for _, put in controls:
+        put(1)
+    try:
+        yield "openblas" if controls else None
+    finally:
+        for (_, put), n in zip(controls, saved):
+            put(n)
+
+
 def _unit_worker(unit: WorkUnit, context: Any, packed: bool = True,
                  owner: int | None = None) -> list[tuple[dict[str, Any], bytes | str]]:
     """The function a pool or Ray worker process runs (not used in this process)."""
@@ -335,9 +394,10 @@ class LocalExecutor:
     def map_units(self, units: Sequence[WorkUnit], context: Any, on_result: Callable[[WorkUnit, list], None],
                   progress: Progress) -> None:
         if self.workers == 0:
-            for u in units:
-                on_result(u, run_unit(u, context, packed=False))
-                progress.update(u.size)
+            with one_numeric_thread():  # this process is the one worker: one core, as a pool worker
+                for u in units:
+                    on_result(u, run_unit(u, context, packed=False))
+                    progress.update(u.size)
             return
         import multiprocessing as mp
 

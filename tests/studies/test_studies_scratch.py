@@ -110,3 +110,37 @@ def test_scratch_directories_name_their_owner(shm, monkeypatch):
     assert seen[0].startswith(f"teleonudge-trial-12345-{os.getpid()}-")
     executors._discard(out)
     assert _scratch(shm) == []
+
+
+def test_results_of_pool_units_never_stored_are_removed(tmp_path, shm, monkeypatch):
+    """The pool's units that finished while the driver failed (or was interrupted) are not left in
+    /dev/shm. A thread pool stands in for the process pool (same futures, same driver code)."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from teleonudge.studies import trial
+
+    class Pool(ThreadPoolExecutor):
+        def __init__(self, max_workers, mp_context=None):
+            super().__init__(max_workers)
+
+    all_ran = threading.Barrier(3, timeout=30)
+
+    def fake_trial(job, context):
+        Path(job.out).mkdir(parents=True)
+        (Path(job.out) / "arm.csv").write_text("t\n")
+        all_ran.wait()  # every unit has its scratch directory before the driver stores any
+        return {"trial_id": job.spec.trial_id}
+
+    def failing_store(root, job, summary, logs):
+        raise KeyboardInterrupt  # Ctrl-C while storing the first unit
+
+    monkeypatch.setattr(executors, "ProcessPoolExecutor", Pool)
+    monkeypatch.setattr(executors, "_pin_numeric_threads", lambda: None)
+    monkeypatch.setattr(trial, "run_model_trial", fake_trial)
+    monkeypatch.setattr(executors, "store", failing_store)
+    jobs = [TrialJob(TrialSpec(f"P{i}", 1, "insertion", "base", 180.0, 10 + i, peg="peg_medium"), model_matched(f"P{i}"),
+                     "none", "") for i in range(3)]
+    with pytest.raises(KeyboardInterrupt):
+        LocalExecutor(workers=3, progress=False).run(tmp_path / "study", jobs, None, engine="exact")
+    assert _scratch(shm) == []

@@ -4,9 +4,11 @@ Each builder starts from the avatar platform of :func:`teleonudge.models.robot.b
 (table = {W}, wall, Panda at T_WB, pan-tilt head with camera and microphone, overhead
 perception camera) and adds the task: fixtures, parts with masses and friction, holes.
 
-**Holes** (shaft seats, peg holes, gear bores, holders) are rings of ``ring_segments`` boxes
-whose inner faces are tangent to the hole's circle: the free opening is a regular polygon whose
-*apothem* is the hole radius, so the stated clearance is the smallest gap anywhere around the
+**Holes** (shaft seats, peg holes, gear bores, holders) are rings of boxes (``SceneOptions``:
+``ring_segments`` per ring for the gearbox's seats, bores, holders and the peg racks;
+``receptacle_segments`` per straight wall and ``receptacle_rim_segments`` per mouth and bevel
+ring for the receptacle's peg holes, below) whose inner faces are tangent to the hole's circle:
+the free opening is a regular polygon whose *apothem* is the hole radius, so the stated clearance is the smallest gap anywhere around the
 peg. A peg within the clearance enters; one that is tilted or offset beyond it lands on the
 ring or wedges between the walls (nothing passes through geometry; see
 tests/plant/test_scenes.py for the forces). The receptacle's holes may have a 45-degree bevel
@@ -27,9 +29,22 @@ the peg's axis can move c towards a face and c / cos(22.5 deg) = 0.54 mm towards
 (r + c) / cos(22.5 deg) - r: 0.95, 1.20, 1.45 mm for the small, medium and large peg (16-gon:
 0.61, 0.67, 0.73 mm); wall contact normals are one of 8 directions. Where the bevel meets the
 octagon, the 16-gon's lower edge overhangs the octagon's corners by (r + c)(1 / cos(22.5 deg) -
-1) = 0.45, 0.70, 0.95 mm (facing down: nothing moving into the hole meets it). The funnel stays 16-sided because it is where the
-follower and the insertion helper (contact torques) act: with an octagonal funnel too the
-follower (16 seeds, no recommender) took 11.1 s mean / +0.8 s median to insert against 9.4 s
+1) = 0.45, 0.70, 0.95 mm. It faces down: nothing moving into the hole meets it, but a peg pulled
+out while pressed sideways into a corner does. There its axis sits c / cos(22.5 deg) = 0.541 mm
+off-axis while the funnel face in that direction is at r + c, so the foot's top edge overlaps the
+funnel's lower edge by c / cos(22.5 deg) - c = 0.041 mm (every peg: c = 0.5 mm) and catches on
+its 45-degree underside; the plain cylinder (whose side meets the funnel boxes too) is held at
+c off-axis by that edge and does not.
+Measured (peg_medium 20 mm deep, pulled at 20 mm/s by the test driver; tests/plant/test_scenes.py):
+peak pull (8 N with no contact: the driver's own acceleration) 39 N against the cylinder's
+14 N when pressed with ~9 N, 96 against 24 N with ~29 N, 214 against 43 N with ~69 N; the peg
+always comes out (the 45-degree face pushes the foot back to the axis): a transient resistance
+on withdrawal, not a lock. Starting each funnel face at the octagon's support radius in its direction (corner-facing faces at its corner radius, so the
+funnel's lower edge is the octagon) removed the large-force catch (25 N at ~29 N pressing) but
+not the small-force one (43 N at ~1 N, 39 N at ~9 N: the foot still meets the box edges where
+funnel and wall corners meet) and, by its geometry, leaves small pockets of wall top by the
+corners; it was not kept. The funnel stays 16-sided because it is where the follower and the
+insertion helper (contact torques) act: with an octagonal funnel too the follower (16 seeds, no recommender) took 11.1 s mean / +0.8 s median to insert against 9.4 s
 with the 16-gon; with this hybrid 10.3 s / +0.35 s median (12-gon everywhere: 10.1 s; 16-gon
 with the pegs below: 9.7 s). Cost per contact step on the benchmark's trajectory
 (benchmarks/plant.py, physics_us_per_step_contact, together with the pegs below): 16-gon 94,
@@ -43,9 +58,10 @@ r, height r) holds the capsule's lower hemisphere, so the flat bottom face, the 
 edge (rim landing, the wedging contact at the bottom) and the whole side are the cylinder's;
 only the top r of the peg (5, 8, 11 mm for the small, medium, large peg) is a hemisphere.
 Nothing in the insertion task touches the top end (the palm is ~30 mm above it); the pads,
-18.5 mm tall and centred 15 mm below the top, meet the straight side over 18.5, 16.25 and
-13 mm (the cylinder: 18.5 mm each). Why: capsule-box pairs (the shaft against the hole
-boxes and the finger pads) have MuJoCo's analytic collider (~0.5 us a pair against ~1.1-2.3 us for the general convex
+18.5 mm tall, their lower edge 9.5 mm below the TCP, which is 15 mm below the top
+(models/robot.py ``FINGERTIP_BELOW_TCP``, ``grasp_from_top``): they span 6.0-24.5 mm below
+the top and meet the straight side over 18.5, 16.5 and 13.5 mm (the cylinder: 18.5 mm each).
+Why: capsule-box pairs (the shaft against the hole boxes and the finger pads) have MuJoCo's analytic collider (~0.5 us a pair against ~1.1-2.3 us for the general convex
 one a cylinder needs); only the short foot still takes the convex path. Benchmark trajectory
 (with octagonal holes throughout): 80 -> 72 us per contact step. ``"cylinder"`` restores the single
 cylinder. The gearbox's shafts stay cylinders (a gear's bore slides over the shaft's top end).

@@ -405,12 +405,68 @@ def test_steeply_tilted_peg_stops_where_the_plain_cylinder_does(tilt_deg: float)
     for offset in (0.0, c + 0.7 * bevel):
         composite = _insert_with_driver(task, "peg_medium", offset, tilt_deg)
         cylinder = _insert_with_driver(task, "peg_medium", offset, tilt_deg, options=S.SceneOptions(peg_collision="cylinder"))
-        print(f"\ntilt {tilt_deg} deg, offset {offset * 1e3:.2f} mm: composite {composite[-1][1]:.2f} mm, cylinder {cylinder[-1][1]:.2f} mm")
         assert composite[-1][1] < 5.0  # jammed at the mouth, not inserted
         if tilt_deg < 45.0:
             assert composite[-1][1] == pytest.approx(cylinder[-1][1], abs=0.4)
         else:
             assert 0.0 <= composite[-1][1] - cylinder[-1][1] <= bevel * 1e3
+
+
+def _pull_out_from_corner(task: InsertionTask, peg: str, push: float, options: S.SceneOptions | None = None,
+                          depth: float = 0.02, speed: float = 0.02) -> tuple[float, float, float]:
+    """Drive the peg ``depth`` into its hole, press it sideways towards an octagon corner (the
+    driver commanded ``push`` [m] off-axis at 22.5 degrees in the receptacle frame), then pull it
+    straight up at ``speed`` [m/s] to 10 mm above the mouth, still pressing. Returns (peg axis
+    off-axis [m] while pressed, peak pull: driver spring stretch x stiffness [N], end depth below
+    the mouth [m]; < 0: out)."""
+    scene = S.build_insertion_scene(task, peg=peg, with_robot=False, peg_driver=True, options=options)
+    m, d = scene.model, scene.data
+    mouth = task.hole_axis_pose(peg)[:3, 3]
+    d.mocap_pos[0] = mouth + [0.0, 0.0, 0.003]
+    mujoco.mj_forward(m, d)
+    ax = [m.actuator(f"{S.PEG_DRIVER}_{a}").id for a in "xyz"]
+    jz = m.jnt_qposadr[m.joint(f"{S.PEG_DRIVER}_z").id]
+    a = math.radians(22.5) + task.receptacle.yaw
+    dt = m.opt.timestep
+    down = 0.003 + depth
+    for i in range(int(round((down / speed + 0.2) / dt))):
+        d.ctrl[ax[2]] = -min(speed * i * dt, down)
+        mujoco.mj_step(m, d)
+    for i in range(int(round(0.3 / dt))):  # press sideways, ramped over 0.1 s
+        f = min(1.0, i * dt / 0.1)
+        d.ctrl[ax[0]], d.ctrl[ax[1]] = f * push * math.cos(a), f * push * math.sin(a)
+        mujoco.mj_step(m, d)
+    p = scene.part_pose(peg)[:3, 3]
+    off = math.hypot(p[0] - mouth[0], p[1] - mouth[1])
+    z0, up, stretch = d.ctrl[ax[2]], depth + 0.01, 0.0
+    for i in range(int(round((up / speed + 0.3) / dt))):
+        d.ctrl[ax[2]] = z0 + min(speed * i * dt, up)
+        mujoco.mj_step(m, d)
+        stretch = max(stretch, d.ctrl[ax[2]] - d.qpos[jz])
+    opts = options or S.SceneOptions()
+    return off, opts.driver_stiffness * stretch, mouth[2] - scene.part_pose(peg)[2, 3]
+
+
+def test_peg_pulled_out_while_pressed_into_an_octagon_corner_catches_on_the_funnel_edge_and_comes_out() -> None:
+    """Withdrawal past the 16-gon funnel's lower edge (plant/scenes.py, "Receptacle holes"). A
+    capsule+foot peg pressed sideways towards an octagon corner sits c / cos(22.5 deg) = 0.541 mm
+    off-axis; the funnel face there is at r + c, so the foot's top edge overlaps its lower edge by
+    0.041 mm and catches on its 45-degree underside on the way out. The plain cylinder (its side
+    meets the funnel boxes too) is held c = 0.5 mm off-axis by that edge and does not catch.
+    Measured (peg_medium, 20 mm deep, 20 mm/s): ~9 N sideways, peak pull 39 N against 14 N for the
+    cylinder; ~29 N sideways, 96 N against 24 N. Both come out (the 45-degree face pushes the foot
+    back towards the axis): a transient force, not a lock."""
+    task = InsertionTask.from_config()
+    c = task.peg_clearance("peg_medium")
+    for push in (0.001, 0.002):  # driver 1 / 2 mm off-axis: ~9 / ~29 N against the wall (20 kN/m springs)
+        off, pull, end = _pull_out_from_corner(task, "peg_medium", push)
+        off_cyl, pull_cyl, end_cyl = _pull_out_from_corner(task, "peg_medium", push, S.SceneOptions(peg_collision="cylinder"))
+        # corner vs the funnel's edge; 5 um: contact penetration (measured 0.541 / 0.500-0.501 mm)
+        assert off == pytest.approx(c / math.cos(math.radians(22.5)), abs=5e-6)
+        assert off_cyl == pytest.approx(c, abs=5e-6)
+        assert end < 0.0 and end_cyl < 0.0  # both pulled out of the hole
+        # the catch: 2.8x / 4.1x the cylinder's peak pull (measured); bounded, not a lock
+        assert 2.0 * pull_cyl < pull < 6.0 * pull_cyl
 
 
 def test_hole_mouths_are_bevelled_at_45_degrees() -> None:

@@ -6,51 +6,51 @@ perception camera) and adds the task: fixtures, parts with masses and friction, 
 
 **Holes** (shaft seats, peg holes, gear bores, holders) are rings of boxes (``SceneOptions``:
 ``ring_segments`` per ring for the gearbox's seats, bores, holders and the peg racks;
-``receptacle_segments`` per straight wall and ``receptacle_rim_segments`` per mouth and bevel
-ring for the receptacle's peg holes, below) whose inner faces are tangent to the hole's circle:
-the free opening is a regular polygon whose *apothem* is the hole radius, so the stated clearance is the smallest gap anywhere around the
-peg. A peg within the clearance enters; one that is tilted or offset beyond it lands on the
-ring or wedges between the walls (nothing passes through geometry; see
-tests/plant/test_scenes.py for the forces). The receptacle's holes may have a 45-degree bevel
+``receptacle_segments`` per straight wall and ``receptacle_rim_segments`` per mouth and bevel ring
+for the receptacle's peg holes, below) whose inner faces are tangent to the hole's circle: the
+free opening is a regular polygon whose *apothem* is the hole radius, so the stated clearance is
+the smallest gap anywhere around the peg. A peg within the clearance enters; one that is tilted or
+offset beyond it lands on the ring or wedges between the walls (nothing passes through geometry;
+see tests/plant/test_scenes.py for the forces). The receptacle's holes may have a 45-degree bevel
 at the mouth (``[receptacle] chamfer`` in configs/tasks/insertion.toml, :func:`add_chamfer`), as
-machined receptacles do: an offset within clearance + chamfer slides down the cone into the
-hole, a larger one lands on the flat top. Fixtures are static (welded to the world).
+machined receptacles do: an offset within clearance + chamfer slides down the cone into the hole,
+a larger one lands on the flat top. Fixtures are static (welded to the world).
 
 **Receptacle holes: octagonal walls under a 16-sided funnel** (``SceneOptions``:
 ``receptacle_segments = 8`` boxes per straight-wall ring, ``receptacle_rim_segments = 16`` per
-mouth and bevel ring; the gearbox's seats, bores, holders and the peg racks keep
-``ring_segments = 16``). Why: MuJoCo tests every box of the hole whose bounding box overlaps
-the peg's square one (~0.5-2 us a pair, touching or not); with 16-sided walls 12 boxes per
-ring pass, with the octagon 4 (its segment k faces 45 k degrees in the receptacle frame, i.e.
-the corners of the peg's box, whose frame has the receptacle's yaw). What the octagon changes:
-the smallest gap is still the clearance c (every face's apothem is the hole radius, 0.5 mm);
-the peg's axis can move c towards a face and c / cos(22.5 deg) = 0.54 mm towards a corner
-(16-gon: 0.51 mm); the largest gap of the opening around a centred peg, at a corner, is
-(r + c) / cos(22.5 deg) - r: 0.95, 1.20, 1.45 mm for the small, medium and large peg (16-gon:
-0.61, 0.67, 0.73 mm); wall contact normals are one of 8 directions. Where the bevel meets the
-octagon, the 16-gon's lower edge overhangs the octagon's corners by (r + c)(1 / cos(22.5 deg) -
-1) = 0.45, 0.70, 0.95 mm. It faces down: nothing moving into the hole meets it, but a peg pulled
-out while pressed sideways into a corner does. There its axis sits c / cos(22.5 deg) = 0.541 mm
-off-axis while the funnel face in that direction is at r + c, so the foot's top edge overlaps the
-funnel's lower edge by c / cos(22.5 deg) - c = 0.041 mm (every peg: c = 0.5 mm) and catches on
-its 45-degree underside; the plain cylinder (whose side meets the funnel boxes too) is held at
-c off-axis by that edge and does not.
-Measured (peg_medium 20 mm deep, pulled at 20 mm/s by the test driver; tests/plant/test_scenes.py):
-peak pull (8 N with no contact: the driver's own acceleration) 39 N against the cylinder's
-14 N when pressed with ~9 N, 96 against 24 N with ~29 N, 214 against 43 N with ~69 N; the peg
-always comes out (the 45-degree face pushes the foot back to the axis): a transient resistance
-on withdrawal, not a lock. Starting each funnel face at the octagon's support radius in its direction (corner-facing faces at its corner radius, so the
-funnel's lower edge is the octagon) removed the large-force catch (25 N at ~29 N pressing) but
-not the small-force one (43 N at ~1 N, 39 N at ~9 N: the foot still meets the box edges where
-funnel and wall corners meet) and, by its geometry, leaves small pockets of wall top by the
-corners; it was not kept. The funnel stays 16-sided because it is where the follower and the
-insertion helper (contact torques) act: with an octagonal funnel too the follower (16 seeds, no recommender) took 11.1 s mean / +0.8 s median to insert against 9.4 s
-with the 16-gon; with this hybrid 10.3 s / +0.35 s median (12-gon everywhere: 10.1 s; 16-gon
-with the pegs below: 9.7 s). Cost per contact step on the benchmark's trajectory
-(benchmarks/plant.py, physics_us_per_step_contact, together with the pegs below): 16-gon 94,
-12-gon 84, this hybrid 77, octagon everywhere 63 us (``receptacle_rim_segments = 8``); 108 us
-before any of these changes. The peg-physics tests (funnel, rim, wedging depth against the
-closed form) hold for all three pegs; tests/plant/test_scenes.py.
+mouth and bevel ring; the gearbox's seats, bores, holders and the peg racks keep ``ring_segments =
+16``). Why: MuJoCo tests every box of the hole whose bounding box overlaps the peg's square one
+(~0.5-2 us a pair, touching or not); with 16-sided walls 12 boxes per ring pass, with the octagon
+4 (its segment k faces 45 k degrees in the receptacle frame, i.e. the corners of the peg's box,
+whose frame has the receptacle's yaw). What the octagon changes: the smallest gap is still the
+clearance c (every face's apothem is the hole radius, 0.5 mm); the peg's axis can move c towards a
+face and c / cos(22.5 deg) = 0.54 mm towards a corner (16-gon: 0.51 mm); the largest gap of the
+opening around a centred peg, at a corner, is (r + c) / cos(22.5 deg) - r: 0.95, 1.20, 1.45 mm for
+the small, medium and large peg (16-gon: 0.61, 0.67, 0.73 mm); wall contact normals are one of 8
+directions. Where the bevel meets the octagon, the 16-gon's lower edge overhangs the octagon's
+corners by (r + c)(1 / cos(22.5 deg) - 1) = 0.45, 0.70, 0.95 mm. It faces down: nothing moving
+into the hole meets it, but a peg pulled out while pressed sideways into a corner does. There its
+axis sits c / cos(22.5 deg) = 0.541 mm off-axis while the funnel face in that direction is at r +
+c, so the foot's top edge overlaps the funnel's lower edge by c / cos(22.5 deg) - c = 0.041 mm
+(every peg: c = 0.5 mm) and catches on its 45-degree underside; the plain cylinder (whose side
+meets the funnel boxes too) is held at c off-axis by that edge and does not. Measured (peg_medium
+20 mm deep, pulled at 20 mm/s by the test driver; tests/plant/test_scenes.py): peak pull (8 N with
+no contact: the driver's own acceleration) 39 N against the cylinder's 14 N when pressed with ~9
+N, 96 against 24 N with ~29 N, 214 against 43 N with ~69 N; the peg always comes out (the
+45-degree face pushes the foot back to the axis): a transient resistance on withdrawal, not a
+lock. Starting each funnel face at the octagon's support radius in its direction (corner-facing
+faces at its corner radius, so the funnel's lower edge is the octagon) removed the large-force
+catch (25 N at ~29 N pressing) but not the small-force one (43 N at ~1 N, 39 N at ~9 N: the foot
+still meets the box edges where funnel and wall corners meet) and, by its geometry, leaves small
+pockets of wall top by the corners; it was not kept. The funnel stays 16-sided because it is where
+the follower and the insertion helper (contact torques) act: with an octagonal funnel too the
+follower (16 seeds, no recommender) took 11.1 s mean / +0.8 s median to insert against 9.4 s with
+the 16-gon; with this hybrid 10.3 s / +0.35 s median (12-gon everywhere: 10.1 s; 16-gon with the
+pegs below: 9.7 s). Cost per contact step on the benchmark's trajectory (benchmarks/plant.py,
+physics_us_per_step_contact, together with the pegs below): 16-gon 94, 12-gon 84, this hybrid 77,
+octagon everywhere 63 us (``receptacle_rim_segments = 8``); 108 us before any of these changes.
+The peg-physics tests (funnel, rim, wedging depth against the closed form) hold for all three
+pegs; tests/plant/test_scenes.py.
 
 **Insertion pegs** collide as a capsule shaft plus a cylinder foot (``SceneOptions.peg_collision
 = "capsule_foot"``, :func:`_add_peg_geoms`; a visual-only cylinder shows them). The foot (radius

@@ -16,41 +16,28 @@ at the mouth (``[receptacle] chamfer`` in configs/tasks/insertion.toml, :func:`a
 machined receptacles do: an offset within clearance + chamfer slides down the cone into the hole,
 a larger one lands on the flat top. Fixtures are static (welded to the world).
 
-**Receptacle holes: octagonal walls under a 16-sided funnel** (``SceneOptions``:
-``receptacle_segments = 8`` boxes per straight-wall ring, ``receptacle_rim_segments = 16`` per
-mouth and bevel ring; the gearbox's seats, bores, holders and the peg racks keep ``ring_segments =
-16``). Why: MuJoCo tests every box of the hole whose bounding box overlaps the peg's square one
-(~0.5-2 us a pair, touching or not); with 16-sided walls 12 boxes per ring pass, with the octagon
-4 (its segment k faces 45 k degrees in the receptacle frame, i.e. the corners of the peg's box,
-whose frame has the receptacle's yaw). What the octagon changes: the smallest gap is still the
-clearance c (every face's apothem is the hole radius, 0.5 mm); the peg's axis can move c towards a
-face and c / cos(22.5 deg) = 0.54 mm towards a corner (16-gon: 0.51 mm); the largest gap of the
-opening around a centred peg, at a corner, is (r + c) / cos(22.5 deg) - r: 0.95, 1.20, 1.45 mm for
-the small, medium and large peg (16-gon: 0.61, 0.67, 0.73 mm); wall contact normals are one of 8
-directions. Where the bevel meets the octagon, the 16-gon's lower edge overhangs the octagon's
-corners by (r + c)(1 / cos(22.5 deg) - 1) = 0.45, 0.70, 0.95 mm. It faces down: nothing moving
-into the hole meets it, but a peg pulled out while pressed sideways into a corner does. There its
-axis sits c / cos(22.5 deg) = 0.541 mm off-axis while the funnel face in that direction is at r +
-c, so the foot's top edge overlaps the funnel's lower edge by c / cos(22.5 deg) - c = 0.041 mm
-(every peg: c = 0.5 mm) and catches on its 45-degree underside; the plain cylinder (whose side
-meets the funnel boxes too) is held at c off-axis by that edge and does not. Measured (peg_medium
-20 mm deep, pulled at 20 mm/s by the test driver; tests/plant/test_scenes.py): peak pull (8 N with
-no contact: the driver's own acceleration) 39 N against the cylinder's 14 N when pressed with ~9
-N, 96 against 24 N with ~29 N, 214 against 43 N with ~69 N; the peg always comes out (the
-45-degree face pushes the foot back to the axis): a transient resistance on withdrawal, not a
-lock. Starting each funnel face at the octagon's support radius in its direction (corner-facing
-faces at its corner radius, so the funnel's lower edge is the octagon) removed the large-force
-catch (25 N at ~29 N pressing) but not the small-force one (43 N at ~1 N, 39 N at ~9 N: the foot
-still meets the box edges where funnel and wall corners meet) and, by its geometry, leaves small
-pockets of wall top by the corners; it was not kept. The funnel stays 16-sided because it is where
-the follower and the insertion helper (contact torques) act: with an octagonal funnel too the
-follower (16 seeds, no recommender) took 11.1 s mean / +0.8 s median to insert against 9.4 s with
-the 16-gon; with this hybrid 10.3 s / +0.35 s median (12-gon everywhere: 10.1 s; 16-gon with the
-pegs below: 9.7 s). Cost per contact step on the benchmark's trajectory (benchmarks/plant.py,
-physics_us_per_step_contact, together with the pegs below): 16-gon 94, 12-gon 84, this hybrid 77,
-octagon everywhere 63 us (``receptacle_rim_segments = 8``); 108 us before any of these changes.
-The peg-physics tests (funnel, rim, wedging depth against the closed form) hold for all three
-pegs; tests/plant/test_scenes.py.
+**Receptacle holes: octagons** (``SceneOptions``: ``receptacle_segments = 8`` boxes per
+straight-wall ring and ``receptacle_rim_segments = 8`` per mouth and bevel ring; the gearbox's
+seats, bores, holders and the peg racks keep ``ring_segments = 16``). Why: MuJoCo tests every box
+of the hole whose bounding box overlaps the peg's square one (~0.5-2 us a pair, touching or not);
+with 16-sided rings 12 boxes per ring pass, with the octagon 4 (its segment k faces 45 k degrees in
+the receptacle frame, i.e. the corners of the peg's box, whose frame has the receptacle's yaw).
+What the octagon changes: the smallest gap is still the clearance c (every face's apothem is the
+hole radius, 0.5 mm); the peg's axis can move c towards a face and c / cos(22.5 deg) = 0.54 mm
+towards a corner (16-gon: 0.51 mm); the largest gap of the opening around a centred peg, at a
+corner, is (r + c) / cos(22.5 deg) - r: 0.95, 1.20, 1.45 mm for the small, medium and large peg
+(16-gon: 0.61, 0.67, 0.73 mm); wall and bevel contact normals are one of 8 directions.
+The funnel is an octagon too, on purpose: a 16-sided funnel over octagonal walls (tried) overhangs
+the octagon's corners by (r + c)(1 / cos(22.5 deg) - 1) = 0.45-0.95 mm, and a peg pressed into a
+corner (0.541 mm off-axis, 0.041 mm under that edge) caught on it when pulled out: peak pull 96 N
+against the plain 16-gon cylinder's 27 N with the peg pressed ~29 N sideways, 275 against 55 N
+with ~69 N. With the octagonal funnel the lower edge is the wall and withdrawal is as with the
+16-gon cylinder (25 vs 27 N, 65 vs 55 N; tests/plant/test_scenes.py). Cost: the follower (16 seeds,
+no recommender) inserts in 11.1 s mean against 9.4 s with 16-gon holes and cylinder pegs (the
+hybrid: 10.3 s); per contact step on the benchmark's trajectory (benchmarks/plant.py,
+physics_us_per_step_contact, with the pegs below) 63 us against 16-gon 94, 12-gon 84, hybrid 77,
+and 108 us before any of these changes. The peg-physics tests (funnel, rim, wedging depth against
+the closed form) hold for all three pegs; tests/plant/test_scenes.py.
 
 **Insertion pegs** collide as a capsule shaft plus a cylinder foot (``SceneOptions.peg_collision
 = "capsule_foot"``, :func:`_add_peg_geoms`; a visual-only cylinder shows them). The foot (radius
@@ -77,7 +64,7 @@ lower than the plain cylinder; at 20 and 40 degrees within 0.3 mm), as may a peg
 a mouth. Saves the shaft-rim box pairs a deep peg's bounding box overlaps (octagon
 throughout: 72 -> 63 us per contact step). What is left per contact step: ~20 us dynamics,
 ~7-9 broadphase, ~8 peg-wall box pairs (4 shaft, 4 foot: the bottom edge needs the convex
-collider), the 16-sided funnel's pairs with the foot at the mouth, the pads and their 24
+collider), the funnel's pairs with the foot at the mouth, the pads and their 24
 solver rows (condim 6: with condim 4 the gearbox follower no longer seats its shaft), ~19 us
 in the constraint solver.
 
@@ -177,7 +164,7 @@ class SceneOptions:
     # octagon by default, see "Receptacle holes" in the module docstring (cost and max gap).
     receptacle_segments: int = 8
     # Boxes of the receptacle holes' mouth and bevel rings (the funnel): see the docstring.
-    receptacle_rim_segments: int = 16
+    receptacle_rim_segments: int = 8
     gear_disc_segments: int = 8  # boxes of a gear's disc (its bore is also the hub's 16-gon)
     fixture_wall: float = 0.012  # [m] largest ring wall of a fixture hole
     layout_margin: float = 0.012  # [m] least gap between part footprints when randomising

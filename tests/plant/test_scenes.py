@@ -447,26 +447,30 @@ def _pull_out_from_corner(task: InsertionTask, peg: str, push: float, options: S
     return off, opts.driver_stiffness * stretch, mouth[2] - scene.part_pose(peg)[2, 3]
 
 
-def test_peg_pulled_out_while_pressed_into_an_octagon_corner_catches_on_the_funnel_edge_and_comes_out() -> None:
-    """Withdrawal past the 16-gon funnel's lower edge (plant/scenes.py, "Receptacle holes"). A
-    capsule+foot peg pressed sideways towards an octagon corner sits c / cos(22.5 deg) = 0.541 mm
-    off-axis; the funnel face there is at r + c, so the foot's top edge overlaps its lower edge by
-    0.041 mm and catches on its 45-degree underside on the way out. The plain cylinder (its side
-    meets the funnel boxes too) is held c = 0.5 mm off-axis by that edge and does not catch.
-    Measured (peg_medium, 20 mm deep, 20 mm/s): ~9 N sideways, peak pull 39 N against 14 N for the
-    cylinder; ~29 N sideways, 96 N against 24 N. Both come out (the 45-degree face pushes the foot
-    back towards the axis): a transient force, not a lock."""
+def test_peg_pulled_out_while_pressed_into_an_octagon_corner_comes_out_as_from_the_16_gon() -> None:
+    """Withdrawal while pressed sideways into a corner (plant/scenes.py, "Receptacle holes"). The
+    capsule+foot peg sits c / cos(22.5 deg) = 0.541 mm off-axis in the octagon (the 16-gon holds a
+    cylinder at c = 0.5 mm). With the octagonal funnel the pull needed is the 16-gon cylinder's
+    (friction of the sideways press); a 16-sided funnel over the octagon overhangs its corners
+    and the foot catches on that edge (the reason the funnel is an octagon too). Measured
+    (peg_medium, 20 mm deep, 20 mm/s; ~29 / ~69 N sideways): octagon 24.8 / 64.6 N, 16-gon
+    cylinder 26.8 / 55.3 N, 16-sided funnel over the octagon 95.8 / 274.9 N."""
     task = InsertionTask.from_config()
     c = task.peg_clearance("peg_medium")
-    for push in (0.001, 0.002):  # driver 1 / 2 mm off-axis: ~9 / ~29 N against the wall (20 kN/m springs)
+    sixteen = S.SceneOptions(peg_collision="cylinder", receptacle_segments=16, receptacle_rim_segments=16)
+    hybrid = S.SceneOptions(receptacle_rim_segments=16)
+    for push in (0.002, 0.005):  # driver 2 / 5 mm off-axis: ~29 / ~69 N against the wall (20 kN/m springs)
         off, pull, end = _pull_out_from_corner(task, "peg_medium", push)
-        off_cyl, pull_cyl, end_cyl = _pull_out_from_corner(task, "peg_medium", push, S.SceneOptions(peg_collision="cylinder"))
-        # corner vs the funnel's edge; 5 um: contact penetration (measured 0.541 / 0.500-0.501 mm)
+        off16, pull16, end16 = _pull_out_from_corner(task, "peg_medium", push, sixteen)
+        _, pull_hybrid, _ = _pull_out_from_corner(task, "peg_medium", push, hybrid)
+        # corner of the octagon vs the 16-gon's; 5 um: contact penetration (measured 0.541 / 0.501)
         assert off == pytest.approx(c / math.cos(math.radians(22.5)), abs=5e-6)
-        assert off_cyl == pytest.approx(c, abs=5e-6)
-        assert end < 0.0 and end_cyl < 0.0  # both pulled out of the hole
-        # the catch: 2.8x / 4.1x the cylinder's peak pull (measured); bounded, not a lock
-        assert 2.0 * pull_cyl < pull < 6.0 * pull_cyl
+        assert off16 == pytest.approx(c, abs=5e-6)
+        assert end < 0.0 and end16 < 0.0  # both pulled out of the hole
+        # friction of the press either way (measured ratio 0.93 / 1.17): within 1.5x, no catch;
+        # the overhanging funnel needs 3.5-5x (measured), so this bound tells the two apart
+        assert pull < 1.5 * pull16
+        assert pull_hybrid > 2.5 * pull16
 
 
 def test_hole_mouths_are_bevelled_at_45_degrees() -> None:

@@ -379,6 +379,31 @@ if _numba is not None:
         return out
 
     @_njit
+    def _times_sparse_t_wide(left, m, nz, nn):  # pragma: no cover - compiled
+        """:func:`_times_sparse_t` with the rows of ``left`` as the innermost loop: every
+        entry is still 0.0 + the same products added in the same order (so the same bits),
+        but the entries' sums are independent, so the loop vectorises instead of waiting on
+        one floating-point addition after another."""
+        n = left.shape[0]
+        rows = m.shape[0]
+        lt = np.empty((left.shape[1], n))  # left^T: contiguous along left's rows
+        for i in range(n):
+            for k in range(left.shape[1]):
+                lt[k, i] = left[i, k]
+        out_t = np.zeros((rows, n))
+        for j in range(rows):
+            for t in range(nn[j]):
+                k = nz[j, t]
+                v = m[j, k]
+                for i in range(n):
+                    out_t[j, i] += lt[k, i] * v
+        out = np.empty((n, rows))
+        for i in range(n):
+            for j in range(rows):
+                out[i, j] = out_t[j, i]
+        return out
+
+    @_njit
     def _symmetrised(p):  # pragma: no cover - compiled
         """(p + p^T) / 2."""
         n = p.shape[0]
@@ -493,24 +518,33 @@ if _numba is not None:
             ikc[a, a] += 1.0
         k_nz, k_nn = _row_nonzeros(ikc)
         # Joseph form: (I - K C) P (I - K C)^T + K R K^T
-        post = _times_sparse_t(_sparse_times(ikc, k_nz, k_nn, cov), ikc, k_nz, k_nn)
+        post = _times_sparse_t_wide(_sparse_times(ikc, k_nz, k_nn, cov), ikc, k_nz, k_nn)
         gr = np.empty((nx, ny))  # K R
         for a in range(nx):
             for i in range(ny):
                 gr[a, i] = gain[a, i] * r[i]
+        # K R K^T: entry (a, b) is 0.0 + sum_i gr[a, i] K[b, i] in i order; b innermost (K^T's
+        # rows are wmat's first nx columns) so the sums run side by side: the same bits
+        acc_row = np.empty(nx)
         for a in range(nx):
             for b in range(nx):
-                acc2 = 0.0
-                for i in range(ny):
-                    acc2 += gr[a, i] * gain[b, i]
-                post[a, b] = post[a, b] + acc2
+                acc_row[b] = 0.0
+            for i in range(ny):
+                g = gr[a, i]
+                for b in range(nx):
+                    acc_row[b] += g * wmat[i, b]
+            for b in range(nx):
+                post[a, b] = post[a, b] + acc_row[b]
         cov_post = _symmetrised(post)
+        for a in range(nx):
+            acc_row[a] = 0.0
+        for i in range(ny):
+            inn = innov[i]
+            for a in range(nx):
+                acc_row[a] += wmat[i, a] * inn
         mean_post = np.empty(nx)
         for a in range(nx):
-            acc = 0.0
-            for i in range(ny):
-                acc += gain[a, i] * innov[i]
-            mean_post[a] = mean[a] + acc
+            mean_post[a] = mean[a] + acc_row[a]
         nis = 0.0
         logdet = 0.0
         for i in range(ny):
@@ -568,7 +602,7 @@ if _numba is not None:
             for i in range(nx):
                 a[i, j] = a_out[i + j * nx]
         a_nz, a_nn = _row_nonzeros(a)  # shift registers, axis blocks
-        p = _times_sparse_t(_sparse_times(a, a_nz, a_nn, cov), a, a_nz, a_nn)  # A P A^T + Q
+        p = _times_sparse_t_wide(_sparse_times(a, a_nz, a_nn, cov), a, a_nz, a_nn)  # A P A^T + Q
         for i in range(nx):
             for j in range(nx):
                 p[i, j] = p[i, j] + q[i, j]
@@ -580,16 +614,29 @@ if _numba is not None:
         return mean_prior, cov_prior, applied
 
     @_njit
-    def compiled_step(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, a_out, mean, cov, y, r_in, have_r, theta, phi,
-                      x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u, forward_theta,
-                      gain_factor, q, noise, noise_std, noise_fraction):  # pragma: no cover - compiled
+    def compiled_step_into(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, a_out, mean, cov, y, r_in, have_r, theta,
+                           phi, x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u,
+                           forward_theta, gain_factor, q, noise, noise_std, noise_fraction, mean_post, cov_post, innov, s,
+                           gain, u_cmd, mean_prior, cov_prior, applied):  # pragma: no cover - compiled
         """:func:`compiled_update_command` then :func:`compiled_predict` with the command itself
-        (no reaction delay), in one call. Returns (status, mean_post, cov_post, innovation, S,
-        K, nis, log_likelihood, u_cmd, alpha, mean_prior, cov_prior, u_applied)."""
-        status, mp, cp, innov, s, gain, nis, loglik, u, alpha = compiled_update_command(
+        (no reaction delay), in one call, writing the nine arrays (posterior mean and covariance,
+        innovation, S, K, the command, prior mean and covariance, the applied force) into the
+        caller's fresh ``mean_post`` ... ``applied`` (valid only when status is 0): boxing
+        arrays allocated inside a kernel costs ~1 us each on return, more than the copies.
+        Returns (status, nis, log_likelihood, alpha)."""
+        status, mp, cp, inn, ss, g, nis, loglik, u, alpha = compiled_update_command(
             addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, mean, cov, y, r_in, have_r, theta, phi, x_ref, u_ref,
             gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u, forward_theta, gain_factor)
         if status != 0:
-            return status, mp, cp, innov, s, gain, nis, loglik, u, alpha, mp, cp, u
-        m1, c1, applied = compiled_predict(addr, xb, ub, thb, f_out, a_out, mp, cp, u, theta, q, noise, noise_std, noise_fraction)
-        return status, mp, cp, innov, s, gain, nis, loglik, u, alpha, m1, c1, applied
+            return status, nis, loglik, alpha
+        m1, c1, app = compiled_predict(addr, xb, ub, thb, f_out, a_out, mp, cp, u, theta, q, noise, noise_std, noise_fraction)
+        mean_post[:] = mp
+        cov_post[:, :] = cp
+        innov[:] = inn
+        s[:, :] = ss
+        gain[:, :] = g
+        u_cmd[:] = u
+        mean_prior[:] = m1
+        cov_prior[:, :] = c1
+        applied[:] = app
+        return status, nis, loglik, alpha

@@ -145,6 +145,10 @@ class FollowerOperator:
         self.compiled = compiled
         self._rp = model.layout["robot_position"]
         self._no_forward = np.zeros((0, model.nu))
+        # the compiled law's scalars (frozen parameters and gains: converted once)
+        unc = gains.phases.uncertainty
+        self._law_scalars = (float(unc.kappa), float(unc.sigma_ref), bool(params.uncertainty_scaling), float(params.max_force))
+        self._noise_std, self._noise_fraction = float(params.motor_noise_std), float(params.motor_noise_fraction)
 
     def _prior_cov(self) -> np.ndarray:
         lay, p = self.model.layout, self.params
@@ -219,7 +223,7 @@ class FollowerOperator:
                       noise_var: np.ndarray | None) -> np.ndarray:
         """:meth:`act` through the compiled kernels of :mod:`~teleonudge.follower.ekf` (the same
         steps, in the same order, with the same random draws)."""
-        from .ekf import compiled_predict, compiled_step, compiled_update_command
+        from . import ekf
 
         b, F, p = self.belief, self.compiled, self.params
         th = np.array(theta, dtype=float)
@@ -232,22 +236,30 @@ class FollowerOperator:
         thc[4:] = target
         x_ref, u_ref, k = self._reference(phase, thc)
         have_r = noise_var is not None
-        unc = self.gains.phases.uncertainty
         r_arg = np.asarray(noise_var, dtype=float) if have_r else y
         forward_u, gain_factor = self.compiled_command_inputs(thc)
-        common = (float(unc.kappa), float(unc.sigma_ref), bool(p.uncertainty_scaling), float(p.max_force),
-                  np.ascontiguousarray(forward_u, dtype=float).reshape(-1, self.model.nu), thc, float(gain_factor))
+        if forward_u is not self._no_forward:
+            forward_u = np.ascontiguousarray(forward_u, dtype=float).reshape(-1, self.model.nu)
+        kappa, sigma_ref, scaling, max_force = self._law_scalars
+        out = F.out
         if not self.reaction_steps:
-            # one call: the motor noise is the next draw after the caller's, as in the numpy path
+            # one call: the motor noise is the next draw after the caller's, as in the numpy path;
+            # the kernel fills fresh arrays allocated here (cheaper than returning its own)
             noise = self.rng.standard_normal(self.model.nu)
-            (status, mean, cov, innov, s, gain, nis, loglik, u_cmd, alpha, mean_prior, cov_prior,
-             u_applied) = compiled_step(F.addresses, F.x, F.u, F.theta, F.phi, F.out[0], F.out[1], F.out[2], F.out[3], F.out[4],
-                                        b.mean, b.cov, y, r_arg, have_r, th, ph, x_ref, u_ref, k, self._rp.start, self._rp.stop,
-                                        *common, b.process_noise(), noise, float(p.motor_noise_std), float(p.motor_noise_fraction))
+            nx, ny, nu = self.model.nx, self.observation.ny, self.model.nu
+            empty = np.empty
+            mean, cov, innov, s, gain = empty(nx), empty((nx, nx)), empty(ny), empty((ny, ny)), empty((nx, ny))
+            u_cmd, mean_prior, cov_prior, u_applied = empty(nu), empty(nx), empty((nx, nx)), empty(nu)
+            status, nis, loglik, alpha = ekf.compiled_step_into(
+                F.addresses, F.x, F.u, F.theta, F.phi, out[0], out[1], out[2], out[3], out[4], b.mean, b.cov, y, r_arg,
+                have_r, th, ph, x_ref, u_ref, k, self._rp.start, self._rp.stop, kappa, sigma_ref, scaling, max_force,
+                forward_u, thc, float(gain_factor), b.process_noise(), noise, self._noise_std, self._noise_fraction,
+                mean, cov, innov, s, gain, u_cmd, mean_prior, cov_prior, u_applied)
         else:
-            status, mean, cov, innov, s, gain, nis, loglik, u_cmd, alpha = compiled_update_command(
-                F.addresses, F.x, F.u, F.theta, F.phi, F.out[0], F.out[1], F.out[2], F.out[3], b.mean, b.cov, y, r_arg,
-                have_r, th, ph, x_ref, u_ref, k, self._rp.start, self._rp.stop, *common)
+            status, mean, cov, innov, s, gain, nis, loglik, u_cmd, alpha = ekf.compiled_update_command(
+                F.addresses, F.x, F.u, F.theta, F.phi, out[0], out[1], out[2], out[3], b.mean, b.cov, y, r_arg,
+                have_r, th, ph, x_ref, u_ref, k, self._rp.start, self._rp.stop, kappa, sigma_ref, scaling, max_force,
+                forward_u, thc, float(gain_factor))
         if status == 1:
             bad = [self.observation.row_names()[i] for i in np.nonzero(~np.isfinite(y))[0]]
             raise ParameterError(f"observation has non-finite entries: {bad}")
@@ -263,9 +275,9 @@ class FollowerOperator:
             self._pending.append(u_cmd)
             u_exec = self._pending.popleft()
             noise = self.rng.standard_normal(u_exec.shape)
-            b.mean, b.cov, u_applied = compiled_predict(F.addresses, F.x, F.u, F.theta, F.out[3], F.out[4], mean, cov,
-                                                        np.asarray(u_exec, dtype=float), th, b.process_noise(), noise,
-                                                        float(p.motor_noise_std), float(p.motor_noise_fraction))
+            b.mean, b.cov, u_applied = ekf.compiled_predict(F.addresses, F.x, F.u, F.theta, out[3], out[4], mean, cov,
+                                                            np.asarray(u_exec, dtype=float), th, b.process_noise(), noise,
+                                                            self._noise_std, self._noise_fraction)
         b.mean_prior, b.cov_prior = b.mean, b.cov
         self.last_command = u_exec
         return u_applied

@@ -59,6 +59,7 @@ __all__ = [
     "ImpedanceOutput",
     "ImpedanceController",
     "impedance_law",
+    "impedance_law_factored",
     "pose_error_into",
     "interpolate_reference",
     "hinge_chain_terms",
@@ -467,7 +468,17 @@ def impedance_law(p, R, J, grav, q, qd, p_ref, R_ref, gains, q0, k_null, d_null,
     [s]. ``L`` (6, 6) receives the Cholesky factor of J J^T (reused by the caller).
     Outputs: ``tau_out`` (7,) the command [N m], ``F_out`` (6,) F_task, ``tau_null_out`` (7,)
     N tau_0. Returns a bit mask: 1 = singularity damping, 2 = rate limited, 4 = saturated."""
-    flags = jjt_factor(J, gains, L)
+    return impedance_law_factored(p, R, J, grav, q, qd, p_ref, R_ref, gains, q0, k_null, d_null, tau_limit, tau_prev, dt, L,
+                                  jjt_factor(J, gains, L), tau_out, F_out, tau_null_out)
+
+
+@njit
+def impedance_law_factored(p, R, J, grav, q, qd, p_ref, R_ref, gains, q0, k_null, d_null, tau_limit, tau_prev, dt, L,
+                           jjt_damped, tau_out, F_out, tau_null_out):  # pragma: no cover - compiled
+    """:func:`impedance_law` with ``L`` already the factor of this ``J`` (:func:`jjt_factor`,
+    ``jjt_damped`` its return value): a caller that factored J J^T for its own use (the wrench
+    estimate of the teleoperation tick) does not factor it twice."""
+    flags = jjt_damped
     e = np.empty(6)
     pose_error_into(p, R, p_ref, R_ref, gains[G_SE3] > 0.5, e)
     # twist J qd

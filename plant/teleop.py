@@ -40,7 +40,7 @@ from .arm_control import (
     ImpedanceGains,
     cholesky_solve6,
     hinge_chain_terms,
-    impedance_law,
+    impedance_law_factored,
     interpolate_reference,
     jjt_factor,
     matrix_from_quat,
@@ -81,6 +81,8 @@ R_COUPLING, R_CONTACT, R_GUIDANCE, R_INSERTION, R_RAW, R_TOTAL, R_WALL = range(7
 K_TICKS, K_SINGULAR, K_RATE, K_SATURATED, K_HRATE, K_HCLAMP, K_CLUTCH_EVENTS = range(7)
 # feedback line entries: TCP p (3) | q (4) | external wrench (6)
 N_FB = 13
+# teleop_tick's scratch: vectors (<= 8 values) and 3x3 matrices
+N_SV, N_SM = 18, 11
 # recorder (LoopRecorder.ints): ticks per row, tick of row 0, rows held, capacity, rows lost to a
 # full buffer, state codes written into the rows (global, avatar, haptic), grasped flag, head
 # command valid
@@ -121,7 +123,7 @@ _i_device_step = _inlined(device_step)
 _i_map_to_robot = _inlined(map_to_robot)
 _i_clamp_to_box = _inlined(clamp_to_box)
 _i_interpolate_reference = _inlined(interpolate_reference)
-_i_impedance_law = _inlined(impedance_law)
+_i_impedance_law_factored = _inlined(impedance_law_factored)
 
 
 @njit
@@ -129,21 +131,23 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
                 subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site,
                 arm_gains, q0, k_null, d_null, tau_limit, hap_gains, dev_params, R_WH,
                 ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw, wext, tare, ref, cmd, handle, hap,
-                cmd_line, fb_line, fb_delayed, counters, J, grav, L):  # pragma: no cover - compiled
+                cmd_line, fb_line, fb_delayed, counters, J, grav, L, sv, sm):  # pragma: no cover - compiled
     """One control tick (module docstring). Reads MuJoCo's position-stage arrays (call after
-    ``mj_step1``), writes the arm torques into ``ctrl``; everything else is loop state."""
+    ``mj_step1``), writes the arm torques into ``ctrl``; everything else is loop state.
+    ``sv`` (N_SV, 8) and ``sm`` (N_SM, 3, 3) are scratch for the tick's vectors and rotation
+    matrices (preallocated by the caller: ~30 heap allocations per tick saved)."""
     dt = ctl[C_DT]
     mode = int(ctl[C_MODE])
-    q = np.empty(7)
-    qd = np.empty(7)
-    tc = np.empty(7)
+    q = sv[0, :7]
+    qd = sv[1, :7]
+    tc = sv[2, :7]
     for i in range(7):
         q[i] = qpos[qadr[i]]
         qd[i] = qvel[vadr[i]]
         tc[i] = qfrc_constraint[vadr[i]]
         tau_ext[i] = tc[i]
-    p = np.empty(3)
-    R = np.empty((3, 3))
+    p = sv[3, :3]
+    R = sm[0]
     for i in range(3):
         p[i] = site_xpos[site, i]
         for j in range(3):
@@ -153,7 +157,7 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
     for c in range(7):
         grav[c] -= J[0, c] * ctl[C_PAYLOAD] + J[1, c] * ctl[C_PAYLOAD + 1] + J[2, c] * ctl[C_PAYLOAD + 2]
     # TCP state
-    qq = np.empty(4)
+    qq = sv[4, :4]
     _i_quat_from_matrix(R, qq)
     for i in range(3):
         ee[E_P + i] = p[i]
@@ -165,15 +169,16 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
             s += J[r, c] * qd[c]
         ee[E_TW + r] = s
     # external wrench estimate: F = (J J^T)^-1 J tau_ext, low-pass, tared
-    if _i_jjt_factor(J, arm_gains, L):
+    jjt_damped = _i_jjt_factor(J, arm_gains, L)  # the impedance law below reuses L (same J this tick)
+    if jjt_damped:
         counters[K_SINGULAR] += 1
-    Jt = np.empty(6)
+    Jt = sv[5, :6]
     for r in range(6):
         s = 0.0
         for c in range(7):
             s += J[r, c] * tc[c]
         Jt[r] = s
-    Fr = np.empty(6)
+    Fr = sv[6, :6]
     _i_cholesky_solve6(L, Jt, Fr)
     a = ctl[C_FILTER]
     for r in range(6):
@@ -195,33 +200,35 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
     v_h = handle[D_V:D_V + 3]
     q_h = handle[D_Q:D_Q + 4]
     w_h = handle[D_W:D_W + 3]
-    R_h = np.empty((3, 3))
+    R_h = sm[1]
     _i_matrix_from_quat(q_h, R_h)
-    R_h0 = np.empty((3, 3))
+    R_h0 = sm[2]
     _i_matrix_from_quat(mapping[M_QH0:M_QH0 + 4], R_h0)
-    R_r0 = np.empty((3, 3))
+    R_r0 = sm[3]
     _i_matrix_from_quat(mapping[M_QR0:M_QR0 + 4], R_r0)
     s_ws = ctl[C_SWS]
     if mode == 2 and ctl[C_CLUTCH] <= 0.5:
-        R_d = np.empty((3, 3))
+        R_d = sm[4]
         _i_matrix_from_quat(fb_delayed[3:7], R_d)
-        p_v = np.empty(3)
-        R_v = np.empty((3, 3))
+        p_v = sv[7, :3]
+        R_v = sm[5]
         _i_map_to_handle(fb_delayed[0:3], R_d, mapping[M_PH0:M_PH0 + 3], R_h0, mapping[M_PR0:M_PR0 + 3], R_r0, R_WH, s_ws, p_v, R_v)
         _i_coupling_wrench(p_h, R_h, v_h, w_h, p_v, R_v, ctl[C_SHAP], hap_gains, hap[R_COUPLING])
-        prev_fb = hap[R_CONTACT].copy()
+        prev_fb = sv[15, :6]
+        for i in range(6):
+            prev_fb[i] = hap[R_CONTACT, i]
         _i_contact_feedback_wrench(fb_delayed[7:13], R_WH, prev_fb, dt, hap_gains, hap[R_CONTACT])
         if ctl[C_TARGET_VALID] > 0.5:
-            R_t = np.empty((3, 3))
+            R_t = sm[6]
             _i_matrix_from_quat(ctl[C_TQ:C_TQ + 4], R_t)
-            p_t = np.empty(3)
-            R_th = np.empty((3, 3))
+            p_t = sv[8, :3]
+            R_th = sm[7]
             _i_map_to_handle(ctl[C_TP:C_TP + 3], R_t, mapping[M_PH0:M_PH0 + 3], R_h0, mapping[M_PR0:M_PR0 + 3], R_r0, R_WH, s_ws, p_t, R_th)
             _i_guidance_wrench(p_h, R_h, p_t, R_th, ctl[C_SG], hap_gains, hap[R_GUIDANCE])
         else:
             for i in range(6):
                 hap[R_GUIDANCE, i] = 0.0
-        axis = np.empty(3)
+        axis = sv[9, :3]
         for i in range(3):
             axis[i] = R_d[i, 2]
         _i_insertion_nudge_wrench(fb_delayed[7:13], R_WH, axis, ctl[C_GINS], hap_gains, hap[R_INSERTION])
@@ -231,14 +238,16 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
         for rrow in range(5):
             for i in range(6):
                 hap[rrow, i] = 0.0
-    prev_total = hap[R_TOTAL].copy()
+    prev_total = sv[16, :6]
+    for i in range(6):
+        prev_total[i] = hap[R_TOTAL, i]
     hflags = _i_limit_wrench(hap[R_RAW], prev_total, dt, hap_gains, hap[R_TOTAL])
     if hflags & 1:
         counters[K_HRATE] += 1
     if hflags & 2:
         counters[K_HCLAMP] += 1
     # the device (eq. 4.3)
-    wall = np.empty(6)
+    wall = sv[10, :6]
     _i_device_step(handle, hap[R_TOTAL], op, dev_params, 1 if mode == 1 else 0, grip, dt, wall)
     for i in range(6):
         hap[R_WALL, i] = wall[i]
@@ -256,12 +265,12 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
             _i_matrix_from_quat(mapping[M_QR0:M_QR0 + 4], R_r0)
             counters[K_CLUTCH_EVENTS] += 1
         if not clutch:
-            R_h = np.empty((3, 3))
+            R_h = sm[10]
             _i_matrix_from_quat(handle[D_Q:D_Q + 4], R_h)
-            pc = np.empty(3)
-            Rc = np.empty((3, 3))
+            pc = sv[11, :3]
+            Rc = sm[8]
             _i_map_to_robot(handle[D_P:D_P + 3], R_h, mapping[M_PH0:M_PH0 + 3], R_h0, mapping[M_PR0:M_PR0 + 3], R_r0, R_WH, s_ws, pc, Rc)
-            qc = np.empty(4)
+            qc = sv[12, :4]
             _i_quat_from_matrix(Rc, qc)
             # the safe workspace box: whatever the handle does, the command (and so the reference
             # that interpolates towards it, and the mapping re-anchored on it at a clutch release)
@@ -285,12 +294,15 @@ def teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor
         dc = cmd_line[cold]
         _i_interpolate_reference(ref[0:3], ref[3:7], dc[0:3], dc[3:7], ctl[C_LIN_STEP], ctl[C_ANG_STEP])
     # impedance law (eqs. 3.1-3.6)
-    R_ref = np.empty((3, 3))
+    R_ref = sm[9]
     _i_matrix_from_quat(ref[3:7], R_ref)
-    tau_prev = tau.copy()
-    F = np.empty(6)
-    tn = np.empty(7)
-    flags = _i_impedance_law(p, R, J, grav, q, qd, ref[0:3], R_ref, arm_gains, q0, k_null, d_null, tau_limit, tau_prev, dt, L, tau, F, tn)
+    tau_prev = sv[17, :7]
+    for i in range(7):
+        tau_prev[i] = tau[i]
+    F = sv[13, :6]
+    tn = sv[14, :7]
+    flags = _i_impedance_law_factored(p, R, J, grav, q, qd, ref[0:3], R_ref, arm_gains, q0, k_null, d_null, tau_limit,
+                                     tau_prev, dt, L, jjt_damped, tau, F, tn)
     if flags & 1:
         counters[K_SINGULAR] += 1
     if flags & 2:
@@ -409,6 +421,14 @@ def head_loop_step(qpos, ctrl, site_xpos, site_xmat, site, counters, dt, head_i,
     return True
 
 
+# the recording driver's per-tick kernels inlined into the fused loop: called as functions, their
+# array arguments cost reference counting at every tick (teleop_tick itself cannot be: numba's IR
+# inliner refuses its nested inlined laws)
+_i_record_rows = _inlined(record_rows)
+_i_head_loop_step = _inlined(head_loop_step)
+_i_accumulate_tick = _inlined(accumulate_tick)
+
+
 # --------------------------------------------------------------------------------------------
 # fused stepping through libmujoco
 # --------------------------------------------------------------------------------------------
@@ -473,36 +493,36 @@ if _LIB is not None and COMPILED:
     def _teleop_run(step1, step2, mp, dp, n, qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
                     subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site, arm_gains, q0, k_null, d_null,
                     tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw, wext,
-                    tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L):  # pragma: no cover
+                    tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L, sv, sm):  # pragma: no cover
         for _ in range(n):
             _call_mj(step1, mp, dp)
             teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
                         subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site, arm_gains, q0, k_null, d_null,
                         tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw,
-                        wext, tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L)
+                        wext, tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L, sv, sm)
             _call_mj(step2, mp, dp)
 
     @njit
     def _teleop_run_rec(step1, step2, mp, dp, n, qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
                         subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site, arm_gains, q0, k_null, d_null,
                         tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw, wext,
-                        tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L,
+                        tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L, sv, sm,
                         ints, arm_rows, hap_rows, head_rows, head_cmd, head_qadr, finger_qadr, acc,
                         head_i, head_act, cam, tool_offset, hp, hs, hout):  # pragma: no cover
         dt = ctl[C_DT]
         for _ in range(n):
-            if not head_loop_step(qpos, ctrl, site_xpos, site_xmat, site, counters, dt, head_i, head_qadr, head_act, cam,
+            if not _i_head_loop_step(qpos, ctrl, site_xpos, site_xmat, site, counters, dt, head_i, head_qadr, head_act, cam,
                                   tool_offset, hp, hs, hout, head_cmd, ints):
                 return False
-            record_rows(qpos, qvel, qadr, vadr, ctl, tau, tau_ext, ee, wext, ref, handle, hap, counters,
+            _i_record_rows(qpos, qvel, qadr, vadr, ctl, tau, tau_ext, ee, wext, ref, handle, hap, counters,
                         ints, arm_rows, hap_rows, head_rows, head_cmd, head_qadr, finger_qadr)
             _call_mj(step1, mp, dp)
             teleop_tick(qpos, qvel, qfrc_constraint, ctrl, site_xpos, site_xmat, xanchor, xaxis, subtree_com,
                         subtree_mass, gravity, qadr, vadr, act, jnt_ids, body_ids, site, arm_gains, q0, k_null, d_null,
                         tau_limit, hap_gains, dev_params, R_WH, ctl, mapping, op, grip, tau, tau_ext, ee, wext_raw,
-                        wext, tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L)
+                        wext, tare, ref, cmd, handle, hap, cmd_line, fb_line, fb_delayed, counters, J, grav, L, sv, sm)
             _call_mj(step2, mp, dp)
-            accumulate_tick(ctl, op, wext, dt, acc)
+            _i_accumulate_tick(ctl, op, wext, dt, acc)
         return True
 else:  # pragma: no cover
     _teleop_run = None
@@ -639,6 +659,8 @@ class TeleopCore:
         self.J = np.zeros((6, 7))
         self.grav = np.zeros(7)
         self.L = np.zeros((6, 6))
+        self._sv = np.zeros((N_SV, 8))  # teleop_tick's scratch
+        self._sm = np.zeros((N_SM, 3, 3))
         self._views = plant.loop_views()
         # the pan-tilt head, run by the loop at its own rate once attached (attach_head)
         self.head_i = np.zeros(2, dtype=np.int64)
@@ -785,7 +807,7 @@ class TeleopCore:
                 g.packed, g.q0, g.null_stiffness, g.null_damping, g.torque_limits, self.haptic.packed, self.dev_params,
                 self.R_WH, self.ctl, self.mapping, self.op, self.grip, self.tau, self.tau_ext, self.ee, self.wext_raw,
                 self.wext, self.tare, self.ref, self.cmd, self.handle, self.hap, self.cmd_line, self.fb_line,
-                self.fb_delayed, self.counters, self.J, self.grav, self.L)
+                self.fb_delayed, self.counters, self.J, self.grav, self.L, self._sv, self._sm)
 
     def attach_recorder(self, recorder: LoopRecorder | None) -> None:
         """Capture sensor-log rows inside the loop from now on (None: stop); row 0 is the

@@ -47,6 +47,16 @@ class UpdateResult:
     nis: float  # normalised innovation squared, innovation^T S^-1 innovation
     log_likelihood: float  # log N(y; h(x_prior), S)
 
+    @classmethod
+    def _of(cls, mean: np.ndarray, cov: np.ndarray, innovation: np.ndarray, innovation_cov: np.ndarray, gain: np.ndarray,
+            nis: float, log_likelihood: float) -> UpdateResult:
+        """The record built without the frozen dataclass's per-field ``object.__setattr__`` (the
+        compiled step's per-call path; no validation either way): the same fields."""
+        r = object.__new__(cls)
+        r.__dict__.update(mean=mean, cov=cov, innovation=innovation, innovation_cov=innovation_cov, gain=gain, nis=nis,
+                          log_likelihood=log_likelihood)
+        return r
+
 
 def ekf_predict(
     mean: np.ndarray,

@@ -19,6 +19,7 @@ from teleonudge.models.config import ParameterError, build, load_toml, require_n
 from teleonudge.models.observation import ObservationModel
 from teleonudge.models.teleop import TeleopModel
 
+from . import ekf as _ekf
 from .ekf import BeliefEKF, CompiledModelFunctions, UpdateResult
 from .lqg import GainSet, TaskPhases, design_model, phase_reference
 
@@ -223,8 +224,7 @@ class FollowerOperator:
                       noise_var: np.ndarray | None) -> np.ndarray:
         """:meth:`act` through the compiled kernels of :mod:`~teleonudge.follower.ekf` (the same
         steps, in the same order, with the same random draws)."""
-        from . import ekf
-
+        ekf = _ekf
         b, F, p = self.belief, self.compiled, self.params
         th = np.array(theta, dtype=float)
         ph = np.array(phi, dtype=float)
@@ -266,7 +266,7 @@ class FollowerOperator:
         if status == 2:
             raise ParameterError("innovation covariance S = C P C^T + R is not positive definite (check R)")
         b.mean_post, b.cov_post = mean, cov
-        b.last_update = UpdateResult(mean, cov, innov, s, gain, float(nis), float(loglik))
+        b.last_update = UpdateResult._of(mean, cov, innov, s, gain, float(nis), float(loglik))
         self.last_alpha = float(alpha)
         if not self.reaction_steps:
             u_exec = u_cmd

@@ -318,7 +318,7 @@ class FollowerDriver:
         self._retreat_targets: dict[str, np.ndarray] | None = None
         self._tol = {p.name: p.tolerance for p in phases.phases}
         k = min(self.model.n, 3)
-        self._offset = {p.name: np.array([float(v) for v in (*p.reference_offset, 0.0, 0.0, 0.0)[:k]]) for p in phases.phases}
+        self._offset = {p.name: [float(v) for v in (*p.reference_offset, 0.0, 0.0, 0.0)[:k]] for p in phases.phases}
         self._map_key: Any = None
         self._map_R: Any = None
         self._M = np.eye(3)
@@ -408,6 +408,10 @@ class FollowerDriver:
             from teleonudge.follower.ekf import CompiledModelFunctions
 
             self._functions = CompiledModelFunctions.create(self.model, self.obs_model) or False
+            if self._functions:
+                from teleonudge.follower.ekf import compiled_noise_var
+
+                self._noise_var_kernel = compiled_noise_var  # looked up once, not per act()
         return self._functions or None
 
     def reset(self, obs: OperatorObservation) -> None:
@@ -461,9 +465,12 @@ class FollowerDriver:
         (the ground truth's rule, in plain floats)."""
         tgt = targets[self.phases[phase].target] if isinstance(targets, dict) else targets
         off = self._offset[phase]
+        # Python floats, the values float(a[i]) gives, without indexing numpy scalars one by one
+        rm = robot_m.tolist() if isinstance(robot_m, np.ndarray) else [float(v) for v in robot_m]
+        tg = tgt.tolist() if isinstance(tgt, np.ndarray) else [float(v) for v in tgt]
         e2 = 0.0
-        for i in range(off.shape[0]):
-            e = float(robot_m[i]) - float(tgt[i]) - float(off[i])
+        for i in range(len(off)):
+            e = rm[i] - tg[i] - off[i]
             e2 += e * e
         tol = self._tol[phase] * margin
         return e2 <= tol * tol
@@ -570,9 +577,7 @@ class FollowerDriver:
         fo = self.follower
         F = fo.compiled
         if F is not None:
-            from teleonudge.follower.ekf import compiled_noise_var
-
-            r = compiled_noise_var(F.addresses, F.x, F.theta, F.phi, F.out[2], fo.belief.mean, th, phi)
+            r = self._noise_var_kernel(F.addresses, F.x, F.theta, F.phi, F.out[2], fo.belief.mean, th, phi)
             y = _noisy_observation(obs.handle_position, obs.handle_origin, obs.tool_seen, obs.tool_origin, self._frame(obs),
                                    self.p_BH, goal, obs.contact_wrench, obs.R_WH, self._P, self._rows_arr, self.lever, self.eps,
                                    r, self.rng.standard_normal(self.obs_model.ny))

@@ -176,8 +176,10 @@ class BeliefEKF:
         self._q: np.ndarray | None = None
 
     def process_noise(self) -> np.ndarray:
-        """Q at the current theta (cached while theta is unchanged)."""
-        key = self.theta.tobytes()
+        """Q at the current theta (cached while its assist entries are unchanged: Q is the
+        free-space plant's, which reads the assist parameters theta[:4] and not the target, so a
+        moving target — a new perception frame — does not cost a Van Loan expm)."""
+        key = self.theta[:4].tobytes()
         if self._q is None or key != self._q_theta:
             self._q = self.model.process_noise_cov(self.theta)
             self._q_theta = key

@@ -192,7 +192,13 @@ class FollowerOperator:
         if getattr(self, "_ref_key", None) != key:
             spec = self.gains.phases[phase]
             x_ref, u_ref = phase_reference(self._design, theta, spec, theta[4:])
-            self._ref = (x_ref, u_ref, self.gains.gain(phase, theta))
+            # K is the grid point nearest to the assist entries theta[:4] (GainSet.gain): looked
+            # up again only when they or the phase change, not at every new target
+            gain_key = (phase, theta[:4].tobytes())
+            if getattr(self, "_gain_key", None) != gain_key:
+                self._gain = self.gains.gain(phase, theta)
+                self._gain_key = gain_key
+            self._ref = (x_ref, u_ref, self._gain)
             self._ref_key = key
         return self._ref
 

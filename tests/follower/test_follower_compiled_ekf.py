@@ -9,6 +9,8 @@ orders and a Cholesky instead of an LU solve, nothing else; measured differences
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -93,3 +95,36 @@ def test_compiled_step_refuses_bad_observations():
         fast.act(y, theta, phi, phases.names[0], TARGET)
     with pytest.raises(ParameterError, match="entries"):
         fast.act(y[:-1], theta, phi, phases.names[0], TARGET)
+
+
+def test_process_noise_and_gain_caches_ignore_only_the_target():
+    """Q and K are cached per assist entries theta[:4] (a moving target does not recompute
+    them): that is exact only while neither reads the target. Q at two targets is the same
+    array bit for bit, and the cached Q / K after a target move equal fresh ones; a changed
+    assist parameter does recompute both."""
+    params = TeleopParams.from_config()
+    phases = TaskPhases.from_config("insertion")
+    gains = derive_gains(params, phases)
+    model = TeleopModel(params)
+    obs = ObservationModel(model)
+    theta = model.theta(AssistParams.base(), TARGET)
+    moved = theta.copy()
+    moved[4:] += np.array([0.07, -0.03, 0.11])
+    assert np.array_equal(model.process_noise_cov(theta), model.process_noise_cov(moved))
+    fo = FollowerOperator(model, obs, gains, OperatorParams(), np.random.default_rng(0), model.rest_state(theta), theta)
+    phase = phases.phases[0].name
+    fo.belief.theta = theta
+    q0 = fo.belief.process_noise()
+    _, _, k0 = fo._reference(phase, theta)
+    fo.belief.theta = moved
+    assert fo.belief.process_noise() is q0  # cached across the target move ...
+    assert np.array_equal(q0, model.process_noise_cov(moved))  # ... and right there
+    x_ref, u_ref, k1 = fo._reference(phase, moved)
+    assert k1 is k0 and np.array_equal(k1, gains.gain(phase, moved))
+    assert not np.array_equal(x_ref, fo._reference(phase, theta)[0])  # the reference itself follows the target
+    stiffer = model.theta(dataclasses.replace(AssistParams.base(), guidance_scale=1.7), TARGET)
+    assert not np.array_equal(stiffer[:4], theta[:4])
+    fo.belief.theta = stiffer
+    assert np.array_equal(fo.belief.process_noise(), model.process_noise_cov(stiffer))
+    assert not np.array_equal(fo.belief.process_noise(), q0)
+    assert np.array_equal(fo._reference(phase, stiffer)[2], gains.gain(phase, stiffer))

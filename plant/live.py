@@ -514,36 +514,46 @@ def freeze_startup_heap() -> int:
     return gc.get_freeze_count()
 
 
-#: OpenBLAS builds' thread-count setters (numpy's and scipy's wheels bundle their own copies)
+#: OpenBLAS builds' thread-count setters and getters (numpy's and scipy's wheels bundle their own copies)
 _OPENBLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
                      "openblas_set_num_threads")
+_OPENBLAS_GETTERS = ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads",
+                     "openblas_get_num_threads64_", "openblas_get_num_threads")
 
 
-def pin_numeric_threads() -> list[str]:
-    """Set every OpenBLAS loaded in this process to one thread (found in /proc/self/maps, set
-    through its own ``*_set_num_threads``); returns the libraries pinned. Why: an idle OpenBLAS
-    worker spin-waits after each call, and under the real-time process policy it held a core at
-    100 % and starved the other devices for a whole 100 ms round-robin quantum. The launcher also
-    exports OPENBLAS/OMP/MKL_NUM_THREADS=1; this covers devices started by hand."""
+def openblas_thread_controls() -> list[tuple[str, Any, Any]]:
+    """``(path, get, set)`` thread-count functions of every OpenBLAS loaded in this process
+    (found in /proc/self/maps; ``get`` None where the build has no getter); [] where there is
+    no /proc (not Linux)."""
     import ctypes
 
     try:
         with open("/proc/self/maps") as f:
             paths = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and ln.split()[-1].startswith("/")})
-    except OSError:  # not Linux: rely on the environment variables
+    except OSError:
         return []
-    pinned = []
+    out = []
     for path in paths:
         try:
             lib = ctypes.CDLL(path)
         except OSError:
             continue
-        for sym in _OPENBLAS_SETTERS:
-            setter = getattr(lib, sym, None)
-            if setter is not None:
-                setter(1)
-                pinned.append(path)
-                break
+        put = next((getattr(lib, n) for n in _OPENBLAS_SETTERS if hasattr(lib, n)), None)
+        if put is not None:
+            out.append((path, next((getattr(lib, n) for n in _OPENBLAS_GETTERS if hasattr(lib, n)), None), put))
+    return out
+
+
+def pin_numeric_threads() -> list[str]:
+    """Set every OpenBLAS loaded in this process to one thread (:func:`openblas_thread_controls`);
+    returns the libraries pinned (none off Linux: the environment variables then). Why: an idle
+    OpenBLAS worker spin-waits after each call, and under the real-time process policy it held a
+    core at 100 % and starved the other devices for a whole 100 ms round-robin quantum. The
+    launcher also exports OPENBLAS/OMP/MKL_NUM_THREADS=1; this covers devices started by hand."""
+    pinned = []
+    for path, _, put in openblas_thread_controls():
+        put(1)
+        pinned.append(path)
     return pinned
 
 

@@ -314,34 +314,6 @@ def _pin_numeric_threads() -> None:
         _PINNED = pin_numeric_threads()
 
 
-_OPENBLAS_GETTERS = ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads",
-                     "openblas_get_num_threads64_", "openblas_get_num_threads")
-
-
-def _openblas_controls() -> list[tuple[Any, Any]]:
-    """(get, set) thread-count functions of every OpenBLAS loaded in this process (Linux)."""
-    import ctypes
-
-    from teleonudge.plant.live import _OPENBLAS_SETTERS
-
-    try:
-        with open("/proc/self/maps") as f:
-            paths = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and ln.split()[-1].startswith("/")})
-    except OSError:
-        return []
-    out = []
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        get = next((getattr(lib, n) for n in _OPENBLAS_GETTERS if hasattr(lib, n)), None)
-        put = next((getattr(lib, n) for n in _OPENBLAS_SETTERS if hasattr(lib, n)), None)
-        if get is not None and put is not None:
-            out.append((get, put))
-    return out
-
-
 @contextlib.contextmanager
 def one_numeric_thread():
     """A context in which every loaded BLAS / OpenMP pool of this process runs one thread,
@@ -360,7 +332,9 @@ def one_numeric_thread():
         with threadpool_limits(limits=1):
             yield "threadpoolctl"
         return
-    controls = _openblas_controls()
+    from teleonudge.plant.live import openblas_thread_controls
+
+    controls = [(get, put) for _, get, put in openblas_thread_controls() if get is not None]
     saved = [int(get()) for get, _ in controls]
     for _, put in controls:
         put(1)

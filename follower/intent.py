@@ -230,6 +230,20 @@ if _numba is not None:  # pragma: no cover - compiled
     def _np_sum(a):  # == a.sum() for a contiguous 1-D float64 array
         return 0.0 + _pairwise_sum(a, 0, a.shape[0])
 
+    @_jit(error_model="numpy", inline="always")
+    def _normalised_exp(src, dst, k):
+        """dst[:k] = exp(src - max src) / its sum (numpy's order: first maximum, pairwise sum);
+        ``dst`` may be ``src``."""
+        mx = src[0]
+        for i in range(1, k):
+            if src[i] > mx:
+                mx = src[i]
+        for i in range(k):
+            dst[i] = math.exp(src[i] - mx)
+        total = _np_sum(dst)
+        for i in range(k):
+            dst[i] = dst[i] / total
+
     @_njit
     def _intent_kernel(rel, cos_raw, align, distance_scale, gain, near2, predicted, loglik, lik, post, tmp):
         """loglik, normalised likelihood, posterior (eq. 4.21) and (MAP index, entropy);
@@ -253,26 +267,10 @@ if _numba is not None:  # pragma: no cover - compiled
                 d2 = d * d
                 val = val + (gain * (d2 / (d2 + near2))) * c  # out + (kappa g_speed) * g_near * cos
             loglik[i] = val
-        mx = loglik[0]
-        for i in range(1, k):
-            if loglik[i] > mx:
-                mx = loglik[i]
-        for i in range(k):
-            lik[i] = math.exp(loglik[i] - mx)
-        total = _np_sum(lik)
-        for i in range(k):
-            lik[i] = lik[i] / total
+        _normalised_exp(loglik, lik, k)
         for i in range(k):
             post[i] = math.log(predicted[i]) + loglik[i]
-        mx = post[0]
-        for i in range(1, k):
-            if post[i] > mx:
-                mx = post[i]
-        for i in range(k):
-            post[i] = math.exp(post[i] - mx)
-        total = _np_sum(post)
-        for i in range(k):
-            post[i] = post[i] / total
+        _normalised_exp(post, post, k)
         best = 0
         m = 0
         for i in range(k):

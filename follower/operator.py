@@ -231,7 +231,7 @@ class FollowerOperator:
         """:meth:`act` through the compiled kernels of :mod:`~teleonudge.follower.ekf` (the same
         steps, in the same order, with the same random draws)."""
         ekf = _ekf
-        b, F, p = self.belief, self.compiled, self.params
+        b, F = self.belief, self.compiled
         th = np.array(theta, dtype=float)
         ph = np.array(phi, dtype=float)
         b.theta, b.phi = th, ph

@@ -25,19 +25,11 @@ from fractions import Fraction
 
 import numpy as np
 
-from ._jit import COMPILED, keyed_on_sources, njit
+from ._jit import COMPILED, njit
 
-try:  # pragma: no cover - environment-dependent
-    import numba as _numba
-
-    # the per-value helpers inlined into the block loop at the IR level: as calls, each passed
-    # its array arguments with reference-count updates — 20 % of the block's time
-    def _inline(fn):  # type: ignore[no-untyped-def]
-        if not COMPILED:
-            return njit(fn)
-        return keyed_on_sources(_numba.njit(cache=True, nogil=True, inline="always")(fn))
-except ImportError:  # pragma: no cover
-    _inline = njit
+# the per-value helpers inlined into the block loop at the IR level: as calls, each passed its
+# array arguments with reference-count updates — 20 % of the block's time
+_inline = njit(inline="always")
 
 __all__ = ["format_rows", "COMPILED", "MAX_PRECISION", "self_check"]
 

@@ -103,7 +103,7 @@ def _inlined(fn: Any) -> Any:
     same numbers. Without numba: the plain function."""
     if not COMPILED:  # pragma: no cover
         return fn
-    import numba
+    from teleonudge.models.jit import numba
 
     return numba.njit(inline="always", nogil=True)(fn.py_func)
 

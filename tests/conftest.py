@@ -67,3 +67,25 @@ def teleonudge_cmd() -> list[str]:
     module entry point if the script is missing)."""
     script = Path(sys.executable).with_name("teleonudge")
     return [str(script)] if script.exists() else [sys.executable, "-m", "teleonudge.studies.cli"]
+
+
+@pytest.fixture(scope="session")
+def compiled_follower_world():
+    """The follower's insertion model set with its compiled EKF functions, for the tests that
+    hold the compiled follower to the numpy one: ``(params, phases, gains, model, obs,
+    functions)``; skipped where numba or a C compiler is unavailable."""
+    from teleonudge.follower.ekf import CompiledModelFunctions
+    from teleonudge.follower.lqg import TaskPhases, derive_gains
+    from teleonudge.models.observation import ObservationModel
+    from teleonudge.models.params import TeleopParams
+    from teleonudge.models.teleop import TeleopModel
+
+    params = TeleopParams.from_config()
+    phases = TaskPhases.from_config("insertion")
+    gains = derive_gains(params, phases)
+    model = TeleopModel(params)
+    obs = ObservationModel(model)
+    functions = CompiledModelFunctions.create(model, obs)
+    if functions is None:
+        pytest.skip("numba or a C compiler is unavailable: no compiled path to compare")
+    return params, phases, gains, model, obs, functions

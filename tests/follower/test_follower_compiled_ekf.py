@@ -14,7 +14,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from teleonudge.follower.ekf import CompiledModelFunctions
 from teleonudge.follower.lqg import TaskPhases, derive_gains
 from teleonudge.follower.operator import FollowerOperator, GroundTruthPhases, OperatorParams
 from teleonudge.models.config import ParameterError
@@ -27,18 +26,6 @@ from teleonudge.models.world import ModelWorld
 TARGET = np.array([0.55, 0.05, 0.20])
 
 
-def _setup(operator: OperatorParams):
-    params = TeleopParams.from_config()
-    phases = TaskPhases.from_config("insertion")
-    gains = derive_gains(params, phases)
-    model = TeleopModel(params)
-    obs = ObservationModel(model)
-    functions = CompiledModelFunctions.create(model, obs)
-    if functions is None:
-        pytest.skip("numba or a C compiler is unavailable: no compiled path to compare")
-    return params, phases, gains, model, obs, functions
-
-
 def _pair(model, obs, gains, operator, functions, seed, phi, theta):
     x0 = model.rest_state(theta)
     plain = FollowerOperator(model, obs, gains, operator, np.random.default_rng(seed), x0, theta, phi)
@@ -48,8 +35,8 @@ def _pair(model, obs, gains, operator, functions, seed, phi, theta):
 
 @pytest.mark.parametrize("operator", [OperatorParams(), OperatorParams(reaction_delay=0.02, uncertainty_scaling=False)],
                          ids=["no-delay", "delay-unscaled"])
-def test_compiled_step_equals_reference(operator):
-    params, phases, gains, model, obs, functions = _setup(operator)
+def test_compiled_step_equals_reference(operator, compiled_follower_world):
+    params, phases, gains, model, obs, functions = compiled_follower_world
     truth = GroundTruthPhases(phases, model)
     theta = model.theta(AssistParams.base(), TARGET)
     phi = obs.phi((Cue.distance, Cue.force_warning))  # cue rows with their shown variances
@@ -84,8 +71,8 @@ def test_compiled_step_equals_reference(operator):
     assert fast.rng.standard_normal() == plain.rng.standard_normal()
 
 
-def test_compiled_step_refuses_bad_observations():
-    params, phases, gains, model, obs, functions = _setup(OperatorParams())
+def test_compiled_step_refuses_bad_observations(compiled_follower_world):
+    params, phases, gains, model, obs, functions = compiled_follower_world
     theta = model.theta(AssistParams.base(), TARGET)
     phi = obs.phi(())
     _, fast = _pair(model, obs, gains, OperatorParams(), functions, 0, phi, theta)

@@ -323,9 +323,12 @@ def test_receptacle_holes_are_octagons_with_the_stated_corner_gap() -> None:
             gid = m.geom(f"receptacle_hole{i}_seg{k}").id
             normal = d.geom_xmat[gid].reshape(3, 3)[:2, 0]
             assert math.atan2(normal[1], normal[0]) % (2 * math.pi) == pytest.approx(2 * math.pi * k / n % (2 * math.pi), abs=1e-12)
-            lines.append((normal, task.hole_radius(p.name)))
+            # the inner face's distance from the hole axis, measured from the box (centre, half-size)
+            inner = float(np.dot(d.geom_xpos[gid][:2] - axis[:2], normal)) - m.geom_size[gid][0]
+            assert inner == pytest.approx(task.hole_radius(p.name), abs=1e-12)
+            lines.append((normal, inner))
         (n0, a0), (n1, a1) = lines[0], lines[1]
-        corner = np.linalg.solve(np.array([n0, n1]), [a0, a1])  # where faces 0 and 1 meet
+        corner = np.linalg.solve(np.array([n0, n1]), [a0, a1])  # where faces 0 and 1 meet (axis frame)
         assert np.linalg.norm(corner) == pytest.approx(task.hole_radius(p.name) / math.cos(math.pi / n), abs=1e-12)
 
 

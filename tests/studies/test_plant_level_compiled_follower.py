@@ -23,12 +23,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from teleonudge.follower.ekf import CompiledModelFunctions
-from teleonudge.follower.lqg import TaskPhases, derive_gains
 from teleonudge.follower.operator import FollowerOperator, GroundTruthPhases, OperatorParams
-from teleonudge.models.observation import ObservationModel
-from teleonudge.models.params import TeleopParams
-from teleonudge.models.teleop import TeleopModel
 from teleonudge.models.vocabulary import AssistParams, Cue
 from teleonudge.models.world import ModelWorld
 from teleonudge.studies.trial import _Follower
@@ -36,17 +31,9 @@ from teleonudge.studies.trial import _Follower
 TOL = 1e-12  # relative; see the module docstring
 
 
-@pytest.fixture(scope="module")
-def setup():
-    params = TeleopParams.from_config()
-    phases = TaskPhases.from_config("insertion")
-    gains = derive_gains(params, phases)
-    model = TeleopModel(params)
-    obs = ObservationModel(model)
-    functions = CompiledModelFunctions.create(model, obs)
-    if functions is None:
-        pytest.skip("numba or a C compiler is unavailable: no compiled path to compare")
-    return params, phases, gains, model, obs, functions
+@pytest.fixture
+def setup(compiled_follower_world):
+    return compiled_follower_world
 
 
 def _random_state(model, theta, rng):

@@ -524,9 +524,97 @@ if _LIB is not None and COMPILED:
             _call_mj(step2, mp, dp)
             _i_accumulate_tick(ctl, op, wext, dt, acc)
         return True
+
+    from teleonudge.models.jit import numba
+
+    def _pointer_intrinsic(dtype: Any) -> Any:
+        @_intrinsic
+        def as_pointer(typingctx, addr):  # type: ignore[no-untyped-def]
+            """An int64 address as a typed data pointer (for numba.carray)."""
+            ptr = _types.CPointer(dtype)
+            sig = ptr(_types.int64)
+
+            def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+                return builder.inttoptr(args[0], context.get_value_type(ptr))
+
+            return sig, codegen
+
+        return as_pointer
+
+    _f64_at = _pointer_intrinsic(_types.float64)
+    _i64_at = _pointer_intrinsic(_types.int64)
+
+    @njit(inline="always")
+    def _f1(tab, k):  # pragma: no cover - compiled
+        return numba.carray(_f64_at(tab[k, 0]), (tab[k, 1],))
+
+    @njit(inline="always")
+    def _f2(tab, k):  # pragma: no cover - compiled
+        return numba.carray(_f64_at(tab[k, 0]), (tab[k, 1], tab[k, 2]))
+
+    @njit(inline="always")
+    def _f3(tab, k):  # pragma: no cover - compiled
+        return numba.carray(_f64_at(tab[k, 0]), (tab[k, 1], tab[k, 2], tab[k, 3]))
+
+    @njit(inline="always")
+    def _i1(tab, k):  # pragma: no cover - compiled
+        return numba.carray(_i64_at(tab[k, 0]), (tab[k, 1],))
+
+    @njit
+    def _teleop_run_table(step1, step2, mp, dp, n, tab, site, tool_offset):  # pragma: no cover - compiled
+        """:func:`_teleop_run_rec` with its 61 arrays given as one table (row k: address, shape)
+        of :data:`_TABLE_KINDS` order: a Python call unboxes each array argument (~90 ns each,
+        ~6 us per call with 61 of them); the table is one argument. The arrays are the caller's
+        (TeleopCore keeps them alive and never moves them while the table is in use)."""
+        return _teleop_run_rec(
+            step1, step2, mp, dp, n,
+            _f1(tab, 0), _f1(tab, 1), _f1(tab, 2), _f1(tab, 3), _f2(tab, 4), _f2(tab, 5), _f2(tab, 6), _f2(tab, 7),
+            _f2(tab, 8), _f1(tab, 9), _f1(tab, 10),
+            _i1(tab, 11), _i1(tab, 12), _i1(tab, 13), _i1(tab, 14), _i1(tab, 15), site,
+            _f1(tab, 16), _f1(tab, 17), _f1(tab, 18), _f1(tab, 19), _f1(tab, 20), _f1(tab, 21), _f1(tab, 22),
+            _f2(tab, 23), _f1(tab, 24), _f1(tab, 25), _f1(tab, 26), _f1(tab, 27), _f1(tab, 28), _f1(tab, 29),
+            _f1(tab, 30), _f1(tab, 31), _f1(tab, 32), _f1(tab, 33), _f1(tab, 34), _f1(tab, 35), _f1(tab, 36),
+            _f2(tab, 37), _f2(tab, 38), _f2(tab, 39), _f1(tab, 40), _i1(tab, 41), _f2(tab, 42), _f1(tab, 43),
+            _f2(tab, 44), _f2(tab, 45), _f3(tab, 46),
+            _i1(tab, 47), _f2(tab, 48), _f2(tab, 49), _f2(tab, 50), _f1(tab, 51), _i1(tab, 52), _i1(tab, 53),
+            _f1(tab, 54),
+            _i1(tab, 55), _i1(tab, 56), _f1(tab, 57), tool_offset, _f1(tab, 58), _f1(tab, 59), _f1(tab, 60))
 else:  # pragma: no cover
     _teleop_run = None
     _teleop_run_rec = None
+    _teleop_run_table = None
+
+
+#: the arrays of :func:`_teleop_run_rec`'s arguments in order (its scalars ``site`` and
+#: ``tool_offset`` left out): dtype and number of dimensions, checked when the table is built
+_TABLE_KINDS = ("f1", "f1", "f1", "f1", "f2", "f2", "f2", "f2", "f2", "f1", "f1",  # MuJoCo views
+                "i1", "i1", "i1", "i1", "i1",  # qadr, vadr, act, jnt_ids, body_ids
+                "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f2",  # gains, device, R_WH
+                "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f1",  # ctl .. handle
+                "f2", "f2", "f2", "f1", "i1", "f2", "f1", "f2", "f2", "f3",  # hap .. sm
+                "i1", "f2", "f2", "f2", "f1", "i1", "i1", "f1",  # recorder
+                "i1", "i1", "f1", "f1", "f1", "f1")  # head
+
+
+def _pack_fused_args(args: tuple) -> tuple:
+    """(args, table, site, tool_offset) for :func:`_teleop_run_table` from the argument tuple of
+    :func:`_teleop_run_rec` (after ``n``): ``args`` keeps every array alive as long as the table
+    is used; each array must be C-contiguous with the dtype and rank :data:`_TABLE_KINDS` says
+    (a mismatch would be read as the wrong memory, so it is refused here)."""
+    site, tool_offset = args[16], args[59]
+    if not (isinstance(site, (int, np.integer)) and isinstance(tool_offset, (float, np.floating))):
+        raise RuntimeError(f"fused loop table: site {site!r} / tool_offset {tool_offset!r} are not the int / float scalars expected")
+    arrays = args[:16] + args[17:59] + args[60:]
+    if len(arrays) != len(_TABLE_KINDS):
+        raise RuntimeError(f"fused loop table: {len(arrays)} arrays, expected {len(_TABLE_KINDS)}")
+    tab = np.zeros((len(arrays), 4), dtype=np.int64)
+    for k, (a, kind) in enumerate(zip(arrays, _TABLE_KINDS)):
+        want = np.float64 if kind[0] == "f" else np.int64
+        if not (isinstance(a, np.ndarray) and a.dtype == want and a.ndim == int(kind[1]) and a.flags.c_contiguous):
+            raise RuntimeError(f"fused loop table: argument {k} is not a C-contiguous {want.__name__} array of rank {kind[1]}")
+        tab[k, 0] = a.ctypes.data
+        tab[k, 1:1 + a.ndim] = a.shape
+    return args, tab, int(site), float(tool_offset)
 
 
 def teleop_run(*args: Any) -> None:
@@ -675,6 +763,10 @@ class TeleopCore:
         # without a recorder the loop still runs the recording driver (accumulators only), so a
         # process loads one fused function (compiling it costs seconds; it is cached on disk)
         self._idle_recorder: LoopRecorder | None = None
+        #: the fused loop's argument tuple (68 objects: building it cost ~3 us per call), built
+        #: at the first advance and again after attach_head / attach_recorder, the only places
+        #: that rebind an array or value in it (every other change is in place)
+        self._fused_args: tuple | None = None
 
     # -- setup ------------------------------------------------------------------------------
     def hold_current_pose(self) -> None:
@@ -769,6 +861,7 @@ class TeleopCore:
         self.head_cam = cam_xpos
         self.head_tool_offset = float(tool_offset)
         self.head_state = new_state()
+        self._fused_args = None
 
     def head_step(self) -> None:
         """The head step of the current tick now, if it is a head tick (once per tick: the loop
@@ -815,6 +908,7 @@ class TeleopCore:
         if recorder is not None:
             recorder.ints[RI_ORIGIN] = self.counters[K_TICKS]
         self.recorder = recorder
+        self._fused_args = None
 
     def _rec_args(self, r: LoopRecorder) -> tuple:
         return (r.ints, r.arm, r.haptic, r.head, r.head_cmd, r.head_qadr, r.finger_qadr)
@@ -825,11 +919,15 @@ class TeleopCore:
             return
         rec = self.recorder
         if self.fused:
-            if rec is None:
-                rec = self._recorder_or_idle()
+            packed = self._fused_args
+            if packed is None:
+                if rec is None:
+                    rec = self._recorder_or_idle()
+                packed = self._fused_args = _pack_fused_args(
+                    (*self._args(), *self._rec_args(rec), rec.acc, *self._head_args()))
             v = self._views
-            if not _teleop_run_rec(_ADDR_STEP1, _ADDR_STEP2, v.model_address, v.data_address, int(n), *self._args(), *self._rec_args(rec), rec.acc,
-                                   *self._head_args()):
+            if not _teleop_run_table(_ADDR_STEP1, _ADDR_STEP2, v.model_address, v.data_address, int(n), packed[1], packed[2],
+                                     packed[3]):
                 self._head_fault()
         else:
             args = self._args()

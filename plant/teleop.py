@@ -767,6 +767,11 @@ class TeleopCore:
         #: at the first advance and again after attach_head / attach_recorder, the only places
         #: that rebind an array or value in it (every other change is in place)
         self._fused_args: tuple | None = None
+        if self.fused:
+            # load the compiled loop now (from the disk cache: ~50 ms; compiled on a cold
+            # cache), not at the first advance, where it would stall a running trial (in a
+            # live plant: miss the 1 kHz deadlines) — a call of zero ticks changes nothing
+            self.advance_fused(0)
 
     # -- setup ------------------------------------------------------------------------------
     def hold_current_pose(self) -> None:
@@ -913,45 +918,46 @@ class TeleopCore:
     def _rec_args(self, r: LoopRecorder) -> tuple:
         return (r.ints, r.arm, r.haptic, r.head, r.head_cmd, r.head_qadr, r.finger_qadr)
 
+    def advance_fused(self, n: int) -> None:
+        """``n`` >= 0 ticks of the fused loop (:meth:`advance` when ``fused``)."""
+        packed = self._fused_args
+        if packed is None:
+            rec = self.recorder if self.recorder is not None else self._recorder_or_idle()
+            packed = self._fused_args = _pack_fused_args((*self._args(), *self._rec_args(rec), rec.acc, *self._head_args()))
+        v = self._views
+        if not _teleop_run_table(_ADDR_STEP1, _ADDR_STEP2, v.model_address, v.data_address, int(n), packed[1], packed[2], packed[3]):
+            self._head_fault()
+
     def advance(self, n: int) -> None:
         """``n`` control ticks of loop + physics (and the recorder's rows, if attached)."""
         if n <= 0:
             return
         rec = self.recorder
         if self.fused:
-            packed = self._fused_args
-            if packed is None:
-                if rec is None:
-                    rec = self._recorder_or_idle()
-                packed = self._fused_args = _pack_fused_args(
-                    (*self._args(), *self._rec_args(rec), rec.acc, *self._head_args()))
-            v = self._views
-            if not _teleop_run_table(_ADDR_STEP1, _ADDR_STEP2, v.model_address, v.data_address, int(n), packed[1], packed[2],
-                                     packed[3]):
-                self._head_fault()
+            self.advance_fused(n)
+            return
+        args = self._args()
+        step1, step2 = self.plant.step1, self.plant.step2
+        v = self._views
+        hrec = rec if rec is not None else self._recorder_or_idle()
+        hargs = (v.qpos, v.ctrl, v.site_xpos, v.site_xmat, v.site, self.counters, float(self.ctl[C_DT]), self.head_i,
+                 self.head_qadr, *self._head_args()[1:], hrec.head_cmd, hrec.ints)
+        if rec is None:
+            for _ in range(n):
+                if not head_loop_step(*hargs):
+                    self._head_fault()
+                step1()
+                teleop_tick(*args)
+                step2()
         else:
-            args = self._args()
-            step1, step2 = self.plant.step1, self.plant.step2
-            v = self._views
-            hrec = rec if rec is not None else self._recorder_or_idle()
-            hargs = (v.qpos, v.ctrl, v.site_xpos, v.site_xmat, v.site, self.counters, float(self.ctl[C_DT]), self.head_i,
-                     self.head_qadr, *self._head_args()[1:], hrec.head_cmd, hrec.ints)
-            if rec is None:
-                for _ in range(n):
-                    if not head_loop_step(*hargs):
-                        self._head_fault()
-                    step1()
-                    teleop_tick(*args)
-                    step2()
-            else:
-                rargs = (v.qpos, v.qvel, v.qadr, v.vadr, self.ctl, self.tau, self.tau_ext, self.ee, self.wext, self.ref,
-                         self.handle, self.hap, self.counters, *self._rec_args(rec))
-                dt = float(self.ctl[C_DT])
-                for _ in range(n):
-                    if not head_loop_step(*hargs):
-                        self._head_fault()
-                    record_rows(*rargs)
-                    step1()
-                    teleop_tick(*args)
-                    step2()
-                    accumulate_tick(self.ctl, self.op, self.wext, dt, rec.acc)
+            rargs = (v.qpos, v.qvel, v.qadr, v.vadr, self.ctl, self.tau, self.tau_ext, self.ee, self.wext, self.ref,
+                     self.handle, self.hap, self.counters, *self._rec_args(rec))
+            dt = float(self.ctl[C_DT])
+            for _ in range(n):
+                if not head_loop_step(*hargs):
+                    self._head_fault()
+                record_rows(*rargs)
+                step1()
+                teleop_tick(*args)
+                step2()
+                accumulate_tick(self.ctl, self.op, self.wext, dt, rec.acc)

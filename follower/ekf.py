@@ -440,7 +440,7 @@ if _numba is not None:
     @_njit
     def compiled_update_command(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, mean, cov, y, r_in, have_r, theta,
                                 phi, x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u,
-                                forward_theta, gain_factor):  # pragma: no cover
+                                forward_theta, gain_factor, y_noise):  # pragma: no cover
         """:func:`ekf_update` (Joseph form) with R, h, C from the compiled functions at ``mean``,
         then FollowerOperator.command on the posterior — or, with a forward model, on the
         posterior mean predicted through the inputs ``forward_u`` (m, nu), oldest first, by the
@@ -449,12 +449,18 @@ if _numba is not None:
         ``gain_factor`` g != 1 the clipped command u becomes clip(u_ref + g (u - u_ref)).
         Returns (status, mean_post, cov_post, innovation, S, K, nis, log_likelihood, u_cmd,
         alpha); status 1 = y not finite, 2 = S not positive definite (nothing else is valid
-        then). Leaves theta (or forward_theta) in the theta buffer."""
+        then). Leaves theta (or forward_theta) in the theta buffer.
+
+        ``y_noise`` (ny,) standard normal draws: the observation is ``y + sqrt(r) y_noise``
+        (perception noise at the R used for the update: ``r_in`` or R at ``mean``); 0 entries:
+        ``y`` itself."""
         nx = mean.shape[0]
         ny = y.shape[0]
-        for i in range(ny):
-            if not np.isfinite(y[i]):
-                return 1, mean, cov, y, cov, cov, 0.0, 0.0, u_ref, 1.0
+        perceive = y_noise.shape[0] > 0
+        if not perceive:
+            for i in range(ny):
+                if not np.isfinite(y[i]):
+                    return 1, mean, cov, y, cov, cov, 0.0, 0.0, u_ref, 1.0
         for i in range(nx):
             xb[i] = mean[i]
         for i in range(theta.shape[0]):
@@ -466,6 +472,14 @@ if _numba is not None:
         else:
             _eval_fn(addr, 2)
             r = r_out.copy()
+        yv = y
+        if perceive:
+            yv = np.empty(ny)
+            for i in range(ny):
+                yv[i] = y[i] + math.sqrt(r[i]) * y_noise[i]
+            for i in range(ny):
+                if not np.isfinite(yv[i]):
+                    return 1, mean, cov, y, cov, cov, 0.0, 0.0, u_ref, 1.0
         _eval_fn(addr, 0)
         _eval_fn(addr, 1)
         c = np.empty((ny, nx))
@@ -474,7 +488,7 @@ if _numba is not None:
                 c[i, j] = c_out[i + j * ny]
         innov = np.empty(ny)
         for i in range(ny):
-            innov[i] = y[i] - h_out[i]
+            innov[i] = yv[i] - h_out[i]
         c_nz, c_nn = _row_nonzeros(c)  # C is sparse: a few states are observed
         cp = _sparse_times(c, c_nz, c_nn, cov)  # C P
         s = _times_sparse_t(cp, c, c_nz, c_nn)  # C P C^T + R
@@ -628,8 +642,8 @@ if _numba is not None:
     @_njit
     def compiled_step_into(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, a_out, mean, cov, y, r_in, have_r, theta,
                            phi, x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u,
-                           forward_theta, gain_factor, q, noise, noise_std, noise_fraction, mean_post, cov_post, innov, s,
-                           gain, u_cmd, mean_prior, cov_prior, applied):  # pragma: no cover - compiled
+                           forward_theta, gain_factor, y_noise, q, noise, noise_std, noise_fraction, mean_post, cov_post,
+                           innov, s, gain, u_cmd, mean_prior, cov_prior, applied):  # pragma: no cover - compiled
         """:func:`compiled_update_command` then :func:`compiled_predict` with the command itself
         (no reaction delay), in one call, writing the nine arrays (posterior mean and covariance,
         innovation, S, K, the command, prior mean and covariance, the applied force) into the
@@ -638,7 +652,7 @@ if _numba is not None:
         Returns (status, nis, log_likelihood, alpha)."""
         status, mp, cp, inn, ss, g, nis, loglik, u, alpha = compiled_update_command(
             addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, mean, cov, y, r_in, have_r, theta, phi, x_ref, u_ref,
-            gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u, forward_theta, gain_factor)
+            gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u, forward_theta, gain_factor, y_noise)
         if status != 0:
             return status, nis, loglik, alpha
         m1, c1, app = compiled_predict(addr, xb, ub, thb, f_out, a_out, mp, cp, u, theta, q, noise, noise_std, noise_fraction)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -146,9 +147,14 @@ class FollowerOperator:
         self.compiled = compiled
         self._rp = model.layout["robot_position"]
         self._no_forward = np.zeros((0, model.nu))
+        self._no_noise = np.zeros(0)  # no perception noise to add (act: y as given)
         # the compiled law's scalars (frozen parameters and gains: converted once)
         unc = gains.phases.uncertainty
-        self._law_scalars = (float(unc.kappa), float(unc.sigma_ref), bool(params.uncertainty_scaling), float(params.max_force))
+        self._law_scalars = (self._rp.start, self._rp.stop, float(unc.kappa), float(unc.sigma_ref),
+                             bool(params.uncertainty_scaling), float(params.max_force))
+        self._sizes = (model.nx, observation.ny, model.nu)
+        self._kernel_args_of: CompiledModelFunctions | None = None
+        self._kernel_args: tuple[Any, ...] = ()
         self._noise_std, self._noise_fraction = float(params.motor_noise_std), float(params.motor_noise_fraction)
 
     def _prior_cov(self) -> np.ndarray:
@@ -210,7 +216,7 @@ class FollowerOperator:
         ``noise_var``: diag R (ny,) at the current belief mean, theta and phi if the caller has
         it already (the plant's driver samples its observation noise from it); else computed."""
         if self.compiled is not None and type(self).command is type(self).compiled_command:  # else a subclass's own command: numpy
-            return self._act_compiled(y, theta, phi, phase, target, noise_var)
+            return self._act_compiled(y, theta, phi, phase, target, noise_var, False)
         self.belief.theta = np.asarray(theta, dtype=float).copy()
         self.belief.phi = np.asarray(phi, dtype=float).copy()
         self.belief.update(y)
@@ -226,18 +232,42 @@ class FollowerOperator:
         self.last_command = u_exec
         return u_applied
 
+    def act_perceiving(self, y_clean: np.ndarray, theta: np.ndarray, phi: np.ndarray, phase: str,
+                       target: np.ndarray) -> np.ndarray:
+        """:meth:`act` on ``y_clean`` (ny,) plus perception noise v ~ N(0, R(mu, theta, phi)), the
+        observation covariance at the operator's own belief mean, drawn from its generator (ny
+        standard normals, before the motor noise's). The plant's driver perceives this way: the
+        plant has no model state to evaluate R at. The compiled path draws, adds and fuses in
+        one kernel call (the same numbers as the steps one by one)."""
+        if self.compiled is not None and type(self).command is type(self).compiled_command:
+            return self._act_compiled(y_clean, theta, phi, phase, target, None, True)
+        r = self.observation.noise_var(self.belief.mean, theta, phi)
+        y = np.asarray(y_clean, dtype=float) + np.sqrt(r) * self.rng.standard_normal(r.shape)
+        return self.act(y, theta, phi, phase, target, noise_var=r)
+
+    def _compiled_arguments(self, F: CompiledModelFunctions) -> tuple[Any, ...]:
+        """The kernels' leading arguments that change only with the compiled functions: their
+        addresses and buffers (looked up once per ``self.compiled``, not per step)."""
+        if self._kernel_args_of is not F:
+            self._kernel_args = (F.addresses, F.x, F.u, F.theta, F.phi, F.out[0], F.out[1], F.out[2], F.out[3], F.out[4])
+            self._kernel_args_of = F
+        return self._kernel_args
+
     def _act_compiled(self, y: np.ndarray, theta: np.ndarray, phi: np.ndarray, phase: str, target: np.ndarray,
-                      noise_var: np.ndarray | None) -> np.ndarray:
-        """:meth:`act` through the compiled kernels of :mod:`~teleonudge.follower.ekf` (the same
-        steps, in the same order, with the same random draws)."""
+                      noise_var: np.ndarray | None, perceive: bool) -> np.ndarray:
+        """:meth:`act` (``perceive``: :meth:`act_perceiving`) through the compiled kernels of
+        :mod:`~teleonudge.follower.ekf` (the same steps, in the same order, with the same random
+        draws)."""
         ekf = _ekf
-        b, F = self.belief, self.compiled
+        b = self.belief
+        fargs = self._compiled_arguments(self.compiled)
         th = np.array(theta, dtype=float)
         ph = np.array(phi, dtype=float)
         b.theta, b.phi = th, ph
         y = np.asarray(y, dtype=float)
-        if y.shape != (self.observation.ny,):
-            raise ParameterError(f"observation must have {self.observation.ny} entries, got {y.shape}")
+        nx, ny, nu = self._sizes
+        if y.shape != (ny,):
+            raise ParameterError(f"observation must have {ny} entries, got {y.shape}")
         thc = th.copy()
         thc[4:] = target
         x_ref, u_ref, k = self._reference(phase, thc)
@@ -245,44 +275,50 @@ class FollowerOperator:
         r_arg = np.asarray(noise_var, dtype=float) if have_r else y
         forward_u, gain_factor = self.compiled_command_inputs(thc)
         if forward_u is not self._no_forward:
-            forward_u = np.ascontiguousarray(forward_u, dtype=float).reshape(-1, self.model.nu)
-        kappa, sigma_ref, scaling, max_force = self._law_scalars
-        out = F.out
+            forward_u = np.ascontiguousarray(forward_u, dtype=float).reshape(-1, nu)
+        if perceive:
+            # the perception noise then the motor noise: one draw, the same numbers as two
+            draws = self.rng.standard_normal(ny + nu)
+            y_noise, noise = draws[:ny], draws[ny:]
+        else:
+            y_noise = self._no_noise
+            noise = None
         if not self.reaction_steps:
             # one call: the motor noise is the next draw after the caller's, as in the numpy path;
             # the kernel fills fresh arrays allocated here (cheaper than returning its own)
-            noise = self.rng.standard_normal(self.model.nu)
-            nx, ny, nu = self.model.nx, self.observation.ny, self.model.nu
+            if noise is None:
+                noise = self.rng.standard_normal(nu)
             empty = np.empty
             mean, cov, innov, s, gain = empty(nx), empty((nx, nx)), empty(ny), empty((ny, ny)), empty((nx, ny))
             u_cmd, mean_prior, cov_prior, u_applied = empty(nu), empty(nx), empty((nx, nx)), empty(nu)
             status, nis, loglik, alpha = ekf.compiled_step_into(
-                F.addresses, F.x, F.u, F.theta, F.phi, out[0], out[1], out[2], out[3], out[4], b.mean, b.cov, y, r_arg,
-                have_r, th, ph, x_ref, u_ref, k, self._rp.start, self._rp.stop, kappa, sigma_ref, scaling, max_force,
-                forward_u, thc, float(gain_factor), b.process_noise(), noise, self._noise_std, self._noise_fraction,
+                *fargs, b.mean, b.cov, y, r_arg, have_r, th, ph, x_ref, u_ref, k, *self._law_scalars, forward_u, thc,
+                float(gain_factor), y_noise, b.process_noise(), noise, self._noise_std, self._noise_fraction,
                 mean, cov, innov, s, gain, u_cmd, mean_prior, cov_prior, u_applied)
         else:
             status, mean, cov, innov, s, gain, nis, loglik, u_cmd, alpha = ekf.compiled_update_command(
-                F.addresses, F.x, F.u, F.theta, F.phi, out[0], out[1], out[2], out[3], b.mean, b.cov, y, r_arg,
-                have_r, th, ph, x_ref, u_ref, k, self._rp.start, self._rp.stop, kappa, sigma_ref, scaling, max_force,
-                forward_u, thc, float(gain_factor))
+                *fargs[:9], b.mean, b.cov, y, r_arg, have_r, th, ph, x_ref, u_ref, k, *self._law_scalars, forward_u, thc,
+                float(gain_factor), y_noise)
         if status == 1:
             bad = [self.observation.row_names()[i] for i in np.nonzero(~np.isfinite(y))[0]]
+            if not bad:
+                raise ParameterError("perception noise variance R(mu, theta, phi) is not finite")
             raise ParameterError(f"observation has non-finite entries: {bad}")
         if status == 2:
             raise ParameterError("innovation covariance S = C P C^T + R is not positive definite (check R)")
         b.mean_post, b.cov_post = mean, cov
-        b.last_update = UpdateResult._of(mean, cov, innov, s, gain, float(nis), float(loglik))
-        self.last_alpha = float(alpha)
+        b.last_update = UpdateResult._of(mean, cov, innov, s, gain, nis, loglik)
+        self.last_alpha = alpha
         if not self.reaction_steps:
             u_exec = u_cmd
             b.mean, b.cov = mean_prior, cov_prior
         else:
             self._pending.append(u_cmd)
             u_exec = self._pending.popleft()
-            noise = self.rng.standard_normal(u_exec.shape)
-            b.mean, b.cov, u_applied = ekf.compiled_predict(F.addresses, F.x, F.u, F.theta, out[3], out[4], mean, cov,
-                                                            np.asarray(u_exec, dtype=float), th, b.process_noise(), noise,
+            if noise is None:
+                noise = self.rng.standard_normal(nu)
+            b.mean, b.cov, u_applied = ekf.compiled_predict(fargs[0], fargs[1], fargs[2], fargs[3], fargs[8], fargs[9], mean,
+                                                            cov, np.asarray(u_exec, dtype=float), th, b.process_noise(), noise,
                                                             self._noise_std, self._noise_fraction)
         b.mean_prior, b.cov_prior = b.mean, b.cov
         self.last_command = u_exec

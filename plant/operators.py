@@ -333,6 +333,7 @@ class FollowerDriver:
                                                   "alignment_linear", "force_warning", "torque_warning"))
         self._rows_arr = np.array(self._rows, dtype=np.int64)
         self.p_BH = np.ascontiguousarray(self.p_BH, dtype=float)
+        self._y_clean = np.zeros(self.obs_model.ny)  # the compiled observation's buffer
         widths = {n: b[n].stop - b[n].start for n in b}
         if sum(widths.values()) != self.obs_model.ny or [widths[n] for n in ("handle_position", "robot_visual", "contact_force",
                                                                               "distance", "alignment_linear", "force_warning",
@@ -352,7 +353,8 @@ class FollowerDriver:
         return self._M
 
     def to_model(self, obs: OperatorObservation, p: np.ndarray) -> np.ndarray:
-        return self._frame(obs) @ (p - obs.tool_origin) + self.p_BH
+        # ndarray.dot: the same BLAS gemv as ``@`` (the same bits) at half its call overhead
+        return self._frame(obs).dot(p - obs.tool_origin) + self.p_BH
 
     def theta(self, obs: OperatorObservation, target_m: np.ndarray) -> np.ndarray:
         """theta = (assist parameters, target) as :meth:`TeleopModel.theta` builds it."""
@@ -360,10 +362,7 @@ class FollowerDriver:
         if a is not self._assist_key:
             self._assist_vec = self.model.theta(a, np.zeros(self.model.n))[:4].copy()
             self._assist_key = a
-        th = np.empty(4 + self.model.n)
-        th[:4] = self._assist_vec
-        th[4:] = target_m
-        return th
+        return np.concatenate((self._assist_vec, target_m))
 
     def _phi(self, cues: frozenset[Cue]) -> np.ndarray:
         phi = self._phi_cache.get(cues)
@@ -377,8 +376,9 @@ class FollowerDriver:
         if obs.target is None:
             return self.to_model(obs, obs.tool_true)
         # the task target moves only when perception publishes a new pose: mapped once per
-        # (target, tool origin, frame) — the same numbers, a copy each call
-        key = (obs.target.tobytes(), obs.tool_origin.tobytes(), self._frame(obs).tobytes())
+        # (target, tool origin, frame: R_WH's bytes, _frame's key) — the same numbers, a copy each call
+        self._frame(obs)
+        key = (obs.target.tobytes(), obs.tool_origin.tobytes(), self._map_key)
         if key != self._target_key:
             self._target_m = self.to_model(obs, obs.target)
             self._target_key = key
@@ -392,15 +392,15 @@ class FollowerDriver:
         F = self._compiled_functions()
         if F is None:
             return
-        from teleonudge.follower.ekf import compiled_noise_var
-
         th = self.model.theta(AssistParams.base(), np.zeros(self.model.n))
         phi = self._phi(frozenset())
         x0 = self.model.rest_state(th)
         fo = FollowerOperator(self.model, self.obs_model, self.gains, self.operator_params, np.random.default_rng(0), x0, th, phi,
                               compiled=F)
-        r = compiled_noise_var(F.addresses, F.x, F.theta, F.phi, F.out[2], fo.belief.mean, th, phi)
-        fo.act(self.obs_model.observe(x0, th), th, phi, self.phases.names[0], th[4:], noise_var=r)
+        z3, eye = np.zeros(3), np.eye(3)
+        _observation_into(z3, z3, z3, z3, eye, self.p_BH, z3, np.zeros(6), eye, self._P, self._rows_arr, self.lever, self.eps,
+                          np.empty(self.obs_model.ny))
+        fo.act_perceiving(self.obs_model.observe(x0, th), th, phi, self.phases.names[0], th[4:])
 
     def _compiled_functions(self) -> Any:
         """The compiled model functions of the follower's EKF (built once), or None."""
@@ -408,10 +408,6 @@ class FollowerDriver:
             from teleonudge.follower.ekf import CompiledModelFunctions
 
             self._functions = CompiledModelFunctions.create(self.model, self.obs_model) or False
-            if self._functions:
-                from teleonudge.follower.ekf import compiled_noise_var
-
-                self._noise_var_kernel = compiled_noise_var  # looked up once, not per act()
         return self._functions or None
 
     def reset(self, obs: OperatorObservation) -> None:
@@ -575,27 +571,24 @@ class FollowerDriver:
         th = self.theta(obs, goal)
         phi = self._phi(frozenset(obs.cues))
         fo = self.follower
-        F = fo.compiled
-        if F is not None:
-            r = self._noise_var_kernel(F.addresses, F.x, F.theta, F.phi, F.out[2], fo.belief.mean, th, phi)
-            y = _noisy_observation(obs.handle_position, obs.handle_origin, obs.tool_seen, obs.tool_origin, self._frame(obs),
-                                   self.p_BH, goal, obs.contact_wrench, obs.R_WH, self._P, self._rows_arr, self.lever, self.eps,
-                                   r, self.rng.standard_normal(self.obs_model.ny))
+        if fo.compiled is not None:
+            y = self._y_clean  # read by the follower's kernel within this call
+            _observation_into(obs.handle_position, obs.handle_origin, obs.tool_seen, obs.tool_origin, self._frame(obs), self.p_BH,
+                              goal, obs.contact_wrench, obs.R_WH, self._P, self._rows_arr, self.lever, self.eps, y)
         else:
             y = self.observation_vector(obs, goal)
-            r = self.obs_model.noise_var(fo.belief.mean, th, phi)
-            y = y + np.sqrt(r) * self.rng.standard_normal(y.shape)
-        u = fo.act(y, th, phi, phase, goal, noise_var=r)
-        self.last_force = np.asarray(u, dtype=float)
+        # perception noise ~ N(0, R) at the follower's own belief mean, then its motor noise
+        u = fo.act_perceiving(y, th, phi, phase, goal)
+        self.last_force = u
         out = np.zeros(6)
-        out[:3] = self.last_force
+        out[:3] = u
         return out
 
 
 @njit
-def _noisy_observation(hp, ho, tool_seen, tool_origin, M, p_BH, target_m, wrench, R_WH, P, rows, lever, eps, r, z):  # pragma: no cover
-    """:meth:`FollowerDriver.observation_vector` plus the noise sqrt(r) z, in one compiled call
-    (the same rows and formulas; matrix-vector products as plain loops)."""
+def _observation_into(hp, ho, tool_seen, tool_origin, M, p_BH, target_m, wrench, R_WH, P, rows, lever, eps, y):  # pragma: no cover
+    """:meth:`FollowerDriver.observation_vector` into ``y`` (ny,), in one compiled call (the
+    same rows and formulas; matrix-vector products as plain loops)."""
     rel = np.empty(3)
     f_h = np.empty(3)
     for i in range(3):
@@ -607,7 +600,6 @@ def _noisy_observation(hp, ho, tool_seen, tool_origin, M, p_BH, target_m, wrench
         for j in range(3):
             acc += R_WH[j, i] * wrench[j]
         f_h[i] = acc
-    y = np.empty(r.shape[0])
     for i in range(3):
         acc = 0.0
         for j in range(3):
@@ -622,9 +614,6 @@ def _noisy_observation(hp, ho, tool_seen, tool_origin, M, p_BH, target_m, wrench
     y[rows[4] + 1] = r1
     y[rows[5]] = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2 + 1e-6)
     y[rows[6]] = lever * math.sqrt(f0 * f0 + f1 * f1 + 1e-6)
-    for i in range(r.shape[0]):
-        y[i] = y[i] + math.sqrt(r[i]) * z[i]
-    return y
 
 
 def waypoint_path(points: Sequence[Sequence[float]], **options: Any) -> ScriptedPath:

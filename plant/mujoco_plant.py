@@ -27,10 +27,49 @@ from teleonudge.models import geometry as G
 from teleonudge.models.config import ParameterError
 from teleonudge.models.robot import EE_FRAME, HEAD_CAMERA, HEAD_JOINTS, RobotConfig
 
+from ._jit import njit
 from .perception import PerceptionConfig, PoseTracker, SimulatedDetector, default_perception
 from .scenes import Scene
 
 __all__ = ["LoopViews", "MujocoPlant"]
+
+
+@njit
+def _part_contacts(geom, ncon, part_geom, finger_of_geom, others):  # pragma: no cover - compiled
+    """Contacts of one part among the first ``ncon`` rows of ``geom`` (d.contact.geom, (n, 2)):
+    the indices of those whose other geom is not a finger, in contact order, into ``others``;
+    returns (their count, bit mask of the finger slots touching the part). ``part_geom``
+    (ngeom,) marks the part's geoms, ``finger_of_geom`` (ngeom,) is a geom's finger slot or -1."""
+    n = 0
+    fingers = 0
+    for i in range(ncon):
+        g1, g2 = geom[i, 0], geom[i, 1]
+        if part_geom[g1]:
+            other = g2
+        elif part_geom[g2]:
+            other = g1
+        else:
+            continue
+        f = finger_of_geom[other]
+        if f >= 0:
+            fingers |= 1 << f
+        else:
+            others[n] = i
+            n += 1
+    return n, fingers
+
+
+@njit
+def _gather_poses(xpos, xmat, bodies, out):  # pragma: no cover - compiled
+    """out[i] = the 4x4 pose of body ``bodies[i]`` from d.xpos / d.xmat (Scene.part_pose)."""
+    for i in range(bodies.shape[0]):
+        b = bodies[i]
+        for r in range(3):
+            for c in range(3):
+                out[i, r, c] = xmat[b, 3 * r + c]
+            out[i, r, 3] = xpos[b, r]
+            out[i, 3, r] = 0.0
+        out[i, 3, 3] = 1.0
 
 
 class LoopViews(NamedTuple):
@@ -84,6 +123,17 @@ class MujocoPlant:
         self._camera_id = m.camera(HEAD_CAMERA).id if scene.head_qadr.size else -1
         self.detector, self.tracker = default_perception(self.robot, rng, perception)
         self._renderer: Any = None
+        # contact queries (fingers_on, part_contact_force): per part a geom mask, per geom its
+        # finger slot (index among the finger bodies, -1 for any other geom), a scratch index list
+        self._part_geom = {n: np.ascontiguousarray(m.geom_bodyid == b) for n, b in scene.part_body.items()}
+        fingers = sorted(int(b) for b in scene.finger_bodies)
+        self._finger_of_geom = np.array([fingers.index(int(b)) if int(b) in fingers else -1 for b in m.geom_bodyid], dtype=np.int64)
+        self._contact_idx = np.zeros(64, dtype=np.int64)  # grown to the contact count when needed
+        self._f6 = np.zeros(6)
+        # perception: the parts in name order, their bodies, a scratch pose stack
+        self._perceived_names = tuple(sorted(scene.parts))
+        self._perceived_bodies = np.array([scene.part_body[n] for n in self._perceived_names], dtype=np.int64)
+        self._perceived_poses = np.zeros((len(self._perceived_names), 4, 4))
 
     # -- stepping -----------------------------------------------------------------------------
     @property
@@ -210,19 +260,47 @@ class MujocoPlant:
         t = self.time
         if not self.detector.frame_due(t):
             return 0
-        dets = self.detector.detect(self.scene.part_poses(), t)
+        # the parts' true poses straight from d.xpos / d.xmat (Scene.part_poses, sorted by name)
+        _gather_poses(self.data.xpos, self.data.xmat, self._perceived_bodies, self._perceived_poses)
+        dets = self.detector.detect_stack(self._perceived_names, self._perceived_poses, t)
         self.tracker.update(dets, t)
         return len(dets)
 
     def object_poses(self) -> dict[str, np.ndarray]:
         return self.tracker.fresh_poses(self.time)
 
+    def _part_contacts(self, name: str) -> tuple[int, int]:
+        """(count of the part's non-finger contacts, now the first entries of
+        ``self._contact_idx``; bit mask of the fingers touching it) — compiled over the
+        contact arrays (the Scene's Python loops over d.contact cost ~30 us a query)."""
+        mask = self._part_geom.get(name)
+        if mask is None:
+            raise ParameterError(f"unknown part name {name!r}; parts in this scene: {list(self.scene.parts)}")
+        d = self.data
+        ncon = int(d.ncon)
+        if ncon == 0:
+            return 0, 0
+        if self._contact_idx.size < ncon:
+            self._contact_idx = np.zeros(2 * ncon, dtype=np.int64)
+        n, fingers = _part_contacts(d.contact.geom, ncon, mask, self._finger_of_geom, self._contact_idx)
+        return int(n), int(fingers)
+
     def part_contact_force(self, name: str) -> float:
-        """Contact normal force [N] on a part from everything but the fingers."""
-        return self.scene.contact_force(name, exclude_fingers=True)
+        """Contact normal force [N] on a part from everything but the fingers: the sum of
+        ``|mj_contactForce[0]|`` over its contacts in contact order (as
+        :meth:`Scene.contact_force` with ``exclude_fingers``)."""
+        n, _ = self._part_contacts(name)
+        m, d, f6, idx = self.model, self.data, self._f6, self._contact_idx
+        total = 0.0
+        for k in range(n):
+            mujoco.mj_contactForce(m, d, int(idx[k]), f6)
+            total += abs(f6[0])
+        return total
 
     def fingers_on(self, name: str) -> int:
-        return self.scene.finger_contacts(name)
+        """Number of fingers (0-2) touching the part (as :meth:`Scene.finger_contacts`)."""
+        _, fingers = self._part_contacts(name)
+        return bin(fingers).count("1")
 
     # -- rendering ----------------------------------------------------------------------------
     def render_head_camera(self, width: int = 320, height: int = 240) -> np.ndarray:

@@ -91,6 +91,7 @@ class NudgeManager:
         self._clamp_out: AssistParams = self.base  # ... and the result
         self._clamp_names: Any = ()
         self._cues: frozenset[Cue] = frozenset()
+        self._last: Distribution | None = None  # the last distribution (returned again while nothing changed)
 
     # -- gating ----------------------------------------------------------------------------------
     def gated(self, snapshot: TaskSnapshot) -> bool:
@@ -167,6 +168,14 @@ class NudgeManager:
         if gated:
             self.active.clear()
         self.active = [n for n in self.active if n.expires_at() > t]
+        last = self._last
+        if last is not None and last.gated == gated and len(last.active) == len(self.active) and all(
+                a is b for a, b in zip(last.active, self.active)):
+            # the same (frozen) nudges in force as at the last distribution: the same parameters
+            # and cues, nothing to log (the parameters in force are these already)
+            if self._clamp_names:  # pragma: no cover - _sanitise clamps already
+                self.clamps += 1
+            return last
         params = self.base
         cues: set[Cue] = set()
         for n in self.active:
@@ -181,11 +190,12 @@ class NudgeManager:
         params, clamped = self._clamp_out, self._clamp_names
         if clamped:  # pragma: no cover - _sanitise clamps already
             self.clamps += 1
-        changed = params != self._in_force
+        changed = params is not self._in_force and params != self._in_force
         self._in_force, self._cues = params, frozenset(cues)
         if changed and self.log is not None:
             self.log.parameters(t, params, clamped=(), reason="distributed")
-        return Distribution(params, frozenset(cues), tuple(self.active), gated)
+        self._last = Distribution(params, frozenset(cues), tuple(self.active), gated)
+        return self._last
 
     @property
     def in_force(self) -> AssistParams:

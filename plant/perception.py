@@ -265,6 +265,75 @@ def _track(T_WC, T_cam, off, has_off, first, pos, quat, pub_p, pub_q, a_p, a_q, 
     return 1 if (moved or turned) else 0
 
 
+@njit
+def _tags_in_view(T_obj, offs, T_CW, K, lo_u, hi_u, lo_v, hi_v, faults, vis, T_tag):  # pragma: no cover - compiled
+    """SimulatedDetector.detect's per-object geometry for a stack of object poses (n, 4, 4):
+    ``faults[i]`` = :func:`_pose_fault` of pose i, ``T_tag[i]`` = ``T_obj[i] @ offs[i]`` (as
+    numpy), ``vis[i]`` = 1 visible / 0 not (:meth:`SimulatedDetector.visible`'s test) / 2 too
+    close to an edge of the test to decide here (summation order differs from numpy's by a few
+    ulps; the caller asks the numpy formula): the bands (1e-9 of the magnitudes) are ~10^5 ulps."""
+    for i in range(T_obj.shape[0]):
+        faults[i] = _pose_fault(T_obj[i])
+        if faults[i]:
+            vis[i] = 0
+            continue
+        _mm(T_obj[i], offs[i], T_tag[i])
+        # p = R_CW t + t_CW, with the size of its terms for the ambiguity band
+        p = np.empty(3)
+        mag = np.empty(3)
+        for r in range(3):
+            s = T_CW[r, 3]
+            a = abs(T_CW[r, 3])
+            for k in range(3):
+                s += T_tag[i, k, 3] * T_CW[r, k]
+                a += abs(T_tag[i, k, 3] * T_CW[r, k])
+            p[r] = s
+            mag[r] = a
+        band_z = 1e-9 * (mag[2] + 1e-6)
+        if p[2] <= 1e-6 - band_z:
+            vis[i] = 0
+            continue
+        if p[2] <= 1e-6 + band_z:
+            vis[i] = 2
+            continue
+        code = 1
+        for r in range(2):
+            lo, hi = (lo_u, hi_u) if r == 0 else (lo_v, hi_v)
+            s = 0.0
+            a = 0.0
+            for k in range(3):
+                term = K[r, k] * (p[k] / p[2])
+                s += term
+                a += abs(term)
+            band = 1e-9 * (a + 1.0)
+            if s < lo - band or s > hi + band:
+                code = 0
+                break
+            if s < lo + band or s > hi - band:
+                code = 2
+        vis[i] = code
+
+
+@njit
+def _published_pose(q, p, T, pose7):  # pragma: no cover - compiled
+    """T = G.transform(G.quat_to_matrix(q), p) and pose7 = G.matrix_to_pose7(T), bit for bit;
+    False for a degenerate quaternion (the caller raises through the geometry functions)."""
+    u = np.empty(4)
+    if not _unit_qc(q, u):
+        return False
+    w, x, y, z = u[0], u[1], u[2], u[3]
+    for i in range(4):
+        for j in range(4):
+            T[i, j] = 1.0 if i == j else 0.0
+    T[0, 0], T[0, 1], T[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    T[1, 0], T[1, 1], T[1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    T[2, 0], T[2, 1], T[2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    for i in range(3):
+        T[i, 3] = p[i]
+        pose7[i] = p[i]
+    return _quat_ofc(T[:3, :3], pose7[3:7])
+
+
 @dataclasses.dataclass(frozen=True)
 class Detection:
     """One tag seen in one image: ``T_camera_tag`` (4x4, OpenCV optical frame) at time ``t``."""
@@ -405,8 +474,11 @@ class PoseTracker:
         (the filter replaces the published arrays when the pose changes, never mutates them)."""
         c = self._published_cache.get(object_id)
         if c is None or c[0] is not s.published_quaternion or c[1] is not s.published_position:
-            T = G.transform(G.quat_to_matrix(s.published_quaternion), s.published_position)
-            c = self._published_cache[object_id] = (s.published_quaternion, s.published_position, T, G.matrix_to_pose7(T))
+            T, pose = np.empty((4, 4)), np.empty(7)
+            if not _published_pose(s.published_quaternion, s.published_position, T, pose):  # the geometry functions name the fault
+                T = G.transform(G.quat_to_matrix(s.published_quaternion), s.published_position)
+                pose = G.matrix_to_pose7(T)
+            c = self._published_cache[object_id] = (s.published_quaternion, s.published_position, T, pose)
         return c[2], c[3]
 
     def get(self, object_id: str) -> TrackedObject:
@@ -467,6 +539,9 @@ class SimulatedDetector:
         self.period = 1.0 / camera.frame_rate
         self._L = np.diag(np.asarray(self.config.position_noise_std, dtype=float))  # Cholesky of the covariance
         self._next: float | None = None
+        m = self.config.image_margin  # visible(): m <= u <= width - m and m <= v <= height - m
+        self._image_box = (float(m), float(camera.width - m), float(m), float(camera.height - m))
+        self._offsets: dict[tuple[str, ...], np.ndarray] = {}  # names -> their tag offsets (n, 4, 4)
 
     def frame_due(self, t: float) -> bool:
         return self._next is None or t >= self._next - 1e-12
@@ -486,16 +561,40 @@ class SimulatedDetector:
         require_finite("t", t)
         if not self.frame_due(t):
             return []
+        names = tuple(sorted(true_poses))
+        stack = np.empty((len(names), 4, 4))
+        for i, name in enumerate(names):
+            stack[i] = _pose(true_poses[name], f"true_poses[{name}]")
+        return self.detect_stack(names, stack, t)
+
+    def detect_stack(self, names: tuple[str, ...], poses: np.ndarray, t: float) -> list[Detection]:
+        """:meth:`detect` of objects ``names`` (sorted) at the true poses ``poses`` (n, 4, 4) in
+        {W} (e.g. gathered straight from a simulator's arrays)."""
+        require_finite("t", t)
+        if not self.frame_due(t):
+            return []
+        poses = np.ascontiguousarray(poses, dtype=float)
+        n = len(names)
+        if poses.shape != (n, 4, 4):
+            raise ParameterError(f"poses must have shape ({n}, 4, 4) for {n} names, got {poses.shape}")
         self._next = (t if self._next is None else self._next) + self.period
         while self._next <= t:  # caller skipped frames: resynchronise
             self._next += self.period
+        offs = self._offsets.get(names)
+        if offs is None:
+            offs = self._offsets[names] = np.array([self.tag_offsets.get(name, _EYE4) for name in names]).reshape(n, 4, 4)
+        faults, vis, tags = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.empty((n, 4, 4))
+        _tags_in_view(poses, offs, self.T_CW, self.K, *self._image_box, faults, vis, tags)
         out = []
         rng, L, T_CW = self.rng, self._L, self.T_CW
         w_std, p_drop = self.config.orientation_noise_std, self.config.dropout_probability
-        for name in sorted(true_poses):
-            T_W_obj = _pose(true_poses[name], f"true_poses[{name}]")
-            T_W_tag = T_W_obj @ self.tag_offsets.get(name, _EYE4)
-            if not self.visible(T_W_tag):
+        for i, name in enumerate(names):
+            if faults[i]:
+                _pose(poses[i], f"true_poses[{name}]")  # raises, naming the fault
+            seen = vis[i]
+            if seen == 2:  # at an edge of the image or of the camera's front: the numpy test decides
+                seen = self.visible(tags[i])
+            if not seen:
                 continue
             # draw noise for every visible tag before the drop-out decision: the random stream
             # does not depend on which tags are dropped
@@ -504,7 +603,7 @@ class SimulatedDetector:
             if rng.random() < p_drop:
                 continue
             # G.transform(T_C[:3, :3] @ exp_so3(dw), T_C[:3, 3] + dp), T_C = T_CW @ T_W_tag (compiled, bit for bit)
-            out.append(Detection(name, _noisy_tag_pose(T_CW, T_W_tag, dp, dw), t))
+            out.append(Detection(name, _noisy_tag_pose(T_CW, tags[i], dp, dw), t))
         return out
 
 

@@ -70,6 +70,7 @@ from .arm_control import ImpedanceConfig, ImpedanceGains
 from .coordinator import CoordinatorConfig, TaskCoordinator
 from .device import D_P, D_Q, D_V, D_W, DeviceConfig
 from .haptic import HapticConfig, HapticGains
+from ._runtime_kernels import observation_vectors
 from .nudge import NudgeConfig, NudgeManager
 from .head import HS_DONE_TICK
 from .operators import ClutchHabit, FollowerDriver, OperatorObservation, ScriptedOperator, ScriptedPath, operator_model_params, plant_phases
@@ -385,6 +386,9 @@ class LockstepRuntime:
         self._clutch_seen = 0
         self._event_clutch = False
         self._tool0: np.ndarray | None = None
+        self._target_key: bytes | None = None  # the guidance target last handed to the loop (_set_target)
+        self._target_set = False
+        self._peg_xpos = d.xpos[self.scene.part_body[self.peg]] if self.peg is not None else None  # a view
         self.wall_time = 0.0
         self._started = False
 
@@ -462,10 +466,13 @@ class LockstepRuntime:
         o = self.tool_offset
         return np.array([p0 + o * R[2], p1 + o * R[5], p2 + o * R[8]])
 
-    def _tool_seen(self) -> np.ndarray:
-        f0, f1, f2, w, x, y, z = self.core.fb_delayed[0:7].tolist()
-        o = self.tool_offset  # third column of R(q): (2(xz + wy), 2(yz - wx), 1 - 2(x^2 + y^2))
-        return np.array([f0 + o * 2.0 * (x * z + w * y), f1 + o * 2.0 * (y * z - w * x), f2 + o * (1.0 - 2.0 * (x * x + y * y))])
+    def _observation_vectors(self) -> np.ndarray:
+        """One new (21,) array of the operator observation's vectors (handle position, velocity,
+        mapping origin, seen and true tool point, delayed contact wrench;
+        :func:`~teleonudge.plant._runtime_kernels.observation_vectors`): one compiled call and
+        views into its result cost ~10 us less per 100 Hz observation than six numpy copies."""
+        c = self.core
+        return observation_vectors(c.handle, c.mapping, c.fb_delayed, self._site_xpos, self._site_xmat, self.tool_offset)
 
     def _tool_origin(self) -> np.ndarray:
         """Tool point at the mapping's robot origin (recomputed after a clutch re-anchoring)."""
@@ -478,7 +485,6 @@ class LockstepRuntime:
         return self._tool0
 
     def operator_observation(self) -> OperatorObservation:
-        h = self.core.handle
         st = self.coordinator.state
         target = self.spec.target_override
         if target is None and st.target_tool is not None:
@@ -486,13 +492,12 @@ class LockstepRuntime:
         targets = None
         if self.pick_and_place and st.pick_tool is not None:
             targets = {"pick": st.pick_tool, "place": st.place_tool}
-        return OperatorObservation(
-            t=self.time, handle_position=h[D_P:D_P + 3].copy(), handle_velocity=h[D_V:D_V + 3].copy(),
-            handle_origin=self.core.mapping[0:3].copy(), tool_seen=self._tool_seen(), tool_true=self.tool_point(),
-            tool_origin=self._tool_origin(), target=None if target is None else np.asarray(target, dtype=float),
-            contact_wrench=self.core.fb_delayed[7:13].copy(), R_WH=self.R_WH, assist=self.assist, cues=self.cues,
-            targets=targets, part=st.target if self.pick_and_place else self.peg, grasped=self.grasped is not None,
-            handle_margin=self._handle_margin(), part_at_place=bool(self.pick_and_place and st.held_at_place))
+        vec = self._observation_vectors()  # a new array per observation: the views below are its own
+        return OperatorObservation._make((
+            self.tick * self.dt, vec[0:3], vec[3:6], vec[6:9], vec[9:12], vec[12:15], self._tool_origin(),
+            None if target is None else np.asarray(target, dtype=float), vec[15:21], self.R_WH, self.assist, self.cues,
+            targets, st.target if self.pick_and_place else self.peg, self.grasped is not None, self._handle_margin(),
+            bool(self.pick_and_place and st.held_at_place)))
 
     def _handle_margin(self) -> float:
         """1 at the device centre, 0 at its workspace limit (radius or height)."""
@@ -621,6 +626,12 @@ class LockstepRuntime:
         """The task succeeded ``success_hold`` before ``t`` [s] (default: now)."""
         return self.success_at is not None and (self.time if t is None else t) >= self.success_at + self.config.success_hold
 
+    def _may_end(self) -> bool:
+        """Whether :meth:`_end_reason` can give a reason at any tick with the Python-side state
+        as it is now (False: it is None for every tick; the state changes only in Python tasks)."""
+        return (self.success_at is not None or self.spec.target_override is not None
+                or bool(self.pick_and_place and self.coordinator.state.end_reason))
+
     def _end_reason(self, tick: int) -> str | None:
         """Why the trial ends at ``tick`` (the Python-side state as it is now), or None."""
         if self._finished(tick * self.dt) and (not self.config.home_after_trial or self.homed_at is not None
@@ -680,8 +691,7 @@ class LockstepRuntime:
             self._grasp_update()
         else:
             self.grasped = self.peg if self.plant.fingers_on(self.peg) == 2 else None
-            peg_T = self.scene.part_pose(self.peg)
-            depth, lateral = self.coordinator.insertion_depth(peg_T[:3, 3], self.peg)
+            depth, lateral = self.coordinator.insertion_depth(self._peg_xpos, self.peg)  # the peg's frame (Scene.part_pose)
             if self.success_at is None and depth >= self.coordinator.config.insertion_depth and lateral <= self.coordinator.config.insertion_lateral:
                 self.success_at = t
                 self.events += [TaskEvent.insertion_complete, TaskEvent.success]
@@ -703,18 +713,18 @@ class LockstepRuntime:
                     self.logs.recommender.success(t, True, task=self.spec.task, placed=sorted(self.placed))
         self.recorder.set_grasped(st.grasped is not None)
         if self.spec.target_override is None:
-            self.core.set_target(st.target_pose)
+            self._set_target(st.target_pose)
         else:  # a fixed tool-point target: the TCP goes there with the start orientation
             R0 = self.start_pose[:3, :3]
             tcp = np.asarray(self.spec.target_override, dtype=float) - self.tool_offset * R0[:, 2]
-            self.core.set_target(np.concatenate([tcp, G.matrix_to_quat(R0)]))
+            self._set_target(np.concatenate([tcp, G.matrix_to_quat(R0)]))
         dist = self.nudge.distribute(t, self.supervisor.state.value, self.spec.task)
-        if dist.assist != self.assist:
+        if dist.assist is not self.assist and dist.assist != self.assist:
             self.assist = dist.assist
             self.core.set_assist(*self.assist.as_vector())
         self.cues = dist.cues
-        w = self.core.wext
-        f = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        w0, w1, w2 = self.core.wext[0:3].tolist()
+        f = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
         if self.peg is not None:
             self.max_peg_contact = max(self.max_peg_contact, self.plant.part_contact_force(self.peg))
         if f > 10.0:
@@ -731,6 +741,14 @@ class LockstepRuntime:
                 self._last_cues = self.cues
             if self.tick % 1000 == 0:
                 rec.detection(t, poses)
+
+    def _set_target(self, pose7: np.ndarray | None) -> None:
+        """The guidance target to the loop, when it differs (bit for bit) from the one it has:
+        the loop's target is written by TeleopCore.set_target only."""
+        key = None if pose7 is None else np.asarray(pose7, dtype=float).tobytes()
+        if key != self._target_key or (key is None and not self._target_set):
+            self.core.set_target(pose7)
+            self._target_key, self._target_set = key, True
 
     def _snapshot(self) -> Any:
         h = self.core.handle
@@ -866,7 +884,8 @@ class LockstepRuntime:
                 if spec.video:
                     self._video_frame()
             end = min(k + step - (k % step), until_tick)
-            if stop_when_done and check < step:
+            may_end = stop_when_done and self._may_end()  # else no tick of the chunk can end the trial
+            if may_end and check < step:
                 b = k + check - (k % check)
                 while b < end:
                     if self._end_reason(b) is not None:
@@ -875,7 +894,7 @@ class LockstepRuntime:
                     b += check
             core.advance(end - k)
             self.tick = end
-            if stop_when_done:
+            if may_end:
                 reason = self._end_reason(end)
                 if reason is not None:
                     return reason

@@ -159,3 +159,53 @@ def test_cli_runs_a_trial(tmp_path, teleonudge_cmd):
         assert any(rec["kind"] == "input" for rec in recs)  # the leader was asked (engaged, not gated)
     else:  # the leader room not importable
         assert r.returncode == 2 and "stackelberg" in r.stderr, r.stderr[-2000:]
+
+
+def test_compiled_contact_queries_equal_the_scene_loops():
+    """MujocoPlant.fingers_on / part_contact_force (one compiled pass over d.contact.geom, then
+    mj_contactForce on the part's non-finger contacts) against Scene.finger_contacts /
+    contact_force (Python loops over d.contact): equal, exactly, along an insertion trial —
+    the held peg (both fingers), pegs resting in the rack, the peg in the hole."""
+    rt = LockstepRuntime(TrialSpec(operator="follower", duration=20.0, seed=0))
+    rt.begin()
+    plant, scene = rt.plant, rt.scene
+    seen_fingers, seen_force = set(), 0
+    for k in range(0, 12000, 250):
+        rt.advance(k)
+        for part in scene.parts:
+            n = plant.fingers_on(part)
+            f = plant.part_contact_force(part)
+            assert n == scene.finger_contacts(part)
+            assert f == scene.contact_force(part, exclude_fingers=True)  # same terms, same order
+            seen_fingers.add(n)
+            seen_force += f > 0.0
+    assert seen_fingers >= {0, 2} and seen_force > 0  # both kinds of contact were queried
+    with pytest.raises(Exception, match="unknown part name"):
+        plant.fingers_on("no_such_part")
+
+
+def test_observation_vectors_equal_the_numpy_formulas():
+    """The operator observation's vectors (one compiled call, _runtime_kernels.observation_vectors)
+    against numpy: handle state and mapping origin copied, the seen tool point from the delayed
+    TCP pose's z axis, the true one from the site (as LockstepRuntime.tool_point), the delayed
+    contact wrench — bit for bit, at states of a trial; and the observation holds its own arrays."""
+    from teleonudge.models import geometry as G
+
+    rt = LockstepRuntime(TrialSpec(operator="follower", duration=20.0, seed=0))
+    rt.begin()
+    for k in (3000, 5000, 7000):
+        rt.advance(k)
+        c = rt.core
+        obs = rt.operator_observation()
+        Rd = G.quat_to_matrix(c.fb_delayed[3:7])  # unit already: the formula's column equals this one's
+        seen = c.fb_delayed[0:3] + rt.tool_offset * np.array([2.0 * (c.fb_delayed[4] * c.fb_delayed[6] + c.fb_delayed[3] * c.fb_delayed[5]),
+                                                               2.0 * (c.fb_delayed[5] * c.fb_delayed[6] - c.fb_delayed[3] * c.fb_delayed[4]),
+                                                               1.0 - 2.0 * (c.fb_delayed[4] ** 2 + c.fb_delayed[5] ** 2)])
+        assert np.array_equal(obs.handle_position, c.handle[0:3]) and np.array_equal(obs.handle_velocity, c.handle[3:6])
+        assert np.array_equal(obs.handle_origin, c.mapping[0:3]) and np.array_equal(obs.contact_wrench, c.fb_delayed[7:13])
+        assert np.array_equal(obs.tool_seen, seen) and np.allclose(obs.tool_seen, c.fb_delayed[0:3] + rt.tool_offset * Rd[:, 2], atol=1e-15)
+        assert np.array_equal(obs.tool_true, rt.tool_point())
+        assert obs.t == rt.time and obs.handle_margin == rt._handle_margin()
+        before = c.handle[0:3].copy()
+        obs.handle_position[:] = 99.0  # the observation's arrays are its own
+        assert np.array_equal(c.handle[0:3], before) and not np.shares_memory(rt.operator_observation().handle_position, obs.handle_position)

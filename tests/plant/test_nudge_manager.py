@@ -153,3 +153,26 @@ def test_trial_goes_on_with_a_raising_recommender(tmp_path):
     assert out["success"] and out["fallbacks"] == out["decisions"] + out["fallbacks"] > 0
     recs = read_recommender_log(tmp_path / "trial" / "recommender.jsonl")
     assert any(r["kind"] == "fallback" and "broken" in r["reason"] for r in recs)
+
+
+def test_distribution_is_reused_while_the_nudges_in_force_stay_the_same(tmp_path):
+    """distribute() returns its last Distribution while the same nudges are live (and the gate is
+    unchanged); an expiry, a new decision or the gate closing recompute it; parameter changes
+    are logged once each."""
+    dyn = AssistParams.base().replace(guidance_scale=1.5)
+    log = RecommenderLogWriter(tmp_path / "rec.jsonl")
+    mgr = NudgeManager(Scripted(lambda t: Nudge(assist=dyn, cues=frozenset({Cue.force_warning}), start_time=t, duration=1.0, source="s")),
+                       log=log)
+    d0 = mgr.distribute(0.0, "engaged", "insertion")
+    assert mgr.distribute(0.1, "engaged", "insertion") is d0 and d0.assist == mgr.base and not d0.cues
+    mgr.decide(_snap(t=0.2))
+    d1 = mgr.distribute(0.3, "engaged", "insertion")
+    assert d1 is not d0 and d1.assist == dyn and d1.cues == {Cue.force_warning}
+    assert mgr.distribute(0.9, "engaged", "insertion") is d1
+    d2 = mgr.distribute(1.25, "engaged", "insertion")  # expired at 1.2 s
+    assert d2 is not d1 and d2.assist == mgr.base and not d2.active
+    d3 = mgr.distribute(1.3, "pause", "insertion")
+    assert d3 is not d2 and d3.gated and mgr.distribute(1.4, "pause", "insertion") is d3
+    log.close()
+    changes = [r for r in read_recommender_log(tmp_path / "rec.jsonl") if r["kind"] == "parameters" and r.get("reason") == "distributed"]
+    assert len(changes) == 2  # to the dynamic set and back, once each

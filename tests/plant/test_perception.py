@@ -211,3 +211,83 @@ def test_compiled_detector_and_tracker_equal_the_numpy_formulas_bit_for_bit() ->
         p_m, q_m = (CAM.T_WC @ want @ off)[:3, 3], G.matrix_to_quat((CAM.T_WC @ want @ off)[:3, :3])
         assert np.array_equal(ref.position, st.position + cfg.position_smoothing * (p_m - st.position))
         assert np.array_equal(ref.quaternion, G.quat_slerp(st.quaternion, q_m, cfg.orientation_smoothing))
+
+
+def _detect_reference(det: P.SimulatedDetector, true_poses: dict, t: float) -> list[tuple[str, np.ndarray]]:
+    """SimulatedDetector.detect as numpy code (the per-object loop the compiled path replaced):
+    T_W_tag = T_W_obj @ offset, the numpy visibility test, the same draws in the same order."""
+    det._next = (t if det._next is None else det._next) + det.period
+    while det._next <= t:
+        det._next += det.period
+    out = []
+    for name in sorted(true_poses):
+        T_W_tag = np.asarray(true_poses[name], dtype=float) @ det.tag_offsets.get(name, np.eye(4))
+        if not det.visible(T_W_tag):
+            continue
+        dp = det._L @ det.rng.standard_normal(3)
+        dw = det.config.orientation_noise_std * det.rng.standard_normal(3)
+        if det.rng.random() < det.config.dropout_probability:
+            continue
+        T_C = det.T_CW @ T_W_tag
+        out.append((name, G.transform(T_C[:3, :3] @ G.exp_so3(dw), T_C[:3, 3] + dp)))
+    return out
+
+
+def test_detect_equals_the_numpy_loop_bit_for_bit_at_the_image_edges() -> None:
+    """detect() (compiled geometry and visibility, SimulatedDetector.detect_stack) against the
+    numpy loop: the same objects seen, the same random stream, equal poses — with objects
+    exactly on the image border and on the camera's z = 1e-6 plane (where the compiled test
+    hands the decision to the numpy formula), behind the camera, and with tag offsets."""
+    rng = np.random.default_rng(3)
+    T_CW = G.transform_inverse(CAM.T_WC)
+    K = CAM.intrinsics
+
+    def at_pixel(u: float, v: float, depth: float) -> np.ndarray:
+        """A pose whose frame projects to pixel (u, v) at ``depth`` [m] in front of the camera."""
+        ray = np.linalg.solve(K, [u, v, 1.0]) * depth
+        return G.transform(G.exp_so3(rng.normal(0.0, 0.5, 3)), CAM.T_WC[:3, :3] @ ray + CAM.T_WC[:3, 3])
+
+    offsets = {"o1": _pose(0.0, 0.0, 0.01, (0.1, 0.0, 0.0))}
+    for k in range(30):
+        cfg = P.PerceptionConfig(dropout_probability=0.2, image_margin=int(k % 3) * 4)
+        det_a = P.SimulatedDetector(CAM, np.random.default_rng(k), cfg, tag_offsets=offsets)
+        det_b = P.SimulatedDetector(CAM, np.random.default_rng(k), cfg, tag_offsets=offsets)
+        m = cfg.image_margin
+        poses = {f"r{i}": at_pixel(*rng.uniform([-50, -50], [CAM.width + 50, CAM.height + 50]), rng.uniform(0.3, 2.0))
+                 for i in range(6)}
+        poses |= {"edge_u": at_pixel(CAM.width - m, rng.uniform(0, CAM.height), 1.0), "edge_v": at_pixel(m, m, 0.8),
+                  "o1": at_pixel(CAM.width / 2, CAM.height / 2, 1.2),
+                  "behind": G.transform(np.eye(3), CAM.T_WC[:3, 3] - 0.5 * CAM.T_WC[:3, 2]),
+                  "plane": G.transform(np.eye(3), CAM.T_WC[:3, 3] + 1e-6 * CAM.T_WC[:3, 2])}
+        t = 0.1 * k
+        got = det_a.detect(poses, t)
+        want = _detect_reference(det_b, poses, t)
+        assert [d.object_id for d in got] == [n for n, _ in want]
+        for d, (_, T) in zip(got, want):
+            assert np.array_equal(d.T_camera_tag, T) and d.t == t
+        assert det_a.rng.random() == det_b.rng.random()  # the same draws were made
+    # the border cases were decided as numpy decides them (both sides of the border occur above)
+    det = P.SimulatedDetector(CAM, np.random.default_rng(0), NO_NOISE)
+    for u in (CAM.width * (1 - 1e-15), float(CAM.width), CAM.width * (1 + 1e-15), 0.0, -1e-13):
+        T = at_pixel(u, CAM.height / 2, 1.0)
+        assert bool(det.detect({"x": T}, det._next or 0.0)) == det.visible(T)
+    with pytest.raises(ParameterError, match=r"true_poses\[bad\] contains NaN"):
+        P.SimulatedDetector(CAM, np.random.default_rng(0)).detect({"bad": np.full((4, 4), np.nan)}, 0.0)
+    with pytest.raises(ParameterError, match="shape"):
+        P.SimulatedDetector(CAM, np.random.default_rng(0)).detect_stack(("a", "b"), np.zeros((1, 4, 4)), 0.0)
+
+
+def test_published_pose_equals_the_geometry_functions_bit_for_bit() -> None:
+    """PoseTracker's published pose (compiled _published_pose) against G.transform(G.quat_to_matrix(q), p)
+    and G.matrix_to_pose7: exact, over random and near-degenerate (w ~ 0, negative w) quaternions."""
+    rng = np.random.default_rng(5)
+    for i in range(500):
+        q = rng.normal(size=4) * (1e-3 if i % 7 == 0 else 1.0)
+        if i % 5 == 0:
+            q[0] = 0.0 if i % 10 == 0 else -abs(q[0])
+        p = rng.normal(size=3)
+        T, pose = np.empty((4, 4)), np.empty(7)
+        assert P._published_pose(q, p, T, pose)
+        want = G.transform(G.quat_to_matrix(q), p)
+        assert np.array_equal(T, want) and np.array_equal(pose, G.matrix_to_pose7(want))
+    assert not P._published_pose(np.zeros(4), np.zeros(3), np.empty((4, 4)), np.empty(7))

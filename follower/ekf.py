@@ -170,10 +170,50 @@ class BeliefEKF:
             raise ParameterError("belief mean and covariance must be finite")
         self.mean, self.cov = mean, cov
         self.mean_prior, self.cov_prior = mean.copy(), cov.copy()
+        self._pending: tuple[np.ndarray, float, float] | None = None
         self.mean_post, self.cov_post = mean.copy(), cov.copy()
         self.last_update: UpdateResult | None = None
         self._q_theta: bytes | None = None
         self._q: np.ndarray | None = None
+
+    # The posterior and the last UpdateResult are diagnostics: the compiled step leaves them in
+    # its output block (:func:`compiled_step_block`) and they become arrays (views of it) when
+    # first read, not in every step.
+
+    def _set_compiled_update(self, block: np.ndarray, nis: float, log_likelihood: float) -> None:
+        """Posterior and update diagnostics are the regions of a compiled step's ``block``."""
+        self._pending = (block, nis, log_likelihood)
+
+    def _materialise(self) -> None:
+        block, nis, loglik = self._pending  # type: ignore[misc]
+        self._pending = None
+        nx, ny = self.model.nx, self.observation.ny
+        o = step_block_offsets(nx, ny, self.model.nu)
+        mean = block[o[0]:o[1]]
+        cov = block[o[1]:o[2]].reshape(nx, nx)
+        innovation = block[o[2]:o[3]]
+        s = block[o[3]:o[4]].reshape(ny, ny)
+        gain = block[o[4]:o[5]].reshape(nx, ny)
+        self.__dict__["mean_post"], self.__dict__["cov_post"] = mean, cov
+        self.__dict__["last_update"] = UpdateResult._of(mean, cov, innovation, s, gain, nis, loglik)
+
+    def _diagnostic(name: str) -> property:  # type: ignore[misc]
+        def get(self: BeliefEKF) -> Any:
+            if self._pending is not None:
+                self._materialise()
+            return self.__dict__[name]
+
+        def put(self: BeliefEKF, value: Any) -> None:
+            if self._pending is not None:  # the others stay those of the block
+                self._materialise()
+            self.__dict__[name] = value
+
+        return property(get, put, doc=f"``{name}`` (diagnostics; see the class docstring)")
+
+    mean_post = _diagnostic("mean_post")
+    cov_post = _diagnostic("cov_post")
+    last_update = _diagnostic("last_update")
+    del _diagnostic
 
     def process_noise(self) -> np.ndarray:
         """Q at the current theta (cached while its assist entries are unchanged: Q is the
@@ -272,6 +312,16 @@ try:  # pragma: no cover - environment-dependent
         return sig, codegen
 except ImportError:  # pragma: no cover
     _numba = None
+
+def step_block_offsets(nx: int, ny: int, nu: int) -> tuple[int, ...]:
+    """Where :func:`compiled_step_block` writes its outputs in the block: the starts of the
+    posterior mean (nx), posterior covariance (nx, nx), innovation (ny), S (ny, ny), K (nx, ny),
+    command (nu), prior mean (nx), prior covariance (nx, nx), applied force (nu), and the size."""
+    o = [0]
+    for n in (nx, nx * nx, ny, ny * ny, nx * ny, nu, nx, nx * nx, nu):
+        o.append(o[-1] + n)
+    return tuple(o)
+
 
 # the five functions, in this order (rows of CompiledModelFunctions.addresses)
 _F_H, _F_C, _F_R, _F_STEP, _F_JAC = range(5)
@@ -391,14 +441,15 @@ if _numba is not None:
         return out
 
     @_njit
-    def _times_sparse_t_wide(left, m, nz, nn):  # pragma: no cover - compiled
-        """:func:`_times_sparse_t` with the rows of ``left`` as the innermost loop: every
-        entry is still 0.0 + the same products added in the same order (so the same bits),
-        but the entries' sums are independent, so the loop vectorises instead of waiting on
-        one floating-point addition after another."""
+    def _times_sparse_t_wide_t(left, m, nz, nn):  # pragma: no cover - compiled
+        """(left @ m^T)^T (rows of m, rows of left), visiting the nonzeros (nz, nn) of m's rows,
+        with the rows of ``left`` as the innermost loop: every entry is 0.0 + the same products
+        added in the same order as a row-by-row product, but the entries' sums are independent,
+        so the loop vectorises instead of waiting on one floating-point addition after another.
+        Returned transposed: the callers read it symmetrised (or transposed) anyway."""
         n = left.shape[0]
         rows = m.shape[0]
-        lt = np.empty((left.shape[1], n))  # left^T: contiguous along left's rows
+        lt = np.empty((left.shape[1], n))
         for i in range(n):
             for k in range(left.shape[1]):
                 lt[k, i] = left[i, k]
@@ -409,11 +460,43 @@ if _numba is not None:
                 v = m[j, k]
                 for i in range(n):
                     out_t[j, i] += lt[k, i] * v
-        out = np.empty((n, rows))
-        for i in range(n):
-            for j in range(rows):
-                out[i, j] = out_t[j, i]
-        return out
+        return out_t
+
+    @_njit
+    def _observed_columns(c_nz, c_nn, nx):  # pragma: no cover - compiled
+        """The columns where some row of a sparse matrix (nonzeros c_nz, c_nn) is nonzero, ascending."""
+        seen = np.zeros(nx, dtype=np.bool_)
+        for i in range(c_nn.shape[0]):
+            for t in range(c_nn[i]):
+                seen[c_nz[i, t]] = True
+        return np.nonzero(seen)[0]
+
+    @_njit
+    def _row_nonzeros_among(m, columns):  # pragma: no cover - compiled
+        """:func:`_row_nonzeros` of a square ``m`` that is zero off its diagonal but in the
+        ascending ``columns``: the same lists (ascending, exact zeros left out), without scanning
+        the zeros."""
+        n = m.shape[0]
+        nz = np.empty(m.shape, dtype=np.int64)
+        nn = np.zeros(n, dtype=np.int64)
+        for a in range(n):
+            cnt = 0
+            diag_done = False
+            for t in range(columns.shape[0]):
+                b = columns[t]
+                if not diag_done and a <= b:
+                    if a < b and m[a, a] != 0.0:
+                        nz[a, cnt] = a
+                        cnt += 1
+                    diag_done = True
+                if m[a, b] != 0.0:
+                    nz[a, cnt] = b
+                    cnt += 1
+            if not diag_done and m[a, a] != 0.0:
+                nz[a, cnt] = a
+                cnt += 1
+            nn[a] = cnt
+        return nz, nn
 
     @_njit
     def _symmetrised(p):  # pragma: no cover - compiled
@@ -514,9 +597,14 @@ if _numba is not None:
             for j in range(nx):
                 wmat[i, j] = cp[i, j]
             wmat[i, nx] = innov[i]
+        # exact zeros of L (rows of S that C does not couple: unobserved cue rows) are skipped:
+        # w - 0 * x is w for finite x, and no entry of W is -0.0 (its columns start as sums
+        # from +0.0 or as the innovation, and w - v is -0.0 only for w = -0.0), so the same bits
         for i in range(ny):
             for k in range(i):
                 lik = chol[i, k]
+                if lik == 0.0:
+                    continue
                 for col in range(nx + 1):
                     wmat[i, col] -= lik * wmat[k, col]
             lii = chol[i, i]
@@ -525,6 +613,8 @@ if _numba is not None:
         for i in range(ny - 1, -1, -1):
             for k in range(i + 1, ny):
                 lki = chol[k, i]
+                if lki == 0.0:
+                    continue
                 for col in range(nx + 1):
                     wmat[i, col] -= lki * wmat[k, col]
             lii = chol[i, i]
@@ -542,26 +632,29 @@ if _numba is not None:
                     b = c_nz[i, t]
                     ikc[a, b] -= g * c[i, b]
             ikc[a, a] += 1.0
-        k_nz, k_nn = _row_nonzeros(ikc)
-        # Joseph form: (I - K C) P (I - K C)^T + K R K^T
-        post = _times_sparse_t_wide(_sparse_times(ikc, k_nz, k_nn, cov), ikc, k_nz, k_nn)
+        k_nz, k_nn = _row_nonzeros_among(ikc, _observed_columns(c_nz, c_nn, nx))
+        # Joseph form: (I - K C) P (I - K C)^T + K R K^T, kept transposed (post_t[j, i] = post[i, j])
+        post_t = _times_sparse_t_wide_t(_sparse_times(ikc, k_nz, k_nn, cov), ikc, k_nz, k_nn)
         gr = np.empty((nx, ny))  # K R
         for a in range(nx):
             for i in range(ny):
                 gr[a, i] = gain[a, i] * r[i]
         # K R K^T: entry (a, b) is 0.0 + sum_i gr[a, i] K[b, i] in i order; b innermost (K^T's
         # rows are wmat's first nx columns) so the sums run side by side: the same bits
+        # (an exact zero of K R adds 0 * w = +-0 to a sum that started at +0.0: skipped, the same bits)
         acc_row = np.empty(nx)
         for a in range(nx):
             for b in range(nx):
                 acc_row[b] = 0.0
             for i in range(ny):
                 g = gr[a, i]
+                if g == 0.0:
+                    continue
                 for b in range(nx):
                     acc_row[b] += g * wmat[i, b]
             for b in range(nx):
-                post[a, b] = post[a, b] + acc_row[b]
-        cov_post = _symmetrised(post)
+                post_t[b, a] = post_t[b, a] + acc_row[b]
+        cov_post = _symmetrised(post_t)  # 0.5 (post[i, j] + post[j, i]): addition commutes bit for bit
         for a in range(nx):
             acc_row[a] = 0.0
         for i in range(ny):
@@ -628,16 +721,42 @@ if _numba is not None:
             for i in range(nx):
                 a[i, j] = a_out[i + j * nx]
         a_nz, a_nn = _row_nonzeros(a)  # shift registers, axis blocks
-        p = _times_sparse_t_wide(_sparse_times(a, a_nz, a_nn, cov), a, a_nz, a_nn)  # A P A^T + Q
-        for i in range(nx):
-            for j in range(nx):
-                p[i, j] = p[i, j] + q[i, j]
-        cov_prior = _symmetrised(p)
+        p_t = _times_sparse_t_wide_t(_sparse_times(a, a_nz, a_nn, cov), a, a_nz, a_nn)  # (A P A^T)^T
+        for j in range(nx):
+            for i in range(nx):
+                p_t[j, i] = p_t[j, i] + q[i, j]  # + Q: p[i, j] + q[i, j]
+        cov_prior = _symmetrised(p_t)
         mean_prior = f_out[:nx].copy()
         applied = np.empty(u.shape[0])
         for i in range(u.shape[0]):
             applied[i] = u[i] + (noise_std + noise_fraction * abs(u[i])) * noise[i]
         return mean_prior, cov_prior, applied
+
+    @_njit
+    def compiled_step_block(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, a_out, mean, cov, y, r_in, have_r, theta,
+                            phi, x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u,
+                            forward_theta, gain_factor, y_noise, q, noise, noise_std, noise_fraction,
+                            block):  # pragma: no cover - compiled
+        """:func:`compiled_step_into` with its nine outputs as consecutive regions of one fresh
+        ``block`` (:func:`step_block_offsets`): one allocation in the caller instead of nine, and
+        the posterior and diagnostics need no array objects until they are read."""
+        nx = mean.shape[0]
+        ny = y.shape[0]
+        nu = u_ref.shape[0]
+        o1 = nx
+        o2 = o1 + nx * nx
+        o3 = o2 + ny
+        o4 = o3 + ny * ny
+        o5 = o4 + nx * ny
+        o6 = o5 + nu
+        o7 = o6 + nx
+        o8 = o7 + nx * nx
+        return compiled_step_into(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, a_out, mean, cov, y, r_in, have_r,
+                                  theta, phi, x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force,
+                                  forward_u, forward_theta, gain_factor, y_noise, q, noise, noise_std, noise_fraction,
+                                  block[0:o1], block[o1:o2].reshape((nx, nx)), block[o2:o3], block[o3:o4].reshape((ny, ny)),
+                                  block[o4:o5].reshape((nx, ny)), block[o5:o6], block[o6:o7], block[o7:o8].reshape((nx, nx)),
+                                  block[o8:o8 + nu])
 
     @_njit
     def compiled_step_into(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, a_out, mean, cov, y, r_in, have_r, theta,

@@ -153,6 +153,7 @@ class FollowerOperator:
         self._law_scalars = (self._rp.start, self._rp.stop, float(unc.kappa), float(unc.sigma_ref),
                              bool(params.uncertainty_scaling), float(params.max_force))
         self._sizes = (model.nx, observation.ny, model.nu)
+        self._block_offsets = _ekf.step_block_offsets(model.nx, observation.ny, model.nu)
         self._kernel_args_of: CompiledModelFunctions | None = None
         self._kernel_args: tuple[Any, ...] = ()
         self._noise_std, self._noise_fraction = float(params.motor_noise_std), float(params.motor_noise_fraction)
@@ -285,16 +286,14 @@ class FollowerOperator:
             noise = None
         if not self.reaction_steps:
             # one call: the motor noise is the next draw after the caller's, as in the numpy path;
-            # the kernel fills fresh arrays allocated here (cheaper than returning its own)
+            # the kernel fills one fresh block allocated here (cheaper than returning its own arrays)
             if noise is None:
                 noise = self.rng.standard_normal(nu)
-            empty = np.empty
-            mean, cov, innov, s, gain = empty(nx), empty((nx, nx)), empty(ny), empty((ny, ny)), empty((nx, ny))
-            u_cmd, mean_prior, cov_prior, u_applied = empty(nu), empty(nx), empty((nx, nx)), empty(nu)
-            status, nis, loglik, alpha = ekf.compiled_step_into(
+            o = self._block_offsets
+            block = np.empty(o[9])
+            status, nis, loglik, alpha = ekf.compiled_step_block(
                 *fargs, b.mean, b.cov, y, r_arg, have_r, th, ph, x_ref, u_ref, k, *self._law_scalars, forward_u, thc,
-                float(gain_factor), y_noise, b.process_noise(), noise, self._noise_std, self._noise_fraction,
-                mean, cov, innov, s, gain, u_cmd, mean_prior, cov_prior, u_applied)
+                float(gain_factor), y_noise, b.process_noise(), noise, self._noise_std, self._noise_fraction, block)
         else:
             status, mean, cov, innov, s, gain, nis, loglik, u_cmd, alpha = ekf.compiled_update_command(
                 *fargs[:9], b.mean, b.cov, y, r_arg, have_r, th, ph, x_ref, u_ref, k, *self._law_scalars, forward_u, thc,
@@ -306,13 +305,15 @@ class FollowerOperator:
             raise ParameterError(f"observation has non-finite entries: {bad}")
         if status == 2:
             raise ParameterError("innovation covariance S = C P C^T + R is not positive definite (check R)")
-        b.mean_post, b.cov_post = mean, cov
-        b.last_update = UpdateResult._of(mean, cov, innov, s, gain, nis, loglik)
         self.last_alpha = alpha
         if not self.reaction_steps:
-            u_exec = u_cmd
-            b.mean, b.cov = mean_prior, cov_prior
+            b._set_compiled_update(block, nis, loglik)  # posterior and diagnostics: views made when read
+            u_exec = block[o[5]:o[6]]
+            b.mean, b.cov = block[o[6]:o[7]], block[o[7]:o[8]].reshape(nx, nx)
+            u_applied = block[o[8]:o[9]]
         else:
+            b.mean_post, b.cov_post = mean, cov
+            b.last_update = UpdateResult._of(mean, cov, innov, s, gain, nis, loglik)
             self._pending.append(u_cmd)
             u_exec = self._pending.popleft()
             if noise is None:

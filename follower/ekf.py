@@ -338,11 +338,14 @@ class CompiledModelFunctions:
         import ctypes
 
         self._lib = lib
-        self.x = np.zeros(model.nx)
-        self.u = np.zeros(model.nu)
-        self.theta = np.zeros(model.ntheta)
-        self.phi = np.zeros(observation.nphi)
-        self.out = [np.zeros(n) for n in outs]
+        # every buffer is a region of one array (``buffers``; starts and end in ``buffer_offsets``:
+        # x, u, theta, phi, then the five outputs), so a kernel takes two arguments, not nine
+        sizes = [model.nx, model.nu, model.ntheta, observation.nphi, *outs]
+        self.buffer_offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self.buffers = np.zeros(int(self.buffer_offsets[-1]))
+        views = [self.buffers[self.buffer_offsets[i]:self.buffer_offsets[i + 1]] for i in range(len(sizes))]
+        self.x, self.u, self.theta, self.phi = views[:4]
+        self.out = views[4:]
         inputs = {_F_H: (self.x, self.theta), _F_C: (self.x, self.theta), _F_R: (self.x, self.theta, self.phi),
                   _F_STEP: (self.x, self.u, self.theta), _F_JAC: (self.x, self.u, self.theta)}
         self._keep: list[np.ndarray] = []
@@ -428,19 +431,6 @@ if _numba is not None:
         return out
 
     @_njit
-    def _times_sparse_t(left, m, nz, nn):  # pragma: no cover - compiled
-        """left @ m^T, visiting the nonzeros (nz, nn) of m's rows."""
-        out = np.empty((left.shape[0], m.shape[0]))
-        for i in range(left.shape[0]):
-            for j in range(m.shape[0]):
-                acc = 0.0
-                for t in range(nn[j]):
-                    k = nz[j, t]
-                    acc += left[i, k] * m[j, k]
-                out[i, j] = acc
-        return out
-
-    @_njit
     def _times_sparse_t_wide_t(left, m, nz, nn):  # pragma: no cover - compiled
         """(left @ m^T)^T (rows of m, rows of left), visiting the nonzeros (nz, nn) of m's rows,
         with the rows of ``left`` as the innermost loop: every entry is 0.0 + the same products
@@ -499,14 +489,23 @@ if _numba is not None:
         return nz, nn
 
     @_njit
-    def _symmetrised(p):  # pragma: no cover - compiled
-        """(p + p^T) / 2."""
+    def _times_sparse_t_into(left, m, nz, nn, out):  # pragma: no cover - compiled
+        """out = left @ m^T, visiting the nonzeros (nz, nn) of m's rows."""
+        for i in range(left.shape[0]):
+            for j in range(m.shape[0]):
+                acc = 0.0
+                for t in range(nn[j]):
+                    k = nz[j, t]
+                    acc += left[i, k] * m[j, k]
+                out[i, j] = acc
+
+    @_njit
+    def _symmetrised_into(p, out):  # pragma: no cover - compiled
+        """out = (p + p^T) / 2."""
         n = p.shape[0]
-        out = np.empty((n, n))
         for i in range(n):
             for j in range(n):
                 out[i, j] = 0.5 * (p[i, j] + p[j, i])
-        return out
 
     @_njit
     def compiled_noise_var(addr, xb, thb, phib, r_out, mean, theta, phi):  # pragma: no cover - compiled
@@ -521,10 +520,15 @@ if _numba is not None:
         return r_out.copy()
 
     @_njit
-    def compiled_update_command(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, mean, cov, y, r_in, have_r, theta,
+    def _update_command_into(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, mean, cov, y, r_in, have_r, theta,
                                 phi, x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u,
-                                forward_theta, gain_factor, y_noise):  # pragma: no cover
-        """:func:`ekf_update` (Joseph form) with R, h, C from the compiled functions at ``mean``,
+                                forward_theta, gain_factor, y_noise, mean_post, cov_post, innov, s,
+                               gain, u):  # pragma: no cover
+        """:func:`compiled_update_command` into the caller's ``mean_post`` (nx,), ``cov_post``
+        (nx, nx), ``innov`` (ny,), ``s`` (ny, ny), ``gain`` (nx, ny) and ``u`` (nu,); returns
+        (status, nis, log_likelihood, alpha), the arrays valid only for status 0.
+
+        :func:`ekf_update` (Joseph form) with R, h, C from the compiled functions at ``mean``,
         then FollowerOperator.command on the posterior — or, with a forward model, on the
         posterior mean predicted through the inputs ``forward_u`` (m, nu), oldest first, by the
         compiled f_d at ``forward_theta`` (m = 0: no prediction; a Smith predictor over a
@@ -543,7 +547,7 @@ if _numba is not None:
         if not perceive:
             for i in range(ny):
                 if not np.isfinite(y[i]):
-                    return 1, mean, cov, y, cov, cov, 0.0, 0.0, u_ref, 1.0
+                    return 1, 0.0, 0.0, 1.0
         for i in range(nx):
             xb[i] = mean[i]
         for i in range(theta.shape[0]):
@@ -562,19 +566,18 @@ if _numba is not None:
                 yv[i] = y[i] + math.sqrt(r[i]) * y_noise[i]
             for i in range(ny):
                 if not np.isfinite(yv[i]):
-                    return 1, mean, cov, y, cov, cov, 0.0, 0.0, u_ref, 1.0
+                    return 1, 0.0, 0.0, 1.0
         _eval_fn(addr, 0)
         _eval_fn(addr, 1)
         c = np.empty((ny, nx))
         for j in range(nx):
             for i in range(ny):
                 c[i, j] = c_out[i + j * ny]
-        innov = np.empty(ny)
         for i in range(ny):
             innov[i] = yv[i] - h_out[i]
         c_nz, c_nn = _row_nonzeros(c)  # C is sparse: a few states are observed
         cp = _sparse_times(c, c_nz, c_nn, cov)  # C P
-        s = _times_sparse_t(cp, c, c_nz, c_nn)  # C P C^T + R
+        _times_sparse_t_into(cp, c, c_nz, c_nn, s)  # C P C^T + R
         for i in range(ny):
             s[i, i] += r[i]
         chol = np.zeros((ny, ny))
@@ -583,7 +586,7 @@ if _numba is not None:
             for k in range(j):
                 d -= chol[j, k] * chol[j, k]
             if not d > 0.0:
-                return 2, mean, cov, y, cov, cov, 0.0, 0.0, u_ref, 1.0
+                return 2, 0.0, 0.0, 1.0
             ljj = math.sqrt(d)
             chol[j, j] = ljj
             for i in range(j + 1, ny):
@@ -620,7 +623,6 @@ if _numba is not None:
             lii = chol[i, i]
             for col in range(nx + 1):
                 wmat[i, col] = wmat[i, col] / lii
-        gain = np.empty((nx, ny))
         for i in range(ny):
             for j in range(nx):
                 gain[j, i] = wmat[i, j]
@@ -654,14 +656,13 @@ if _numba is not None:
                     acc_row[b] += g * wmat[i, b]
             for b in range(nx):
                 post_t[b, a] = post_t[b, a] + acc_row[b]
-        cov_post = _symmetrised(post_t)  # 0.5 (post[i, j] + post[j, i]): addition commutes bit for bit
+        _symmetrised_into(post_t, cov_post)  # 0.5 (post[i, j] + post[j, i]): addition commutes bit for bit
         for a in range(nx):
             acc_row[a] = 0.0
         for i in range(ny):
             inn = innov[i]
             for a in range(nx):
                 acc_row[a] += wmat[i, a] * inn
-        mean_post = np.empty(nx)
         for a in range(nx):
             mean_post[a] = mean[a] + acc_row[a]
         nis = 0.0
@@ -691,7 +692,6 @@ if _numba is not None:
             var = var / (rp_hi - rp_lo)
             alpha = 1.0 / (1.0 + kappa * max(var, 0.0) / sigma_ref**2)
         nu = u_ref.shape[0]
-        u = np.empty(nu)
         for i in range(nu):
             acc = 0.0
             for j in range(nx):
@@ -700,13 +700,33 @@ if _numba is not None:
         if gain_factor != 1.0:  # the feedback part scaled (a heeded speed warning), clipped again
             for i in range(nu):
                 u[i] = min(max(u_ref[i] + gain_factor * (u[i] - u_ref[i]), -max_force), max_force)
+        return 0, nis, loglik, alpha
+
+    @_njit
+    def compiled_update_command(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, mean, cov, y, r_in, have_r, theta,
+                                phi, x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u,
+                                forward_theta, gain_factor, y_noise):  # pragma: no cover
+        """:func:`_update_command_into` into fresh arrays: returns (status, mean_post, cov_post,
+        innovation, S, K, nis, log_likelihood, u_cmd, alpha); status 1 = y not finite, 2 = S not
+        positive definite (nothing else is valid then)."""
+        nx = mean.shape[0]
+        ny = y.shape[0]
+        nu = u_ref.shape[0]
+        mean_post, cov_post, innov = np.empty(nx), np.empty((nx, nx)), np.empty(ny)
+        s, gain, u = np.empty((ny, ny)), np.empty((nx, ny)), np.empty(nu)
+        status, nis, loglik, alpha = _update_command_into(
+            addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, mean, cov, y, r_in, have_r, theta, phi, x_ref, u_ref,
+            gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u, forward_theta, gain_factor, y_noise,
+            mean_post, cov_post, innov, s, gain, u)
+        if status != 0:
+            return status, mean, cov, y, cov, cov, 0.0, 0.0, u_ref, 1.0
         return 0, mean_post, cov_post, innov, s, gain, nis, loglik, u, alpha
 
     @_njit
-    def compiled_predict(addr, xb, ub, thb, f_out, a_out, mean, cov, u, theta, q, noise, noise_std, noise_fraction):  # pragma: no cover
-        """:func:`ekf_predict` with f_d and A from the compiled functions at (mean, u, theta),
-        and the motor noise of FollowerOperator.act: returns (mean_prior, cov_prior,
-        u + (noise_std + noise_fraction |u|) noise)."""
+    def _predict_into(addr, xb, ub, thb, f_out, a_out, mean, cov, u, theta, q, noise, noise_std, noise_fraction, mean_prior,
+                      cov_prior, applied):  # pragma: no cover
+        """:func:`compiled_predict` into the caller's ``mean_prior`` (nx,), ``cov_prior`` (nx, nx)
+        and ``applied`` (nu,) = u + (noise_std + noise_fraction |u|) noise."""
         nx = mean.shape[0]
         for i in range(nx):
             xb[i] = mean[i]
@@ -725,11 +745,21 @@ if _numba is not None:
         for j in range(nx):
             for i in range(nx):
                 p_t[j, i] = p_t[j, i] + q[i, j]  # + Q: p[i, j] + q[i, j]
-        cov_prior = _symmetrised(p_t)
-        mean_prior = f_out[:nx].copy()
-        applied = np.empty(u.shape[0])
+        _symmetrised_into(p_t, cov_prior)
+        for i in range(nx):
+            mean_prior[i] = f_out[i]
         for i in range(u.shape[0]):
             applied[i] = u[i] + (noise_std + noise_fraction * abs(u[i])) * noise[i]
+
+    @_njit
+    def compiled_predict(addr, xb, ub, thb, f_out, a_out, mean, cov, u, theta, q, noise, noise_std, noise_fraction):  # pragma: no cover
+        """:func:`ekf_predict` with f_d and A from the compiled functions at (mean, u, theta),
+        and the motor noise of FollowerOperator.act: returns (mean_prior, cov_prior,
+        u + (noise_std + noise_fraction |u|) noise)."""
+        nx = mean.shape[0]
+        mean_prior, cov_prior, applied = np.empty(nx), np.empty((nx, nx)), np.empty(u.shape[0])
+        _predict_into(addr, xb, ub, thb, f_out, a_out, mean, cov, u, theta, q, noise, noise_std, noise_fraction, mean_prior,
+                      cov_prior, applied)
         return mean_prior, cov_prior, applied
 
     @_njit
@@ -759,6 +789,20 @@ if _numba is not None:
                                   block[o8:o8 + nu])
 
     @_njit
+    def compiled_step_packed(addr, buffers, offsets, mean, cov, y, r_in, have_r, theta, phi, x_ref, u_ref, gain_k, law, forward_u,
+                             forward_theta, gain_factor, y_noise, q, noise, block):  # pragma: no cover - compiled
+        """:func:`compiled_step_block` with the functions' buffers as the regions of
+        ``buffers`` (:attr:`CompiledModelFunctions.buffer_offsets`) and the law's constants packed
+        in ``law`` = (rp_lo, rp_hi, kappa, sigma_ref, scaling (1/0), max_force, noise_std,
+        noise_fraction): 21 arguments instead of 35 (each costs the call its unboxing)."""
+        o = offsets
+        return compiled_step_block(addr, buffers[o[0]:o[1]], buffers[o[1]:o[2]], buffers[o[2]:o[3]], buffers[o[3]:o[4]],
+                                   buffers[o[4]:o[5]], buffers[o[5]:o[6]], buffers[o[6]:o[7]], buffers[o[7]:o[8]],
+                                   buffers[o[8]:o[9]], mean, cov, y, r_in, have_r, theta, phi, x_ref, u_ref, gain_k,
+                                   int(law[0]), int(law[1]), law[2], law[3], law[4] != 0.0, law[5], forward_u, forward_theta,
+                                   gain_factor, y_noise, q, noise, law[6], law[7], block)
+
+    @_njit
     def compiled_step_into(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, a_out, mean, cov, y, r_in, have_r, theta,
                            phi, x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u,
                            forward_theta, gain_factor, y_noise, q, noise, noise_std, noise_fraction, mean_post, cov_post,
@@ -769,19 +813,12 @@ if _numba is not None:
         caller's fresh ``mean_post`` ... ``applied`` (valid only when status is 0): boxing
         arrays allocated inside a kernel costs ~1 us each on return, more than the copies.
         Returns (status, nis, log_likelihood, alpha)."""
-        status, mp, cp, inn, ss, g, nis, loglik, u, alpha = compiled_update_command(
+        status, nis, loglik, alpha = _update_command_into(
             addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, mean, cov, y, r_in, have_r, theta, phi, x_ref, u_ref,
-            gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u, forward_theta, gain_factor, y_noise)
+            gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u, forward_theta, gain_factor, y_noise,
+            mean_post, cov_post, innov, s, gain, u_cmd)
         if status != 0:
             return status, nis, loglik, alpha
-        m1, c1, app = compiled_predict(addr, xb, ub, thb, f_out, a_out, mp, cp, u, theta, q, noise, noise_std, noise_fraction)
-        mean_post[:] = mp
-        cov_post[:, :] = cp
-        innov[:] = inn
-        s[:, :] = ss
-        gain[:, :] = g
-        u_cmd[:] = u
-        mean_prior[:] = m1
-        cov_prior[:, :] = c1
-        applied[:] = app
+        _predict_into(addr, xb, ub, thb, f_out, a_out, mean_post, cov_post, u_cmd, theta, q, noise, noise_std, noise_fraction,
+                      mean_prior, cov_prior, applied)
         return status, nis, loglik, alpha

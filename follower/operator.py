@@ -154,9 +154,14 @@ class FollowerOperator:
                              bool(params.uncertainty_scaling), float(params.max_force))
         self._sizes = (model.nx, observation.ny, model.nu)
         self._block_offsets = _ekf.step_block_offsets(model.nx, observation.ny, model.nu)
+        self._draws = np.empty(observation.ny + model.nu)  # act_perceiving's normals: perception, then motor noise
+        self._draw_views = (self._draws[:observation.ny], self._draws[observation.ny:])
         self._kernel_args_of: CompiledModelFunctions | None = None
         self._kernel_args: tuple[Any, ...] = ()
         self._noise_std, self._noise_fraction = float(params.motor_noise_std), float(params.motor_noise_fraction)
+        #: the same constants packed for ekf.compiled_step_packed
+        self._law = np.array([*self._law_scalars[:4], 1.0 if self._law_scalars[4] else 0.0, self._law_scalars[5],
+                              self._noise_std, self._noise_fraction])
 
     def _prior_cov(self) -> np.ndarray:
         lay, p = self.model.layout, self.params
@@ -278,9 +283,10 @@ class FollowerOperator:
         if forward_u is not self._no_forward:
             forward_u = np.ascontiguousarray(forward_u, dtype=float).reshape(-1, nu)
         if perceive:
-            # the perception noise then the motor noise: one draw, the same numbers as two
-            draws = self.rng.standard_normal(ny + nu)
-            y_noise, noise = draws[:ny], draws[ny:]
+            # the perception noise then the motor noise: one draw, the same numbers as two, into
+            # a buffer the kernel reads within this call
+            self.rng.standard_normal(out=self._draws)
+            y_noise, noise = self._draw_views
         else:
             y_noise = self._no_noise
             noise = None
@@ -291,9 +297,10 @@ class FollowerOperator:
                 noise = self.rng.standard_normal(nu)
             o = self._block_offsets
             block = np.empty(o[9])
-            status, nis, loglik, alpha = ekf.compiled_step_block(
-                *fargs, b.mean, b.cov, y, r_arg, have_r, th, ph, x_ref, u_ref, k, *self._law_scalars, forward_u, thc,
-                float(gain_factor), y_noise, b.process_noise(), noise, self._noise_std, self._noise_fraction, block)
+            F = self.compiled
+            status, nis, loglik, alpha = ekf.compiled_step_packed(
+                F.addresses, F.buffers, F.buffer_offsets, b.mean, b.cov, y, r_arg, have_r, th, ph, x_ref, u_ref, k, self._law,
+                forward_u, thc, float(gain_factor), y_noise, b.process_noise(), noise, block)
         else:
             status, mean, cov, innov, s, gain, nis, loglik, u_cmd, alpha = ekf.compiled_update_command(
                 *fargs[:9], b.mean, b.cov, y, r_arg, have_r, th, ph, x_ref, u_ref, k, *self._law_scalars, forward_u, thc,

@@ -334,6 +334,8 @@ class FollowerDriver:
         self._rows_arr = np.array(self._rows, dtype=np.int64)
         self.p_BH = np.ascontiguousarray(self.p_BH, dtype=float)
         self._y_clean = np.zeros(self.obs_model.ny)  # the compiled observation's buffer
+        self._theta_buf = np.zeros(4 + self.model.n)  # act's theta (the follower copies it)
+        self._theta_buf_key: Any = None  # the AssistParams its first four entries are
         widths = {n: b[n].stop - b[n].start for n in b}
         if sum(widths.values()) != self.obs_model.ny or [widths[n] for n in ("handle_position", "robot_visual", "contact_force",
                                                                               "distance", "alignment_linear", "force_warning",
@@ -568,7 +570,13 @@ class FollowerDriver:
             self.last_force = hand[:3].copy()
             return hand
         goal = self.truth.target_for(phase, targets)
-        th = self.theta(obs, goal)
+        # theta (as self.theta builds it) in a buffer: the follower copies what it keeps
+        if obs.assist is not self._theta_buf_key:
+            self.theta(obs, goal)
+            self._theta_buf[:4] = self._assist_vec
+            self._theta_buf_key = obs.assist
+        th = self._theta_buf
+        th[4:] = goal
         phi = self._phi(frozenset(obs.cues))
         fo = self.follower
         if fo.compiled is not None:

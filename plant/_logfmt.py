@@ -1,44 +1,81 @@
-"""Compiled formatting of sensor-log rows: ``%.{P}g`` of every value, byte for byte as Python's
-``'%.{P}g' % x`` (the same text as :meth:`~teleonudge.plant.logs.SensorLogWriter.write_values`).
+"""Compiled formatting of sensor-log rows, byte for byte as Python: ``repr`` of the time and
+``'%.{P}g' % x`` of every value (the text of :meth:`~teleonudge.plant.logs.SensorLogWriter.write_values`).
 
-Python spends ~0.36 us per value on ``%`` formatting — at 200 Hz the three sensor logs' ~126
-values per tick cost ~9 ms per simulated second, more than a tenth of the lockstep loop. Here a
-row block is formatted in compiled code (numba, a core dependency) at a fraction of that.
+Python spends ~0.4-0.6 us per value on ``%`` formatting and 0.1-0.6 us on a time's ``repr`` —
+at 200 Hz the three sensor logs' ~126 values per tick cost ~9 ms per simulated second, more
+than a tenth of the lockstep loop. Here a row block is formatted in compiled code (numba, a
+core dependency) at ~35 ns per value (benchmarks/logfmt.py). A row with a field the compiled
+path cannot vouch for is formatted by Python's ``%`` instead, so the text is always Python's.
 
-Exactness. A finite nonzero value ``a`` is printed with P significant digits: the integer
-``N = round_half_even(a * 10**s)``, ``s = P - 1 - floor(log10 a)``. The product is formed in
-double-double arithmetic (Dekker's exact product against a table of 10**s as hi + lo pairs,
-computed with exact rationals), which bounds its error by ~2**-104 relative, i.e. < 1e-19 for
-``N < 10**15`` (``float_digits`` <= 15; more digits fall back to Python). Rounding to the nearest integer is then exact unless the product lies within
-``_TIE_GUARD`` (1e-12, seven orders above that bound) of a half-integer; such values, and
-magnitudes outside 1e-200..1e200, are flagged and the caller formats their rows with Python's
-``%`` instead. Exponent correction (a value that rounds up to 10**P) follows C's rule: the
-exponent is that of the rounded value. The 'g' layout (fixed for -4 <= exponent < P, else
-``d.ddde+XX``, trailing zeros and a bare point removed, ``nan``/``inf``/``-inf``, ``-0``) is
-C's and Python's. :func:`self_check` compares against Python on edge cases.
+``%.{P}g`` (P <= 15). A finite nonzero ``a`` of binary exponent ``e2`` (``2**e2 <= a <
+2**(e2+1)``, read from the bit pattern) has ``k = floor(log10 a)`` equal to ``k0 = floor(e2
+log10 2)`` (exactly ``e2 * 78913 >> 18``) or ``k0 + 1``; one comparison with the double
+nearest to ``10**(k0+1)`` picks it. That comparison errs only for the one double equal to that
+rounding when it lies below ``10**(k0+1)``; then ``a * 10**s`` is below ``10**(P-1)`` by <
+2**-53 relative, rounds up to ``10**(P-1)`` and gives the digits and exponent the exact ``k``
+gives (whose product rounds up to ``10**P``, a carry into the next exponent). The digits are
+the integer ``N = round_half_even(a * 10**s)``, ``s = P - 1 - k``: the product is formed in
+double-double arithmetic (a fused multiply-add gives the exact error of ``a * hi``; ``10**s =
+hi + lo`` from exact rationals), which bounds its error by ~2**-104 relative, i.e. < 1e-19 for
+``N < 10**15``; the fraction's own roundings add < 3e-16. Rounding to the nearest integer is
+therefore exact unless the product lies within ``_TIE_GUARD`` (1e-12) of a half-integer. Of
+those, an exact tie is recognised where ``10**s`` is a double (``lo == 0``, 0 <= s <= 22):
+``a * 10**s = p + r`` exactly (``p = a * hi`` rounded, ``r`` its fma residual); the fraction of
+``p`` is a multiple of its ulp (<= 2**-3 for ``p < 2**50``) and ``|r|`` at most half of it, so
+the fraction of ``p + r`` is 1/2 only with ``r == 0`` and ``p - floor(p) == 1/2`` — rounded half
+to even, as C does. The other near-ties, and magnitudes outside 2**-660..2**661 (~1e-199 ..
+1e199), go to Python. ``N = 10**P`` (a carry) means ``10**(P-1)`` at the next exponent, C's
+rule. The 'g' layout (fixed for -4 <= exponent < P, else ``d.ddde+XX``, trailing zeros and a
+bare point removed, ``nan``/``inf``/``-inf``, ``-0``) is C's and Python's.
+
+``repr`` of a time (1e-8 <= |t| < 1e15; others go to Python). Python prints the shortest digit
+string that reads back as ``t`` and, of those, the one nearest ``t``. (1) 15 digits: with
+``s = 14 - k`` (0..22, so ``10**s`` is exact) the candidate ``N = round(t * 10**s)`` reads back
+iff ``N / 10**s == t`` — an IEEE division of exact operands is correctly rounded, as Python's
+``float(str)`` is — so the test is exact. 15-digit candidates are spaced > 4 ulp apart, so at
+most one lies in the read-back interval (width 1 ulp): a passing ``N`` is that one, and the
+shortest string is ``N`` without its trailing zeros. If any string of <= 15 digits reads
+back, the rounded plain product finds it (its error, <= 0.07, plus the candidate's distance,
+<= 0.12, stay below 0.5). (2) Otherwise 16, then 17 digits: the nearest candidate ``N`` (from
+the double-double product: error < 1e-14 in units of the last digit) reads back iff
+``|N - t*10**s| < 2**(e2-53) * 10**s``, half the gap to the neighbouring doubles in those
+units. With the gaps equal (the mantissa is not a power of two, else Python), the nearest
+candidate is in the interval if any is, and is the one Python picks; 17 digits always read
+back (the half gap is > 0.55 there). Fractions within ``_TIE_GUARD`` of 0.5, and distances
+within it of the half gap, go to Python. The layout is ``repr``'s: fixed for -4 <= exponent <
+16 with ``.0`` on integral values, else ``d.ddde-XX``.
+
+Digits are produced eight at a time as ASCII in one 64-bit word (SWAR: /10**4, /100, /10 by
+multiply-shift in parallel lanes) and stored unaligned, one place right of the field; an
+integer part of <= 6 digits is then moved left of the point by one more word store (made of
+the same digits and the point), a longer one byte by byte. The count of significant digits
+comes from the words' leading zero bytes (the trailing zero digits). The tests compare
+millions of values and times with Python (tests/plant/test_logfmt.py); :func:`self_check`
+does so on edge cases.
 """
 
 from __future__ import annotations
 
-import itertools
 from fractions import Fraction
 
 import numpy as np
 
-from ._jit import COMPILED, njit
+from ._jit import COMPILED, fma, njit
+from teleonudge.models.jit import numba as _numba
 
-# the per-value helpers inlined into the block loop at the IR level: as calls, each passed its
-# array arguments with reference-count updates — 20 % of the block's time
+# the per-value helpers take and return scalars only (inlined at the IR level): helpers taking
+# the output array get reference-count updates on every call, more than the formatting itself
 _inline = njit(inline="always")
 
-__all__ = ["format_rows", "COMPILED", "MAX_PRECISION", "self_check"]
+__all__ = ["format_rows", "COMPILED", "MAX_PRECISION", "self_check", "block_fault"]
 
 _S_MIN, _S_MAX = -240, 240
 #: digits the compiled path handles (N < 10**15 < 2**53 keeps the integer part of the scaled
 #: value exact in one double); more digits (16, 17) are formatted by Python
 MAX_PRECISION = 15
 _TIE_GUARD = 1e-12
-_MIN_MAG, _MAX_MAG = 1e-200, 1e200
+_EX_LO, _EX_HI = 1023 - 660, 1023 + 660  # biased exponents of the compiled magnitudes: 2**-660 .. 2**661
+_NUMBER, _ZERO, _INF, _NAN, _PYTHON = 0, 1, 2, 3, 4  # what a field's decimal form is
 
 
 def _pow10_table() -> tuple[np.ndarray, np.ndarray]:
@@ -52,204 +89,325 @@ def _pow10_table() -> tuple[np.ndarray, np.ndarray]:
     return hi, lo
 
 
+# read by the kernels as compile-time constants (numba freezes global arrays)
 _P10_HI, _P10_LO = _pow10_table()
-_SPLIT = 134217729.0  # 2**27 + 1 (Dekker)
+_P2_MIN = -128
+_P2 = 2.0 ** np.arange(_P2_MIN, 1, dtype=float)  # 2**j, j = -128 .. 0 (exact)
 _PAIRS = np.frombuffer("".join("%02d" % i for i in range(100)).encode("ascii"), dtype=np.uint8).copy()  # "00".."99"
+_U = np.uint64
+_ASCII0 = _U(0x3030303030303030)  # b"00000000"
+_E4, _E8, _E16 = _U(10**4), _U(10**8), _U(10**16)
+
+if _numba is not None:  # pragma: no cover - compiled
+    from llvmlite import ir as _ir
+    from numba import types as _types
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def _store8(typingctx, addr, word):  # type: ignore[no-untyped-def]
+        """Store the 64-bit ``word`` at byte address ``addr`` (unaligned; little-endian:
+        its lowest byte first)."""
+        sig = _types.void(_types.uintp, _types.uint64)
+
+        def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+            ptr = builder.inttoptr(args[0], _ir.IntType(64).as_pointer())
+            builder.store(args[1], ptr, align=1)
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    @_intrinsic
+    def _clz(typingctx, word):  # type: ignore[no-untyped-def]
+        """Leading zero bits of a 64-bit word (64 for 0)."""
+        sig = _types.uint64(_types.uint64)
+
+        def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+            return builder.ctlz(args[0], _ir.Constant(_ir.IntType(1), 0))
+
+        return sig, codegen
+else:  # pragma: no cover - without numba format_rows formats with Python and never calls a kernel
+    def _store8(addr, word):  # type: ignore[no-untyped-def]
+        raise RuntimeError("the compiled row formatter needs numba")
+
+    def _clz(word):  # type: ignore[no-untyped-def]
+        raise RuntimeError("the compiled row formatter needs numba")
 
 
 @_inline
-def _two_prod(a, b):  # pragma: no cover - compiled
-    p = a * b
-    t = _SPLIT * a
-    ah = t - (t - a)
-    al = a - ah
-    t = _SPLIT * b
-    bh = t - (t - b)
-    bl = b - bh
-    e = ((ah * bh - p) + ah * bl + al * bh) + al * bl
-    return p, e
+def _digits8(v):  # pragma: no cover - compiled
+    """The 8 decimal digits of v < 10**8 (leading zeros kept) as bytes 0..9 of one word, most
+    significant digit in the lowest byte."""
+    h4 = v // _E4
+    x = h4 | ((v - h4 * _E4) << _U(32))  # two lanes of 4 digits
+    y = ((x * _U(10486)) >> _U(20)) & _U(0x0000007F0000007F)  # lane // 100 (exact below 10**4)
+    z = y | ((x - y * _U(100)) << _U(16))  # four lanes of 2 digits
+    tens = ((z * _U(103)) >> _U(10)) & _U(0x000F000F000F000F)  # lane // 10 (exact below 100)
+    return tens | ((z - tens * _U(10)) << _U(8))
 
 
 @_inline
-def _scaled(a, s, hi, lo):  # pragma: no cover - compiled
-    """a * 10**s as a double-double (yh, yl)."""
+def _put_digits(addr, n, width):  # pragma: no cover - compiled
+    """The ``width`` (1..24) decimal digits of n < 10**width, leading zeros kept, at byte
+    address ``addr`` (up to 8 bytes after them are overwritten); returns (the count of n's
+    trailing zero digits (n >= 1), the first 8 bytes stored as one word)."""
+    if width <= 8:
+        w = _digits8(n) >> _U(8 * (8 - width))
+        _store8(addr, w + _ASCII0)
+        return np.int64(_clz(w) >> _U(3)) - (8 - width), w + _ASCII0
+    if width <= 16:
+        head = n // _E8
+        w = _digits8(head) >> _U(8 * (16 - width))
+        low = _digits8(n - head * _E8)
+        _store8(addr, w + _ASCII0)
+        _store8(addr + _U(width - 8), low + _ASCII0)
+        first = w + _ASCII0  # width 16: w holds all first 8 digits
+        if width < 16:
+            first = (w | (low << _U(8 * (width - 8)))) + _ASCII0
+        if low != _U(0):
+            return np.int64(_clz(low) >> _U(3)), first
+        return 8 + np.int64(_clz(w) >> _U(3)) - (16 - width), first
+    head = n // _E16
+    rest = n - head * _E16
+    mid = rest // _E8
+    w = _digits8(head) >> _U(8 * (24 - width))
+    midw = _digits8(mid)
+    low = _digits8(rest - mid * _E8)
+    _store8(addr, w + _ASCII0)
+    _store8(addr + _U(width - 16), midw + _ASCII0)
+    _store8(addr + _U(width - 8), low + _ASCII0)
+    first = w + _ASCII0
+    if width < 24:
+        first = (w | (midw << _U(8 * (width - 16)))) + _ASCII0
+    if low != _U(0):
+        return np.int64(_clz(low) >> _U(3)), first
+    if midw != _U(0):
+        return 8 + np.int64(_clz(midw) >> _U(3)), first
+    return 16 + np.int64(_clz(w) >> _U(3)) - (24 - width), first
+
+
+@_inline
+def _log10_floor(a, ex):  # pragma: no cover - compiled
+    """floor(log10 a) for a normal a > 0 of biased exponent ``ex``, up to the rounding of the
+    table's 10**k (module docstring)."""
+    k = (ex - 1023) * 78913 >> 18  # floor(e2 log10 2), 2**e2 <= a < 2**(e2+1); exact for |e2| < 1650
+    if a >= _P10_HI[k + 1 - _S_MIN]:
+        k += 1
+    return k
+
+
+@_inline
+def _scaled(a, s):  # pragma: no cover - compiled
+    """a * 10**s (a > 0, the product below 2**57) as (integer part, fraction): the
+    double-double product's error is < 2**-104 relative, the fraction's rounding < 2e-15."""
     i = s - _S_MIN
-    p, e = _two_prod(a, hi[i])
-    e += a * lo[i]
-    yh = p + e
-    yl = e - (yh - p)
-    return yh, yl
+    h = _P10_HI[i]
+    p = a * h
+    err = fma(a, h, -p) + a * _P10_LO[i]  # a * 10**s = p + err
+    q = np.floor(p)
+    f = (p - q) + err  # p - q exact; |err| <= ulp(p) / 2 + ...
+    c = np.floor(f)
+    return np.int64(q) + np.int64(c), f - c
 
 
 @_inline
-def _digits(a, prec, top, bottom, hi, lo):  # pragma: no cover - compiled
-    """(N, X, ok): a = N * 10**(X - prec + 1) to prec significant digits, 10**(prec-1) <= N < 10**prec
-    (``top`` = 10**prec, ``bottom`` = 10**(prec-1))."""
-    k = int(np.floor(np.log10(a)))
-    for _ in range(3):
-        s = prec - 1 - k
-        if s < _S_MIN or s > _S_MAX:
-            return 0, 0, False
-        yh, yl = _scaled(a, s, hi, lo)
-        q = np.floor(yh)
-        frac = (yh - q) + yl  # yh - q is exact (yh < 2**53)
-        if frac < 0.0:
-            q -= 1.0
-            frac += 1.0
-        elif frac >= 1.0:
-            q += 1.0
-            frac -= 1.0
+def _g_decimal(x, bits, prec, top, bottom):  # pragma: no cover - compiled
+    """'%.{prec}g' % x as (kind, negative, N, X): x = N * 10**(X - prec + 1) rounded half-even,
+    10**(prec-1) <= N < 10**prec; kind _PYTHON where the compiled path cannot vouch for it."""
+    neg = np.int64(bits >> _U(63))
+    ex = np.int64((bits >> _U(52)) & _U(0x7FF))
+    if ex < _EX_LO or ex > _EX_HI:
+        if x == 0.0:
+            return _ZERO, neg, _U(0), 0
+        if x != x:
+            return _NAN, 0, _U(0), 0
+        if ex == 0x7FF:
+            return _INF, neg, _U(0), 0
+        return _PYTHON, 0, _U(0), 0
+    a = abs(x)
+    k = _log10_floor(a, ex)
+    i = prec - 1 - k - _S_MIN
+    h = _P10_HI[i]
+    p = a * h  # < 10**15 < 2**53
+    err = fma(a, h, -p) + a * _P10_LO[i]  # a * 10**s = p + err
+    q = np.floor(p)
+    frac = (p - q) + err  # p - q exact
+    if frac < 0.0:
+        q -= 1.0
+        frac += 1.0
+    elif frac >= 1.0:
+        q += 1.0
+        frac -= 1.0
+    if abs(frac - 0.5) <= _TIE_GUARD:
+        # an exact tie, provably: 10**s exact (lo == 0), a * hi exact (no fma residual) and its
+        # fraction one half — rounded half to even; other near-ties go to Python
+        if _P10_LO[i] != 0.0 or fma(a, h, -p) != 0.0 or p - np.floor(p) != 0.5:
+            return _PYTHON, 0, _U(0), 0
+        q = np.floor(p)
+        frac = 0.5 + 0.5 * (q - 2.0 * np.floor(0.5 * q))  # 1 for an odd q: up to the even neighbour
+    q += np.float64(frac > 0.5)
+    if q >= top or q < bottom:
+        if q != top:
+            return _PYTHON, 0, _U(0), 0
+        return _NUMBER, neg, _U(bottom), k + 1  # rounded up to 10**prec: the next exponent
+    return _NUMBER, neg, _U(q), k
+
+
+@_inline
+def _repr_decimal(t, bits):  # pragma: no cover - compiled
+    """repr(t) as (kind, negative, N, digits, X): t reads back from N * 10**(X - digits + 1),
+    10**(digits-1) <= N < 10**digits, digits 15..17 (trailing zeros not yet removed); kind
+    _PYTHON where the compiled path cannot vouch for it (module docstring)."""
+    neg = np.int64(bits >> _U(63))
+    if t == 0.0:
+        return _ZERO, neg, _U(0), 0, 0
+    a = abs(t)
+    if not (a >= 1e-8 and a < 1e15):  # and nan
+        return _PYTHON, 0, _U(0), 0, 0
+    ex = np.int64((bits >> _U(52)) & _U(0x7FF))
+    k = _log10_floor(a, ex)
+    s = 14 - k
+    if s < 0 or s > 22:
+        return _PYTHON, 0, _U(0), 0, 0
+    scale = _P10_HI[s - _S_MIN]  # 10**s, exact
+    q = np.floor(a * scale + 0.5)
+    if q >= 1e14 and q < 1e15 and q / scale == a:  # correctly rounded division: float(repr)
+        return _NUMBER, neg, _U(q), 15, k
+    if bits & _U(0x000FFFFFFFFFFFFF) == _U(0):  # a power of two: unequal gaps below and above
+        return _PYTHON, 0, _U(0), 0, 0
+    half_gap = _P2[ex - 1023 - 53 - _P2_MIN]  # half the spacing of the doubles at a
+    for digits in range(16, 18):
+        s = digits - 1 - k
+        n, frac = _scaled(a, s)
         if abs(frac - 0.5) <= _TIE_GUARD:
-            return 0, 0, False
-        n = q + 1.0 if frac > 0.5 else q
-        if n >= top:
-            if n == top and q + 1.0 == top:  # rounded up to 10**prec: the next exponent's 10**(prec-1)
-                return int(bottom), k + 1, True
-            k += 1
-            continue
-        if n < bottom:
-            k -= 1
-            continue
-        return int(n), k, True
-    return 0, 0, False
+            return _PYTHON, 0, _U(0), 0, 0
+        dist = frac  # |N - a * 10**s| of the nearest candidate N
+        if frac > 0.5:
+            n += 1
+            dist = 1.0 - frac
+        if n < 10 ** (digits - 1) or n >= 10**digits:
+            return _PYTHON, 0, _U(0), 0, 0
+        g = half_gap * _P10_HI[s - _S_MIN]  # exact product (a power of two)
+        if abs(dist - g) <= _TIE_GUARD:
+            return _PYTHON, 0, _U(0), 0, 0
+        if dist < g:
+            return _NUMBER, neg, _U(n), digits, k
+    return _PYTHON, 0, _U(0), 0, 0
 
 
 @_inline
-def _put_int(buf, pos, v, tmp):  # pragma: no cover - compiled
-    """Decimal digits of v >= 0 at buf[pos:] (``tmp``: 20 bytes of scratch); returns the new position."""
-    if v == 0:
-        buf[pos] = 48
-        return pos + 1
-    n = 0
-    while v > 0:
-        tmp[n] = 48 + v % 10
-        v //= 10
-        n += 1
-    for i in range(n):
-        buf[pos + i] = tmp[n - 1 - i]
-    return pos + n
+def _int_decimal(x):  # pragma: no cover - compiled
+    """'%d' % x of a whole x as (kind, negative, N, digits, X); _PYTHON from 1e15 on."""
+    a = abs(x)
+    if not (a < 1e15):
+        return _PYTHON, 0, _U(0), 0, 0
+    if a == 0.0:
+        return _ZERO, 0, _U(0), 0, 0
+    n = _U(a)
+    nd = 1
+    p = _U(10)
+    while n >= p:
+        p *= _U(10)
+        nd += 1
+    return _NUMBER, np.int64(x < 0.0), n, nd, nd - 1
 
 
-@_inline
-def _put_g(buf, pos, x, prec, top, bottom, hi, lo, d, tmp):  # pragma: no cover - compiled
-    """'%.{prec}g' % x into buf at pos (``d``, ``tmp``: scratch); returns (new pos, ok)."""
-    if x != x:
-        buf[pos] = 110  # nan
-        buf[pos + 1] = 97
-        buf[pos + 2] = 110
-        return pos + 3, True
-    a = x
-    if x < 0.0:
-        buf[pos] = 45
-        pos += 1
-        a = -x
-    elif x == 0.0:
-        if np.signbit(x):
-            buf[pos] = 45
-            pos += 1
-        buf[pos] = 48
-        return pos + 1, True
-    if a == np.inf:
-        buf[pos] = 105  # inf
-        buf[pos + 1] = 110
-        buf[pos + 2] = 102
-        return pos + 3, True
-    if a < _MIN_MAG or a > _MAX_MAG:
-        return pos, False
-    n, X, ok = _digits(a, prec, top, bottom, hi, lo)
-    if not ok:
-        return pos, False
-    v = np.uint64(n)  # its prec digits into d, two at a time (unsigned: division by a constant stays cheap)
-    hundred = np.uint64(100)
-    i = prec - 1
-    while i > 0:
-        q = v // hundred
-        r = v - q * hundred
-        d[i] = _PAIRS[2 * r + 1]
-        d[i - 1] = _PAIRS[2 * r]
-        v = q
-        i -= 2
-    if i == 0:
-        d[0] = np.uint8(48 + v)
-    last = prec - 1  # drop trailing zeros
-    while last > 0 and d[last] == 48:
-        last -= 1
-    if X >= 0 and X < prec:
-        for i in range(X + 1):  # the integer part
-            buf[pos + i] = d[i]
-        pos += X + 1
-        if last > X:
-            buf[pos] = 46
-            pos += 1
-            for i in range(X + 1, last + 1):
-                buf[pos] = d[i]
-                pos += 1
-        return pos, True
-    if X < 0 and X >= -4:
-        buf[pos] = 48
-        buf[pos + 1] = 46
-        pos += 2
-        for _ in range(-X - 1):
-            buf[pos] = 48
-            pos += 1
-        for i in range(last + 1):
-            buf[pos] = d[i]
-            pos += 1
-        return pos, True
-    buf[pos] = d[0]
-    pos += 1
-    if last > 0:
-        buf[pos] = 46
-        pos += 1
-        for i in range(1, last + 1):
-            buf[pos] = d[i]
-            pos += 1
-    buf[pos] = 101  # e
-    if X < 0:
-        buf[pos + 1] = 45
-        X = -X
-    else:
-        buf[pos + 1] = 43
-    pos += 2
-    if X < 10:
-        buf[pos] = 48
-        pos += 1
-    return _put_int(buf, pos, X, tmp), True
-
-
-@njit
-def _format_block(t_bytes, t_ends, values, is_int, prec, hi, lo, buf, row_ok):  # pragma: no cover - compiled
-    """Rows ``t;v1;...;vn\\n`` into buf (t given as text); returns the byte count. Rows with a
-    value the compiled path cannot vouch for are left out and flagged in row_ok."""
+@njit(error_model="numpy")
+def _format_block(t, values, is_int, prec, buf, row_ok):  # pragma: no cover - compiled
+    """Rows ``t;v1;...;vn\\n`` into buf (which has 32 bytes of slack after the longest text);
+    returns (byte count, rows left out). A row with a field the compiled path cannot vouch for
+    is left out and flagged False in row_ok."""
     pos = 0
-    start = 0
-    d = np.empty(prec, np.uint8)
-    tmp = np.empty(20, np.uint8)
-    top = 10.0 ** prec
+    base = buf.ctypes.data
+    tb = t.view(np.uint64)
+    vb = values.view(np.uint64)
+    top = 10.0**prec
     bottom = 10.0 ** (prec - 1)
+    bad = 0
     for r in range(values.shape[0]):
         row_start = pos
-        end = t_ends[r]
-        for i in range(start, end):
-            buf[pos] = t_bytes[i]
-            pos += 1
-        start = end
         good = True
-        for c in range(values.shape[1]):
-            buf[pos] = 59  # ;
-            pos += 1
-            x = values[r, c]
-            if is_int[c]:
-                if x < 0:
-                    buf[pos] = 45
-                    pos += 1
-                    x = -x
-                pos = _put_int(buf, pos, np.int64(x), tmp)
+        for c in range(-1, values.shape[1]):
+            if c < 0:  # the time: repr
+                kind, neg, n, width, X = _repr_decimal(t[r], tb[r])
+                fixed_below = 16
+                dot0 = True
             else:
-                pos, ok = _put_g(buf, pos, x, prec, top, bottom, hi, lo, d, tmp)
-                if not ok:
-                    good = False
-                    break
+                buf[pos] = 59  # ;
+                pos += 1
+                x = values[r, c]
+                if is_int[c]:
+                    kind, neg, n, width, X = _int_decimal(x)
+                    fixed_below = 16
+                else:
+                    kind, neg, n, X = _g_decimal(x, vb[r, c], prec, top, bottom)
+                    width = prec
+                    fixed_below = prec
+                dot0 = False
+            if kind == _PYTHON:
+                good = False
+                break
+            buf[pos] = 45  # '-', kept for a negative value only
+            pos += neg
+            if kind != _NUMBER:
+                if kind == _ZERO:  # 0 or 0.0
+                    buf[pos] = 48
+                    buf[pos + 1] = 46
+                    buf[pos + 2] = 48
+                    pos += 3 if dot0 else 1
+                elif kind == _INF:
+                    buf[pos] = 105
+                    buf[pos + 1] = 110
+                    buf[pos + 2] = 102
+                    pos += 3
+                else:
+                    buf[pos] = 110
+                    buf[pos + 1] = 97
+                    buf[pos + 2] = 110
+                    pos += 3
+                continue
+            # the width digits of n, nd of them significant, placed for the layout
+            if X < 0 and X >= -4:  # 0.000ddd
+                _store8(base + _U(pos), _U(0x303030303030_2E30))  # "0.000000"
+                start = pos + 1 - X
+                tz, first = _put_digits(base + _U(start), n, width)
+                nd = width - tz
+                pos = start + nd
+                continue
+            tz, first = _put_digits(base + _U(pos + 1), n, width)  # one place right: the integer
+            nd = width - tz
+            if X >= 0 and X < fixed_below:  # digits move left of the point: ddd.ddd, ddd or ddd.0
+                if X <= 5:  # the first 8 bytes at once: digits 0..X, '.', digits X+1..6
+                    sh = _U(8 * (X + 1))
+                    keep = (_U(1) << sh) - _U(1)
+                    _store8(base + _U(pos), (first & keep) | (_U(46) << sh) | ((first << _U(8)) & ~((keep << _U(8)) | _U(255))))
+                else:
+                    for j in range(X + 1):
+                        buf[pos + j] = buf[pos + 1 + j]
+                    buf[pos + X + 1] = 46
+                if nd > X + 1:
+                    pos += 1 + nd
+                elif dot0:
+                    buf[pos + X + 2] = 48
+                    pos += X + 3
+                else:
+                    pos += X + 1
+                continue
+            buf[pos] = buf[pos + 1]  # d.ddde+XX
+            buf[pos + 1] = 46
+            pos += 1 + nd if nd > 1 else 1
+            buf[pos] = 101
+            buf[pos + 1] = 43
+            if X < 0:
+                buf[pos + 1] = 45
+                X = -X
+            pos += 2
+            if X >= 100:
+                buf[pos] = np.uint8(48 + X // 100)
+                X = X % 100
+                pos += 1
+            buf[pos] = _PAIRS[2 * X]
+            buf[pos + 1] = _PAIRS[2 * X + 1]
+            pos += 2
         if good:
             buf[pos] = 10
             pos += 1
@@ -257,13 +415,8 @@ def _format_block(t_bytes, t_ends, values, is_int, prec, hi, lo, buf, row_ok):  
         else:
             pos = row_start
             row_ok[r] = False
-    return pos
-
-
-#: the last block's times as text: one immutable tuple (t.tobytes(), bytes (uint8, read-only),
-#: row ends (int64, read-only)), replaced whole and read once — live processes format logs from
-#: several threads, and a cache read in steps could pair one block's key with another's text
-_T_CACHE: tuple[bytes, np.ndarray, np.ndarray] | None = None
+            bad += 1
+    return pos, bad
 
 
 @njit
@@ -286,31 +439,26 @@ def block_fault(t, values, int_idx):  # pragma: no cover - compiled
     return 0, 0, 0
 
 
+def _python_row(row_format: str, t: float, row: list[float], is_int: np.ndarray) -> str:
+    return row_format % (t, *[int(v) if is_int[c] else v for c, v in enumerate(row)])
+
+
 def format_rows(t: np.ndarray, values: np.ndarray, is_int: np.ndarray, prec: int, row_format: str) -> str:
     """The text of ``len(t)`` sensor-log rows (``repr`` times, ``%.{prec}g`` floats, integer
     columns of whole values as integers), identical to ``row_format % (t, *row)`` per row;
     rows the compiled path flags are formatted with ``row_format``."""
     n = t.shape[0]
     vals = np.ascontiguousarray(values, dtype=float)
+    tt = np.ascontiguousarray(t, dtype=float)
     if prec > MAX_PRECISION or not COMPILED:  # N >= 2**53: beyond the exact double-double rounding
-        return "".join(row_format % (t.item(r), *[int(v) if is_int[c] else v for c, v in enumerate(vals[r].tolist())])
-                       for r in range(n))
-    global _T_CACHE
-    key = t.tobytes()
-    c = _T_CACHE  # one read: key, text and row ends of the same block
-    if c is not None and c[0] == key:  # the sensor logs of one drain share their times: repr'd once
-        t_bytes, t_ends = c[1], c[2]
-    else:
-        reprs = [repr(x) for x in t.tolist()]
-        t_bytes = np.frombuffer("".join(reprs).encode("ascii"), dtype=np.uint8)  # read-only (bytes)
-        t_ends = np.array(list(itertools.accumulate(map(len, reprs))), dtype=np.int64)
-        t_ends.flags.writeable = False
-        _T_CACHE = (key, t_bytes, t_ends)
-    buf = np.empty(t_bytes.shape[0] + n * (values.shape[1] * (prec + 8) + 2), dtype=np.uint8)
-    row_ok = np.zeros(n, dtype=np.bool_)
-    used = _format_block(t_bytes, t_ends, vals, is_int, prec, _P10_HI, _P10_LO, buf, row_ok)
-    text = buf[:used].tobytes().decode("ascii")
-    if row_ok.all():
+        return "".join(_python_row(row_format, a, row, is_int) for a, row in zip(tt.tolist(), vals.tolist()))
+    # per row: a time <= 24 bytes, per value ';' and <= 22 bytes ('-' 15 digits '.' 'e-100',
+    # '-0.000' 15 digits; an integer < 1e15: '-' 15 digits), '\n'; 32 bytes of store slack
+    buf = np.empty(n * (26 + vals.shape[1] * (max(prec, 15) + 8)) + 32, dtype=np.uint8)
+    row_ok = np.empty(n, dtype=np.bool_)
+    used, bad = _format_block(tt, vals, is_int, prec, buf, row_ok)
+    text = str(buf[:used], "ascii")
+    if not bad:
         return text
     # splice Python-formatted rows in where the compiled path declined (near-ties, extremes)
     lines = text.splitlines(keepends=True)
@@ -320,8 +468,7 @@ def format_rows(t: np.ndarray, values: np.ndarray, is_int: np.ndarray, prec: int
             out.append(lines[j])
             j += 1
         else:
-            row = vals[r].tolist()
-            out.append(row_format % (t.item(r), *[int(v) if is_int[c] else v for c, v in enumerate(row)]))
+            out.append(_python_row(row_format, tt.item(r), vals[r].tolist(), is_int))
     return "".join(out)
 
 

@@ -266,7 +266,6 @@ class FollowerOperator:
         draws)."""
         ekf = _ekf
         b = self.belief
-        fargs = self._compiled_arguments(self.compiled)
         th = np.array(theta, dtype=float)
         ph = np.array(phi, dtype=float)
         b.theta, b.phi = th, ph
@@ -302,6 +301,7 @@ class FollowerOperator:
                 F.addresses, F.buffers, F.buffer_offsets, b.mean, b.cov, y, r_arg, have_r, th, ph, x_ref, u_ref, k, self._law,
                 forward_u, thc, float(gain_factor), y_noise, b.process_noise(), noise, block)
         else:
+            fargs = self._compiled_arguments(self.compiled)
             status, mean, cov, innov, s, gain, nis, loglik, u_cmd, alpha = ekf.compiled_update_command(
                 *fargs[:9], b.mean, b.cov, y, r_arg, have_r, th, ph, x_ref, u_ref, k, *self._law_scalars, forward_u, thc,
                 float(gain_factor), y_noise)

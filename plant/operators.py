@@ -335,6 +335,7 @@ class FollowerDriver:
         self.p_BH = np.ascontiguousarray(self.p_BH, dtype=float)
         self._y_clean = np.zeros(self.obs_model.ny)  # the compiled observation's buffer
         self._theta_buf = np.zeros(4 + self.model.n)  # act's theta (the follower copies it)
+        self._zero_torque = np.zeros(3)  # the follower applies forces only
         self._theta_buf_key: Any = None  # the AssistParams its first four entries are
         widths = {n: b[n].stop - b[n].start for n in b}
         if sum(widths.values()) != self.obs_model.ny or [widths[n] for n in ("handle_position", "robot_visual", "contact_force",
@@ -378,13 +379,15 @@ class FollowerDriver:
         if obs.target is None:
             return self.to_model(obs, obs.tool_true)
         # the task target moves only when perception publishes a new pose: mapped once per
-        # (target, tool origin, frame: R_WH's bytes, _frame's key) — the same numbers, a copy each call
+        # (target, tool origin, frame: R_WH's bytes, _frame's key) — the same numbers. The array
+        # itself is returned: the driver and the follower only read targets (theta and the
+        # follower's references are copies)
         self._frame(obs)
         key = (obs.target.tobytes(), obs.tool_origin.tobytes(), self._map_key)
         if key != self._target_key:
             self._target_m = self.to_model(obs, obs.target)
             self._target_key = key
-        return self._target_m.copy()
+        return self._target_m
 
     def _warm_up(self) -> None:
         """Build the compiled functions and load the kernels now (tens of ms), not at the first
@@ -476,8 +479,9 @@ class FollowerDriver:
     def _truth_update(self, robot_m: np.ndarray, targets: Any, t: float) -> str:
         """:meth:`GroundTruthPhases.update`, called only near the phase's reference (it decides)."""
         truth = self.truth
-        if truth.done or not self._reached(truth.current, robot_m, targets, 1.0 + 1e-6):
-            return truth.current
+        current = truth.current
+        if truth.done or not self._reached(current, robot_m, targets, 1.0 + 1e-6):
+            return current
         return truth.update(robot_m, targets, t)
 
     def _advance_phase(self, obs: OperatorObservation, robot_m: np.ndarray, targets: Any) -> tuple[str, Any]:
@@ -588,9 +592,7 @@ class FollowerDriver:
         # perception noise ~ N(0, R) at the follower's own belief mean, then its motor noise
         u = fo.act_perceiving(y, th, phi, phase, goal)
         self.last_force = u
-        out = np.zeros(6)
-        out[:3] = u
-        return out
+        return np.concatenate((u, self._zero_torque))
 
 
 @njit

@@ -115,3 +115,44 @@ def test_process_noise_and_gain_caches_ignore_only_the_target():
     assert np.array_equal(fo.belief.process_noise(), model.process_noise_cov(stiffer))
     assert not np.array_equal(fo.belief.process_noise(), q0)
     assert np.array_equal(fo._reference(phase, stiffer)[2], gains.gain(phase, stiffer))
+
+
+@pytest.mark.parametrize("operator", [OperatorParams(), OperatorParams(reaction_delay=0.02)], ids=["no-delay", "delay"])
+def test_act_perceiving_is_noise_at_the_belief_then_act(operator, compiled_follower_world):
+    """act_perceiving(y_clean) = act(y_clean + sqrt(R(mu)) z, noise_var=R) with z the next ny
+    normals of the operator's generator (then the motor noise's): bit for bit on the compiled
+    path (one kernel draws nothing itself: the same generator calls in the same order), and to
+    round-off against the numpy path. The posterior and the update diagnostics, kept as the
+    compiled step's block until read, are the same numbers once read, and setting one of them
+    keeps the others."""
+    params, phases, gains, model, obs, functions = compiled_follower_world
+    theta = model.theta(AssistParams.base(), TARGET)
+    phi = obs.phi((Cue.distance,))
+    x0 = model.rest_state(theta)
+    make = lambda compiled: FollowerOperator(model, obs, gains, operator, np.random.default_rng(3), x0, theta, phi,  # noqa: E731
+                                             compiled=compiled)
+    perceiving, explicit, plain = make(functions), make(functions), make(None)
+    world = ModelWorld(model, obs, x0, theta, np.random.default_rng(2), phi, True)
+    phase = phases.names[0]
+    for _ in range(60):
+        y_clean = obs.observe(world.x, theta)
+        u = perceiving.act_perceiving(y_clean, theta, phi, phase, TARGET)
+        r = obs.noise_var(explicit.belief.mean, theta, phi)
+        y = y_clean + np.sqrt(r) * explicit.rng.standard_normal(obs.ny)
+        u_explicit = explicit.act(y, theta, phi, phase, TARGET, noise_var=r)
+        u_plain = plain.act_perceiving(y_clean, theta, phi, phase, TARGET)
+        assert np.array_equal(u, u_explicit)
+        for a, b in ((perceiving.belief.mean, explicit.belief.mean), (perceiving.belief.cov, explicit.belief.cov),
+                     (perceiving.belief.mean_post, explicit.belief.mean_post),
+                     (perceiving.belief.last_update.gain, explicit.belief.last_update.gain),
+                     (perceiving.belief.last_update.innovation_cov, explicit.belief.last_update.innovation_cov)):
+            assert np.array_equal(a, b)
+        np.testing.assert_allclose(u, u_plain, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(perceiving.belief.mean, plain.belief.mean, rtol=0, atol=1e-12)
+        world.step(u)
+    assert perceiving.rng.standard_normal() == explicit.rng.standard_normal() == plain.rng.standard_normal()
+    # a pending compiled update: setting the posterior mean keeps its covariance and UpdateResult
+    b = perceiving.belief
+    perceiving.act_perceiving(obs.observe(world.x, theta), theta, phi, phase, TARGET)
+    b.mean_post = np.zeros(model.nx)
+    assert b.cov_post is b.last_update.cov and not np.array_equal(b.last_update.mean, b.mean_post)

@@ -147,3 +147,34 @@ def test_derive_gains_is_memoised_per_process_and_read_only() -> None:
         first.gains[0, 0, 0, 0] = 1.0
     other = derive_gains(dataclasses.replace(params, delay=0.03), phases)
     assert other is not first and not np.array_equal(other.gains, first.gains)
+
+
+def test_phase_reference_is_the_models_rest_state_bit_for_bit() -> None:
+    """phase_reference computes TeleopModel.rest_state's arithmetic itself with the model's
+    constants looked up once: it must give the very bits of the model's own functions (the
+    reference the follower's law and the plant's logs are built on), for every phase and dof,
+    with workspace scales and targets off the defaults. The independent reference here is the
+    formula spelt out with the model's public methods."""
+    import dataclasses as dc
+
+    from teleonudge.follower.lqg import phase_reference
+
+    rng = np.random.default_rng(4)
+    for dof in (1, 3, 6):
+        params = dc.replace(BASE, dof=dof)
+        model = design_model(params)
+        n = model.n
+        for task in ("insertion", "gearbox"):
+            for ph in TaskPhases.from_config(task).phases:
+                for _ in range(5):
+                    theta = model.theta(AssistParams(workspace_scale=float(rng.uniform(0.5, 3.0))), rng.uniform(-0.5, 0.5, n))
+                    target = theta[4:]
+                    offset = np.zeros(n)
+                    k = min(len(ph.reference_offset), n)
+                    offset[:k] = ph.reference_offset[:k]
+                    scale = np.array([float(theta[1])] * min(n, 3) + [1.0] * (n - min(n, 3)))
+                    handle = params.axis_rotation().T @ (target + offset - params.axis_offset()) / scale
+                    x_expected = model.rest_state(theta, handle)
+                    x_ref, u_ref = phase_reference(model, theta, ph, target)
+                    assert np.array_equal(x_ref, x_expected)
+                    assert np.array_equal(u_ref, model.holding_force(x_expected, theta))

@@ -4,7 +4,7 @@
 Python spends ~0.4-0.6 us per value on ``%`` formatting and 0.1-0.6 us on a time's ``repr`` —
 at 200 Hz the three sensor logs' ~126 values per tick cost ~9 ms per simulated second, more
 than a tenth of the lockstep loop. Here a row block is formatted in compiled code (numba, a
-core dependency) at ~35 ns per value (benchmarks/logfmt.py). A row with a field the compiled
+core dependency) at ~27-34 ns per value (benchmarks/logfmt.py). A row with a field the compiled
 path cannot vouch for is formatted by Python's ``%`` instead, so the text is always Python's.
 
 ``%.{P}g`` (P <= 15). A finite nonzero ``a`` of binary exponent ``e2`` (``2**e2 <= a <
@@ -49,7 +49,10 @@ Digits are produced eight at a time as ASCII in one 64-bit word (SWAR: /10**4, /
 multiply-shift in parallel lanes) and stored unaligned, one place right of the field; an
 integer part of <= 6 digits is then moved left of the point by one more word store (made of
 the same digits and the point), a longer one byte by byte. The count of significant digits
-comes from the words' leading zero bytes (the trailing zero digits). The tests compare
+comes from the words' leading zero bytes (the trailing zero digits). A row's values are
+converted to (N, exponent) first, independently of one another, and written second: the
+conversions overlap in the CPU instead of each waiting for the previous field's length (-25 %
+time). The tests compare
 millions of values and times with Python (tests/plant/test_logfmt.py); :func:`self_check`
 does so on edge cases.
 """
@@ -323,10 +326,28 @@ def _format_block(t, values, is_int, prec, buf, row_ok):  # pragma: no cover - c
     top = 10.0**prec
     bottom = 10.0 ** (prec - 1)
     bad = 0
+    m = values.shape[1]
+    kinds = np.empty(m, np.int64)  # a row's decimal forms first (independent of one another),
+    negs = np.empty(m, np.int64)  # then its text (each field's place depends on the last's length)
+    ns = np.empty(m, np.uint64)
+    widths = np.empty(m, np.int64)
+    exps = np.empty(m, np.int64)
     for r in range(values.shape[0]):
         row_start = pos
         good = True
-        for c in range(-1, values.shape[1]):
+        for c in range(m):
+            x = values[r, c]
+            if is_int[c]:
+                kind, neg, n, width, X = _int_decimal(x)
+            else:
+                kind, neg, n, X = _g_decimal(x, vb[r, c], prec, top, bottom)
+                width = prec
+            kinds[c] = kind
+            negs[c] = neg
+            ns[c] = n
+            widths[c] = width
+            exps[c] = X
+        for c in range(-1, m):
             if c < 0:  # the time: repr
                 kind, neg, n, width, X = _repr_decimal(t[r], tb[r])
                 fixed_below = 16
@@ -334,14 +355,12 @@ def _format_block(t, values, is_int, prec, buf, row_ok):  # pragma: no cover - c
             else:
                 buf[pos] = 59  # ;
                 pos += 1
-                x = values[r, c]
-                if is_int[c]:
-                    kind, neg, n, width, X = _int_decimal(x)
-                    fixed_below = 16
-                else:
-                    kind, neg, n, X = _g_decimal(x, vb[r, c], prec, top, bottom)
-                    width = prec
-                    fixed_below = prec
+                kind = kinds[c]
+                neg = negs[c]
+                n = ns[c]
+                width = widths[c]
+                X = exps[c]
+                fixed_below = 16 if is_int[c] else prec
                 dot0 = False
             if kind == _PYTHON:
                 good = False

@@ -138,6 +138,10 @@ class TaskCoordinator:
 
         self.task = task
         self.kind = getattr(task, "name", "")
+        #: the task's part names (a property of the frozen task model that builds a new tuple
+        #: per call: read once; membership tests go through the set)
+        self._parts: tuple[str, ...] = tuple(task.parts)
+        self._part_set = frozenset(self._parts)
         if self.kind not in ("insertion", "gearbox", "training"):
             raise ParameterError(f"task {self.kind!r} is not one of ['insertion', 'gearbox', 'training']")
         self.config = config or CoordinatorConfig.from_config()
@@ -230,12 +234,13 @@ class TaskCoordinator:
         st = self.state
         self._poses = object_poses
         prev_target, prev_placed = st.target, st.placed
-        placed = set(st.placed) | set(placed_events)
+        placed = set(st.placed)
+        placed.update(placed_events)
         if self.kind != "insertion":
             # perception is the truth for what it sees: a part seen at its place is placed, one
             # seen elsewhere (knocked out, carried away) is not; unseen parts keep their status
             at_place = self._placed_from_perception(object_poses, grasped)
-            seen = {n for n in object_poses if n in self.task.parts}
+            seen = {n for n in object_poses if n in self._part_set}
             for n in list(self._at_place_since):
                 if n not in at_place and n in seen | ({grasped} if grasped else set()):
                     del self._at_place_since[n]  # seen elsewhere or held again: start over
@@ -248,7 +253,7 @@ class TaskCoordinator:
         st.grasped = grasped
         st.held_at_place = bool(self.kind != "insertion" and grasped is not None and grasped in object_poses
                                 and self.is_placed(grasped, object_poses[grasped]))
-        remaining = [p for p in self.task.parts if p not in placed]
+        remaining = [p for p in self._parts if p not in placed]
         st.lost_changed = self._update_lost(t, object_poses, grasped, placed) if self.kind != "insertion" else False
         lost = st.lost
         st.end_reason = None
@@ -359,7 +364,7 @@ class TaskCoordinator:
         lost = self.state.lost
         changed = False
         for name, pose in object_poses.items():
-            if name not in self.task.parts:
+            if name not in self._part_set:
                 continue
             why = None if name == grasped or name in placed else self.lost_reason(name, pose)
             if why is not None and lost.get(name) != why:
@@ -390,7 +395,7 @@ class TaskCoordinator:
     def _placed_from_perception(self, object_poses: Mapping[str, np.ndarray], grasped: str | None) -> set[str]:
         out = set()
         for name, pose in object_poses.items():
-            if name == grasped or name not in self.task.parts:
+            if name == grasped or name not in self._part_set:
                 continue
             if self.is_placed(name, pose):
                 out.add(name)

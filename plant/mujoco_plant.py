@@ -262,9 +262,9 @@ class MujocoPlant:
             return 0
         # the parts' true poses straight from d.xpos / d.xmat (Scene.part_poses, sorted by name)
         _gather_poses(self.data.xpos, self.data.xmat, self._perceived_bodies, self._perceived_poses)
-        dets = self.detector.detect_stack(self._perceived_names, self._perceived_poses, t)
-        self.tracker.update(dets, t)
-        return len(dets)
+        seen, T_cam = self.detector.detect_stack_arrays(self._perceived_names, self._perceived_poses, t)
+        self.tracker.update_stack(seen, T_cam, t)
+        return len(seen)
 
     def object_poses(self) -> dict[str, np.ndarray]:
         return self.tracker.fresh_poses(self.time)
@@ -285,17 +285,21 @@ class MujocoPlant:
         n, fingers = _part_contacts(d.contact.geom, ncon, mask, self._finger_of_geom, self._contact_idx)
         return int(n), int(fingers)
 
-    def part_contact_force(self, name: str) -> float:
-        """Contact normal force [N] on a part from everything but the fingers: the sum of
-        ``|mj_contactForce[0]|`` over its contacts in contact order (as
-        :meth:`Scene.contact_force` with ``exclude_fingers``)."""
-        n, _ = self._part_contacts(name)
+    def part_contacts(self, name: str) -> tuple[int, float]:
+        """(:meth:`fingers_on`, :meth:`part_contact_force`) of a part from one pass over the contacts."""
+        n, fingers = self._part_contacts(name)
         m, d, f6, idx = self.model, self.data, self._f6, self._contact_idx
         total = 0.0
         for k in range(n):
             mujoco.mj_contactForce(m, d, int(idx[k]), f6)
             total += abs(f6[0])
-        return total
+        return bin(fingers).count("1"), total
+
+    def part_contact_force(self, name: str) -> float:
+        """Contact normal force [N] on a part from everything but the fingers: the sum of
+        ``|mj_contactForce[0]|`` over its contacts in contact order (as
+        :meth:`Scene.contact_force` with ``exclude_fingers``)."""
+        return self.part_contacts(name)[1]
 
     def fingers_on(self, name: str) -> int:
         """Number of fingers (0-2) touching the part (as :meth:`Scene.finger_contacts`)."""

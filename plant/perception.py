@@ -315,6 +315,20 @@ def _tags_in_view(T_obj, offs, T_CW, K, lo_u, hi_u, lo_v, hi_v, faults, vis, T_t
 
 
 @njit
+def _noisy_tag_poses(T_CW, tags, idx, dps, dws, out):  # pragma: no cover - compiled
+    """out[j] = _noisy_tag_pose(T_CW, tags[idx[j]], dps[j], dws[j]) for the kept detections."""
+    for j in range(idx.shape[0]):
+        out[j] = _noisy_tag_pose(T_CW, tags[idx[j]], dps[j], dws[j])
+
+
+@njit
+def _stack_faults(T, faults):  # pragma: no cover - compiled
+    """faults[i] = _pose_fault(T[i]) for a stack of poses (n, 4, 4)."""
+    for i in range(T.shape[0]):
+        faults[i] = _pose_fault(T[i])
+
+
+@njit
 def _published_pose(q, p, T, pose7):  # pragma: no cover - compiled
     """T = G.transform(G.quat_to_matrix(q), p) and pose7 = G.matrix_to_pose7(T), bit for bit;
     False for a degenerate quaternion (the caller raises through the geometry functions)."""
@@ -343,8 +357,12 @@ class Detection:
     t: float
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "T_camera_tag", _pose(self.T_camera_tag, f"detection[{self.object_id}].T_camera_tag"))
-        require_finite(f"detection[{self.object_id}].t", self.t)
+        T = np.asarray(self.T_camera_tag, dtype=float)
+        if T.shape != (4, 4) or _pose_fault(T):  # the field names are formatted for the error only
+            _pose(T, f"detection[{self.object_id}].T_camera_tag")
+        object.__setattr__(self, "T_camera_tag", T)
+        if not (type(self.t) is float and math.isfinite(self.t)):
+            require_finite(f"detection[{self.object_id}].t", self.t)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -430,36 +448,58 @@ class PoseTracker:
 
     def update(self, detections: Iterable[Detection], t: float | None = None) -> None:
         """Fold in the detections of one frame (each carries its own time)."""
-        c = self.config
         T_WC = np.ascontiguousarray(self.T_WC, dtype=float)
         out = np.empty(14)
         for det in detections:
-            off = self._T_tag_object.get(det.object_id)
-            st = self._states.get(det.object_id)
-            t_det = det.t
-            if st is not None and t_det < st.t_detected:
-                raise ParameterError(f"detection time t = {t_det} is earlier than the last one ({st.t_detected})")
-            # filter_pose(st, T_WC @ T_camera_tag [@ off], t) in one compiled call (bit for bit)
-            if st is None:
-                code = _track(T_WC, det.T_camera_tag, _EYE4 if off is None else off, off is not None, True, out[0:3], out[3:7],
-                              out[0:3], out[3:7], 0.0, 0.0, 0.0, 0.0, out)
-            else:
-                code = _track(T_WC, det.T_camera_tag, _EYE4 if off is None else off, off is not None, False, st.position,
-                              st.quaternion, st.published_position, st.published_quaternion, c.position_smoothing,
-                              c.orientation_smoothing, c.position_threshold, c.angle_threshold, out)
-            if code < 0:  # a degenerate rotation: the numpy path raises the error naming it
-                T = self.T_WC @ det.T_camera_tag
-                self._states[det.object_id] = filter_pose(st, T if off is None else T @ off, t_det, c)
-                continue
-            if code == 2:
-                p_m, q_m = out[0:3].copy(), out[3:7].copy()
-                self._states[det.object_id] = FilterState(p_m, q_m, p_m.copy(), q_m.copy(), t_det, t_det, 1)
-            elif code == 1:
-                p, q = out[7:10].copy(), out[10:14].copy()
-                self._states[det.object_id] = FilterState(p, q, p.copy(), q.copy(), t_det, t_det, st.detections + 1)
-            else:
-                self._states[det.object_id] = FilterState(out[7:10].copy(), out[10:14].copy(), st.published_position,
-                                                          st.published_quaternion, t_det, st.t_updated, st.detections + 1)
+            self._fold(det.object_id, det.T_camera_tag, det.t, T_WC, out)
+
+    def update_stack(self, names: Iterable[str], T_camera_tags: np.ndarray, t: float) -> None:
+        """:meth:`update` with the detections of one frame at time ``t`` [s] as arrays: object
+        ``names[j]`` seen at ``T_camera_tags[j]`` (k, 4, 4) — what
+        :meth:`SimulatedDetector.detect_stack_arrays` returns; checked as :class:`Detection` checks."""
+        names = list(names)
+        T = np.asarray(T_camera_tags, dtype=float)
+        if T.shape != (len(names), 4, 4):
+            raise ParameterError(f"T_camera_tags must have shape ({len(names)}, 4, 4) for {len(names)} names, got {T.shape}")
+        if not (type(t) is float and math.isfinite(t)):
+            require_finite("detection t", t)
+        faults = np.zeros(len(names), dtype=np.int64)
+        _stack_faults(T, faults)
+        T_WC = np.ascontiguousarray(self.T_WC, dtype=float)
+        out = np.empty(14)
+        for j, name in enumerate(names):
+            if faults[j]:
+                _pose(T[j], f"detection[{name}].T_camera_tag")  # raises, naming the fault
+            self._fold(name, T[j], t, T_WC, out)
+
+    def _fold(self, object_id: str, T_cam: np.ndarray, t_det: float, T_WC: np.ndarray, out: np.ndarray) -> None:
+        """One detection into the object's filter state (``out``: a (14,) scratch)."""
+        c = self.config
+        off = self._T_tag_object.get(object_id)
+        st = self._states.get(object_id)
+        if st is not None and t_det < st.t_detected:
+            raise ParameterError(f"detection time t = {t_det} is earlier than the last one ({st.t_detected})")
+        # filter_pose(st, T_WC @ T_camera_tag [@ off], t) in one compiled call (bit for bit)
+        if st is None:
+            code = _track(T_WC, T_cam, _EYE4 if off is None else off, off is not None, True, out[0:3], out[3:7],
+                          out[0:3], out[3:7], 0.0, 0.0, 0.0, 0.0, out)
+        else:
+            code = _track(T_WC, T_cam, _EYE4 if off is None else off, off is not None, False, st.position,
+                          st.quaternion, st.published_position, st.published_quaternion, c.position_smoothing,
+                          c.orientation_smoothing, c.position_threshold, c.angle_threshold, out)
+        if code < 0:  # a degenerate rotation: the numpy path raises the error naming it
+            T = self.T_WC @ T_cam
+            self._states[object_id] = filter_pose(st, T if off is None else T @ off, t_det, c)
+            return
+        if code == 2:
+            p_m, q_m = out[0:3].copy(), out[3:7].copy()
+            self._states[object_id] = FilterState(p_m, q_m, p_m.copy(), q_m.copy(), t_det, t_det, 1)
+        elif code == 1:
+            p, q = out[7:10].copy(), out[10:14].copy()
+            self._states[object_id] = FilterState(p, q, p.copy(), q.copy(), t_det, t_det, st.detections + 1)
+        else:
+            self._states[object_id] = FilterState(out[7:10].copy(), out[10:14].copy(), st.published_position,
+                                                  st.published_quaternion, t_det, st.t_updated, st.detections + 1)
 
     def reset(self) -> None:
         self._states.clear()
@@ -570,9 +610,15 @@ class SimulatedDetector:
     def detect_stack(self, names: tuple[str, ...], poses: np.ndarray, t: float) -> list[Detection]:
         """:meth:`detect` of objects ``names`` (sorted) at the true poses ``poses`` (n, 4, 4) in
         {W} (e.g. gathered straight from a simulator's arrays)."""
+        seen, T_cam = self.detect_stack_arrays(names, poses, t)
+        return [Detection(name, T_cam[j], t) for j, name in enumerate(seen)]
+
+    def detect_stack_arrays(self, names: tuple[str, ...], poses: np.ndarray, t: float) -> tuple[list[str], np.ndarray]:
+        """:meth:`detect_stack` as arrays: (the detected names, their noisy ``T_camera_tag``
+        (k, 4, 4)) — what :meth:`PoseTracker.update_stack` takes; no detections between frames."""
         require_finite("t", t)
         if not self.frame_due(t):
-            return []
+            return [], np.empty((0, 4, 4))
         poses = np.ascontiguousarray(poses, dtype=float)
         n = len(names)
         if poses.shape != (n, 4, 4):
@@ -585,8 +631,10 @@ class SimulatedDetector:
             offs = self._offsets[names] = np.array([self.tag_offsets.get(name, _EYE4) for name in names]).reshape(n, 4, 4)
         faults, vis, tags = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.empty((n, 4, 4))
         _tags_in_view(poses, offs, self.T_CW, self.K, *self._image_box, faults, vis, tags)
-        out = []
-        rng, L, T_CW = self.rng, self._L, self.T_CW
+        found: list[str] = []
+        kept = np.empty(n, dtype=np.int64)
+        dps, dws = np.empty((n, 3)), np.empty((n, 3))
+        rng, L = self.rng, self._L
         w_std, p_drop = self.config.orientation_noise_std, self.config.dropout_probability
         for i, name in enumerate(names):
             if faults[i]:
@@ -597,14 +645,21 @@ class SimulatedDetector:
             if not seen:
                 continue
             # draw noise for every visible tag before the drop-out decision: the random stream
-            # does not depend on which tags are dropped
-            dp = L @ rng.standard_normal(3)
-            dw = w_std * rng.standard_normal(3)
+            # does not depend on which tags are dropped. One draw of 6 normals is the stream of
+            # two draws of 3 (position, then orientation): the Generator fills arrays one by one
+            z = rng.standard_normal(6)
+            dp = L @ z[0:3]
+            dw = w_std * z[3:6]
             if rng.random() < p_drop:
                 continue
-            # G.transform(T_C[:3, :3] @ exp_so3(dw), T_C[:3, 3] + dp), T_C = T_CW @ T_W_tag (compiled, bit for bit)
-            out.append(Detection(name, _noisy_tag_pose(T_CW, tags[i], dp, dw), t))
-        return out
+            j = len(found)
+            kept[j], dps[j], dws[j] = i, dp, dw
+            found.append(name)
+        k = len(found)
+        # G.transform(T_C[:3, :3] @ exp_so3(dw), T_C[:3, 3] + dp), T_C = T_CW @ T_W_tag (compiled, bit for bit)
+        T_cam = np.empty((k, 4, 4))
+        _noisy_tag_poses(self.T_CW, tags, kept[:k], dps[:k], dws[:k], T_cam)
+        return found, T_cam
 
 
 def default_perception(robot: RobotConfig | None, rng: np.random.Generator, config: PerceptionConfig | None = None) -> tuple[SimulatedDetector, PoseTracker]:

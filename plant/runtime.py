@@ -386,6 +386,8 @@ class LockstepRuntime:
         self._clutch_seen = 0
         self._event_clutch = False
         self._tool0: np.ndarray | None = None
+        self._ws_radius = float(self.device_config.workspace_radius)  # [m] (_handle_margin)
+        self._ws_half_height = float(self.device_config.workspace_half_height)  # [m]
         self._target_key: bytes | None = None  # the guidance target last handed to the loop (_set_target)
         self._target_set = False
         self._peg_xpos = d.xpos[self.scene.part_body[self.peg]] if self.peg is not None else None  # a view
@@ -466,14 +468,6 @@ class LockstepRuntime:
         o = self.tool_offset
         return np.array([p0 + o * R[2], p1 + o * R[5], p2 + o * R[8]])
 
-    def _observation_vectors(self) -> np.ndarray:
-        """One new (21,) array of the operator observation's vectors (handle position, velocity,
-        mapping origin, seen and true tool point, delayed contact wrench;
-        :func:`~teleonudge.plant._runtime_kernels.observation_vectors`): one compiled call and
-        views into its result cost ~10 us less per 100 Hz observation than six numpy copies."""
-        c = self.core
-        return observation_vectors(c.handle, c.mapping, c.fb_delayed, self._site_xpos, self._site_xmat, self.tool_offset)
-
     def _tool_origin(self) -> np.ndarray:
         """Tool point at the mapping's robot origin (recomputed after a clutch re-anchoring)."""
         n = int(self.core.counters[6])
@@ -487,23 +481,28 @@ class LockstepRuntime:
     def operator_observation(self) -> OperatorObservation:
         st = self.coordinator.state
         target = self.spec.target_override
-        if target is None and st.target_tool is not None:
+        if target is None:
             target = st.target_tool
         targets = None
         if self.pick_and_place and st.pick_tool is not None:
             targets = {"pick": st.pick_tool, "place": st.place_tool}
-        vec = self._observation_vectors()  # a new array per observation: the views below are its own
+        # the vectors in one compiled call (~10 us less than six numpy copies per 100 Hz
+        # observation): one new array per observation, the views below are its own
+        c = self.core
+        vec = observation_vectors(c.handle, c.mapping, c.fb_delayed, self._site_xpos, self._site_xmat, self.tool_offset)
+        tool0 = self._tool0 if self._tool0 is not None and c.counters[6] == self._clutch_seen else self._tool_origin()
+        h0, h1, h2 = vec[0:3].tolist()  # _handle_margin's arithmetic on the same handle position
+        margin = min(1.0 - math.hypot(h0, h1) / self._ws_radius, 1.0 - abs(h2) / self._ws_half_height)
         return OperatorObservation._make((
-            self.tick * self.dt, vec[0:3], vec[3:6], vec[6:9], vec[9:12], vec[12:15], self._tool_origin(),
+            self.tick * self.dt, vec[0:3], vec[3:6], vec[6:9], vec[9:12], vec[12:15], tool0,
             None if target is None else np.asarray(target, dtype=float), vec[15:21], self.R_WH, self.assist, self.cues,
-            targets, st.target if self.pick_and_place else self.peg, self.grasped is not None, self._handle_margin(),
+            targets, st.target if self.pick_and_place else self.peg, self.grasped is not None, margin,
             bool(self.pick_and_place and st.held_at_place)))
 
     def _handle_margin(self) -> float:
         """1 at the device centre, 0 at its workspace limit (radius or height)."""
         h0, h1, h2 = self.core.handle[0:3].tolist()
-        dc = self.device_config
-        return min(1.0 - math.hypot(h0, h1) / dc.workspace_radius, 1.0 - abs(h2) / dc.workspace_half_height)
+        return min(1.0 - math.hypot(h0, h1) / self._ws_radius, 1.0 - abs(h2) / self._ws_half_height)
 
     @property
     def time(self) -> float:
@@ -687,10 +686,12 @@ class LockstepRuntime:
         v = self.core.ee[7:10]
         placed: tuple[str, ...] = ()
         poses = self.plant.object_poses()
+        peg_force = 0.0
         if self.pick_and_place:
             self._grasp_update()
-        else:
-            self.grasped = self.peg if self.plant.fingers_on(self.peg) == 2 else None
+        else:  # both contact queries in one pass (nothing steps the physics before the force is used below)
+            fingers, peg_force = self.plant.part_contacts(self.peg)
+            self.grasped = self.peg if fingers == 2 else None
             depth, lateral = self.coordinator.insertion_depth(self._peg_xpos, self.peg)  # the peg's frame (Scene.part_pose)
             if self.success_at is None and depth >= self.coordinator.config.insertion_depth and lateral <= self.coordinator.config.insertion_lateral:
                 self.success_at = t
@@ -726,7 +727,7 @@ class LockstepRuntime:
         w0, w1, w2 = self.core.wext[0:3].tolist()
         f = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
         if self.peg is not None:
-            self.max_peg_contact = max(self.max_peg_contact, self.plant.part_contact_force(self.peg))
+            self.max_peg_contact = max(self.max_peg_contact, peg_force)
         if f > 10.0:
             self.events.append(TaskEvent.high_force)
         if self.logs:
@@ -865,9 +866,13 @@ class LockstepRuntime:
         div_log, div_drain = self.div_log, self.div_drain
         core = self.core
         stop_when_done = spec.stop_when_done
+        n_scripted = len(self.scripted)
         while self.tick < until_tick:
             k = self.tick
-            if k % div_state == 0:
+            # the state step returns at once in steady teleoperation (its first test); that
+            # test's cheap part here saves the call at 100 Hz (success pending: it decides)
+            if k % div_state == 0 and not (self._steady and not self._pending_commands and self.events_done >= n_scripted
+                                           and self.success_at is None):
                 self._state_step()
             if k % div_coord == 0:
                 self._coordinate()
@@ -877,7 +882,7 @@ class LockstepRuntime:
                 self._operator_step()
             if fast and k % div_drain == 0:
                 self._drain_logs()
-            if k % div_log == 0:
+            if (slow_logs or spec.video) and k % div_log == 0:
                 if slow_logs:
                     core.head_step()  # this tick's head command first, as the loop would (once per tick)
                     self._log_rows()

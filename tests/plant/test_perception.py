@@ -291,3 +291,38 @@ def test_published_pose_equals_the_geometry_functions_bit_for_bit() -> None:
         want = G.transform(G.quat_to_matrix(q), p)
         assert np.array_equal(T, want) and np.array_equal(pose, G.matrix_to_pose7(want))
     assert not P._published_pose(np.zeros(4), np.zeros(3), np.empty((4, 4)), np.empty(7))
+
+
+def test_array_path_equals_the_detection_path() -> None:
+    """SimulatedDetector.detect_stack_arrays + PoseTracker.update_stack (the simulator's path:
+    no Detection objects) give the same detections and filter states as detect + update, bit
+    for bit, over frames of the gearbox (with tag offsets); bad input is named as before."""
+    scene = S.build_gearbox_scene(with_robot=False)
+    names = tuple(sorted(scene.parts))
+    offsets = {names[0]: _pose(0.0, 0.01, 0.02, (0.0, 0.2, 0.0))}
+    det_a = P.SimulatedDetector(CAM, np.random.default_rng(4), tag_offsets=offsets)
+    det_b = P.SimulatedDetector(CAM, np.random.default_rng(4), tag_offsets=offsets)
+    tr_a = P.PoseTracker(CAM.T_WC, tag_offsets=offsets)
+    tr_b = P.PoseTracker(CAM.T_WC, tag_offsets=offsets)
+    for k in range(25):
+        t = k / CAM.frame_rate
+        truth = scene.part_poses()
+        dets = det_a.detect(truth, t)
+        seen, T_cam = det_b.detect_stack_arrays(names, np.array([truth[n] for n in names]), t)
+        assert [d.object_id for d in dets] == seen and all(np.array_equal(d.T_camera_tag, T) for d, T in zip(dets, T_cam))
+        tr_a.update(dets, t)
+        tr_b.update_stack(seen, T_cam, t)
+        for n in names:
+            assert (n in tr_a.known) == (n in tr_b.known)
+            if n in tr_a.known:
+                a, b = tr_a._states[n], tr_b._states[n]
+                assert all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("position", "quaternion", "published_position", "published_quaternion"))
+                assert (a.t_detected, a.t_updated, a.detections) == (b.t_detected, b.t_updated, b.detections)
+    assert sum(len(tr_a._states[n].position) > 0 for n in tr_a.known) >= 2  # several parts were tracked
+    bad = np.stack([np.eye(4), np.full((4, 4), np.nan)])
+    with pytest.raises(ParameterError, match=r"detection\[b\].T_camera_tag contains NaN"):
+        P.PoseTracker(CAM.T_WC).update_stack(["a", "b"], bad, 1.0)
+    with pytest.raises(ParameterError, match="shape"):
+        P.PoseTracker(CAM.T_WC).update_stack(["a"], bad, 1.0)
+    with pytest.raises(ParameterError, match="finite"):
+        P.PoseTracker(CAM.T_WC).update_stack(["a"], bad[:1], math.nan)

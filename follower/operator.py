@@ -157,6 +157,7 @@ class FollowerOperator:
         self._draws = np.empty(observation.ny + model.nu)  # act_perceiving's normals: perception, then motor noise
         self._draw_views = (self._draws[:observation.ny], self._draws[observation.ny:])
         self._kernel_args_of: CompiledModelFunctions | None = None
+        self._step_inputs: tuple[Any, ...] | None = None  # the last compiled step's (key, theta, phi, theta_c, reference, Q)
         self._kernel_args: tuple[Any, ...] = ()
         self._noise_std, self._noise_fraction = float(params.motor_noise_std), float(params.motor_noise_fraction)
         #: the same constants packed for ekf.compiled_step_packed
@@ -266,16 +267,25 @@ class FollowerOperator:
         draws)."""
         ekf = _ekf
         b = self.belief
-        th = np.array(theta, dtype=float)
-        ph = np.array(phi, dtype=float)
+        theta = np.asarray(theta, dtype=float)
+        phi = np.asarray(phi, dtype=float)
+        target = np.asarray(target, dtype=float)
+        # theta, phi, the target and the phase are mostly those of the previous step: then its
+        # copies and reference are reused (the belief never mutates b.theta, b.phi)
+        key = (phase, theta.tobytes(), phi.tobytes(), target.tobytes())
+        inputs = self._step_inputs
+        if inputs is None or inputs[0] != key:
+            th, ph = theta.copy(), phi.copy()
+            thc = th.copy()
+            thc[4:] = target
+            b.theta = th
+            inputs = self._step_inputs = (key, th, ph, thc, *self._reference(phase, thc), b.process_noise())
+        _, th, ph, thc, x_ref, u_ref, k, q = inputs
         b.theta, b.phi = th, ph
         y = np.asarray(y, dtype=float)
         nx, ny, nu = self._sizes
         if y.shape != (ny,):
             raise ParameterError(f"observation must have {ny} entries, got {y.shape}")
-        thc = th.copy()
-        thc[4:] = target
-        x_ref, u_ref, k = self._reference(phase, thc)
         have_r = noise_var is not None
         r_arg = np.asarray(noise_var, dtype=float) if have_r else y
         forward_u, gain_factor = self.compiled_command_inputs(thc)
@@ -299,7 +309,7 @@ class FollowerOperator:
             F = self.compiled
             status, nis, loglik, alpha = ekf.compiled_step_packed(
                 F.addresses, F.buffers, F.buffer_offsets, b.mean, b.cov, y, r_arg, have_r, th, ph, x_ref, u_ref, k, self._law,
-                forward_u, thc, float(gain_factor), y_noise, b.process_noise(), noise, block)
+                forward_u, thc, float(gain_factor), y_noise, q, noise, block)
         else:
             fargs = self._compiled_arguments(self.compiled)
             status, mean, cov, innov, s, gain, nis, loglik, u_cmd, alpha = ekf.compiled_update_command(
@@ -326,7 +336,7 @@ class FollowerOperator:
             if noise is None:
                 noise = self.rng.standard_normal(nu)
             b.mean, b.cov, u_applied = ekf.compiled_predict(fargs[0], fargs[1], fargs[2], fargs[3], fargs[8], fargs[9], mean,
-                                                            cov, np.asarray(u_exec, dtype=float), th, b.process_noise(), noise,
+                                                            cov, np.asarray(u_exec, dtype=float), th, q, noise,
                                                             self._noise_std, self._noise_fraction)
         b.mean_prior, b.cov_prior = b.mean, b.cov
         self.last_command = u_exec

@@ -70,7 +70,7 @@ from teleonudge.models.jit import numba as _numba
 # the output array get reference-count updates on every call, more than the formatting itself
 _inline = njit(inline="always")
 
-__all__ = ["format_rows", "COMPILED", "MAX_PRECISION", "self_check", "block_fault"]
+__all__ = ["format_rows", "COMPILED", "MAX_PRECISION", "self_check", "block_fault", "load_kernels"]
 
 _S_MIN, _S_MAX = -240, 240
 #: digits the compiled path handles (N < 10**15 < 2**53 keeps the integer part of the scaled
@@ -489,6 +489,25 @@ def format_rows(t: np.ndarray, values: np.ndarray, is_int: np.ndarray, prec: int
         else:
             out.append(_python_row(row_format, tt.item(r), vals[r].tolist(), is_int))
     return "".join(out)
+
+
+_KERNELS_LOADED = False
+
+
+def load_kernels() -> None:
+    """Load the compiled kernels now (from numba's disk cache, tens of ms; compiled on a cold
+    cache) with the argument types the writers pass — row blocks contiguous, or strided views
+    of the loop recorder's buffers for :func:`block_fault` — so the first block of a running
+    trial does not pay for it. Once per process; nothing without numba."""
+    global _KERNELS_LOADED
+    if _KERNELS_LOADED or not COMPILED:
+        return
+    t = np.zeros(2)
+    rows = np.zeros((2, 3))  # two rows: numpy calls a one-row column slice contiguous
+    for v in (rows, rows[:, 1:]):  # C-contiguous and strided (a recorder buffer's columns)
+        block_fault(t, v, np.zeros(0, dtype=np.int64))
+    format_rows(t, rows, np.zeros(3, dtype=np.bool_), 12, "%r;%.12g;%.12g;%.12g\n")
+    _KERNELS_LOADED = True
 
 
 def self_check(prec: int = 12, n: int = 20000, seed: int = 0) -> int:

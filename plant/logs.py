@@ -419,6 +419,7 @@ class SensorLogWriter:
         self._format = ";".join(["%r", *fields]) + "\n"
         self._is_int = np.array([c in schema.integer_columns for c in self._columns], dtype=np.bool_)
         self._compiled_format = _logfmt.COMPILED and digits <= _logfmt.MAX_PRECISION
+        _logfmt.load_kernels()  # at the writer's creation, not at the first block of a running loop
         self._out.write_now(";".join(schema.columns) + "\n")
 
     @property

@@ -259,3 +259,21 @@ def test_integer_columns_beyond_the_compiled_range_and_signed_zero() -> None:
 def test_self_check_reports_no_mismatch() -> None:
     for prec in (1, 6, 12, 15):
         assert F.self_check(prec=prec, n=5000) == 0
+
+
+@pytest.mark.skipif(not F.COMPILED, reason="needs numba")
+def test_writer_creation_loads_every_kernel_signature_a_trial_uses(tmp_path):
+    """A sensor-log writer loads the formatter's kernels when it is created (load_kernels), with
+    the argument types the loop's drains pass: a trial afterwards adds no signature (it would
+    otherwise load or compile one at its first drain, inside the running loop)."""
+    from teleonudge.plant.runtime import LockstepRuntime, TrialSpec
+
+    SensorLogWriter(tmp_path / "arm.csv", ARM_SCHEMA).close()
+
+    def signatures():
+        return {str(s) for f in (F.block_fault, F._format_block) for s in f.nopython_signatures}
+
+    loaded = signatures()
+    assert len(loaded) >= 3  # block_fault: contiguous and strided rows; _format_block
+    LockstepRuntime(TrialSpec(operator="scripted", duration=0.5, seed=0, out=tmp_path / "trial")).run()
+    assert signatures() == loaded

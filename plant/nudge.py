@@ -167,10 +167,11 @@ class NudgeManager:
         gated = global_state not in self.config.active_states or task not in self.config.task_modes
         if gated:
             self.active.clear()
-        self.active = [n for n in self.active if n.expires_at() > t]
+        if self.active:
+            self.active = [n for n in self.active if n.expires_at() > t]
         last = self._last
-        if last is not None and last.gated == gated and len(last.active) == len(self.active) and all(
-                a is b for a, b in zip(last.active, self.active)):
+        if last is not None and last.gated == gated and len(last.active) == len(self.active) and (
+                not self.active or all(a is b for a, b in zip(last.active, self.active))):
             # the same (frozen) nudges in force as at the last distribution: the same parameters
             # and cues, nothing to log (the parameters in force are these already)
             if self._clamp_names:  # pragma: no cover - _sanitise clamps already

@@ -322,6 +322,21 @@ def _noisy_tag_poses(T_CW, tags, idx, dps, dws, out):  # pragma: no cover - comp
 
 
 @njit
+def _noisy_tag_poses_diag(T_CW, tags, idx, Z, sigma, w_std, out):  # pragma: no cover - compiled
+    """:func:`_noisy_tag_poses` from the draws ``Z[j]`` (6,) with dp = L @ Z[j, 0:3] for L =
+    diag(sigma), every sigma > 0: each component of numpy's product is the one non-zero term
+    sigma_i z_i plus exact zeros, whatever the summation order, so it is sigma_i z_i exactly
+    (a draw of exactly 0.0 could differ in the sign of a zero only); dw = w_std Z[j, 3:6]."""
+    dp = np.empty(3)
+    dw = np.empty(3)
+    for j in range(idx.shape[0]):
+        for i in range(3):
+            dp[i] = sigma[i] * Z[j, i]
+            dw[i] = w_std * Z[j, 3 + i]
+        out[j] = _noisy_tag_pose(T_CW, tags[idx[j]], dp, dw)
+
+
+@njit
 def _stack_faults(T, faults):  # pragma: no cover - compiled
     """faults[i] = _pose_fault(T[i]) for a stack of poses (n, 4, 4)."""
     for i in range(T.shape[0]):
@@ -578,6 +593,8 @@ class SimulatedDetector:
         self.K = camera.intrinsics
         self.period = 1.0 / camera.frame_rate
         self._L = np.diag(np.asarray(self.config.position_noise_std, dtype=float))  # Cholesky of the covariance
+        self._sigma = np.ascontiguousarray(np.diag(self._L))  # its diagonal (L is diagonal)
+        self._sigma_positive = bool(np.all(self._sigma > 0.0))
         self._next: float | None = None
         m = self.config.image_margin  # visible(): m <= u <= width - m and m <= v <= height - m
         self._image_box = (float(m), float(camera.width - m), float(m), float(camera.height - m))
@@ -633,32 +650,35 @@ class SimulatedDetector:
         _tags_in_view(poses, offs, self.T_CW, self.K, *self._image_box, faults, vis, tags)
         found: list[str] = []
         kept = np.empty(n, dtype=np.int64)
-        dps, dws = np.empty((n, 3)), np.empty((n, 3))
-        rng, L = self.rng, self._L
-        w_std, p_drop = self.config.orientation_noise_std, self.config.dropout_probability
-        for i, name in enumerate(names):
-            if faults[i]:
+        Z = np.empty((n, 6))  # the kept tags' draws
+        rng = self.rng
+        p_drop = self.config.dropout_probability
+        for i, (name, fault, seen) in enumerate(zip(names, faults.tolist(), vis.tolist())):
+            if fault:
                 _pose(poses[i], f"true_poses[{name}]")  # raises, naming the fault
-            seen = vis[i]
             if seen == 2:  # at an edge of the image or of the camera's front: the numpy test decides
                 seen = self.visible(tags[i])
             if not seen:
                 continue
             # draw noise for every visible tag before the drop-out decision: the random stream
-            # does not depend on which tags are dropped. One draw of 6 normals is the stream of
-            # two draws of 3 (position, then orientation): the Generator fills arrays one by one
-            z = rng.standard_normal(6)
-            dp = L @ z[0:3]
-            dw = w_std * z[3:6]
+            # does not depend on which tags are dropped. One draw of 6 normals (position, then
+            # orientation) is the stream of two draws of 3: the Generator fills arrays one by one
+            j = len(found)
+            rng.standard_normal(out=Z[j])
             if rng.random() < p_drop:
                 continue
-            j = len(found)
-            kept[j], dps[j], dws[j] = i, dp, dw
+            kept[j] = i
             found.append(name)
         k = len(found)
-        # G.transform(T_C[:3, :3] @ exp_so3(dw), T_C[:3, 3] + dp), T_C = T_CW @ T_W_tag (compiled, bit for bit)
+        # G.transform(T_C[:3, :3] @ exp_so3(dw), T_C[:3, 3] + dp), T_C = T_CW @ T_W_tag, dp = L z[0:3],
+        # dw = w_std z[3:6] (compiled, bit for bit)
         T_cam = np.empty((k, 4, 4))
-        _noisy_tag_poses(self.T_CW, tags, kept[:k], dps[:k], dws[:k], T_cam)
+        w_std = self.config.orientation_noise_std
+        if self._sigma_positive:
+            _noisy_tag_poses_diag(self.T_CW, tags, kept[:k], Z[:k], self._sigma, w_std, T_cam)
+        else:  # a zero standard deviation: numpy's product decides the sign of its zeros
+            dps = np.array([self._L @ Z[j, 0:3] for j in range(k)]).reshape(k, 3)
+            _noisy_tag_poses(self.T_CW, tags, kept[:k], dps, w_std * Z[:k, 3:6], T_cam)
         return found, T_cam
 
 

@@ -78,6 +78,7 @@ from .teleop import (
     A_EFFORT,
     A_EFFORT_SQ,
     A_MAX_CONTACT,
+    C_MODE,
     MODE_ENGAGED,
     MODE_HANDSHAKE,
     MODE_HOLD,
@@ -625,12 +626,6 @@ class LockstepRuntime:
         """The task succeeded ``success_hold`` before ``t`` [s] (default: now)."""
         return self.success_at is not None and (self.time if t is None else t) >= self.success_at + self.config.success_hold
 
-    def _may_end(self) -> bool:
-        """Whether :meth:`_end_reason` can give a reason at any tick with the Python-side state
-        as it is now (False: it is None for every tick; the state changes only in Python tasks)."""
-        return (self.success_at is not None or self.spec.target_override is not None
-                or bool(self.pick_and_place and self.coordinator.state.end_reason))
-
     def _end_reason(self, tick: int) -> str | None:
         """Why the trial ends at ``tick`` (the Python-side state as it is now), or None."""
         if self._finished(tick * self.dt) and (not self.config.home_after_trial or self.homed_at is not None
@@ -867,6 +862,8 @@ class LockstepRuntime:
         core = self.core
         stop_when_done = spec.stop_when_done
         n_scripted = len(self.scripted)
+        ctl = core.ctl  # the loop's mode, ctl[C_MODE], is written by TeleopCore.set_mode only (whole numbers)
+        override, pick_and_place = spec.target_override is not None, self.pick_and_place
         while self.tick < until_tick:
             k = self.tick
             # the state step returns at once in steady teleoperation (its first test); that
@@ -878,7 +875,7 @@ class LockstepRuntime:
                 self._coordinate()
             if k % div_decide == 0:
                 self._decide()
-            if k % div_op == 0 and core.mode == MODE_ENGAGED:
+            if k % div_op == 0 and ctl[C_MODE] == MODE_ENGAGED:
                 self._operator_step()
             if fast and k % div_drain == 0:
                 self._drain_logs()
@@ -889,7 +886,11 @@ class LockstepRuntime:
                 if spec.video:
                     self._video_frame()
             end = min(k + step - (k % step), until_tick)
-            may_end = stop_when_done and self._may_end()  # else no tick of the chunk can end the trial
+            # whether _end_reason can give a reason at any tick with the Python-side state as it
+            # is now (else it is None for every tick of the chunk: that state changes only in
+            # the Python tasks above)
+            may_end = stop_when_done and (self.success_at is not None or override
+                                          or bool(pick_and_place and self.coordinator.state.end_reason))
             if may_end and check < step:
                 b = k + check - (k % check)
                 while b < end:

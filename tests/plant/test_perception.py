@@ -249,7 +249,9 @@ def test_detect_equals_the_numpy_loop_bit_for_bit_at_the_image_edges() -> None:
 
     offsets = {"o1": _pose(0.0, 0.0, 0.01, (0.1, 0.0, 0.0))}
     for k in range(30):
-        cfg = P.PerceptionConfig(dropout_probability=0.2, image_margin=int(k % 3) * 4)
+        # every 4th: a zero position noise on one axis (the product L z is then numpy's own)
+        cfg = P.PerceptionConfig(dropout_probability=0.2, image_margin=int(k % 3) * 4,
+                                 position_noise_std=(0.0008, 0.0 if k % 4 == 0 else 0.0008, 0.0015))
         det_a = P.SimulatedDetector(CAM, np.random.default_rng(k), cfg, tag_offsets=offsets)
         det_b = P.SimulatedDetector(CAM, np.random.default_rng(k), cfg, tag_offsets=offsets)
         m = cfg.image_margin

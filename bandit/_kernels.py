@@ -17,7 +17,9 @@ import numpy as np
 from teleonudge.models.jit import COMPILED, njit, pairwise_sum
 from teleonudge.models.jit import numba as _numba
 
-__all__ = ["COMPILED", "argmax_counts", "issue_counts", "mean_std"]
+__all__ = ["COMPILED", "argmax_counts", "issue_counts", "mean_std", "load_kernels"]
+
+_KERNELS_LOADED = False
 
 
 def _argmax_counts_numpy(mean: np.ndarray, scale: np.ndarray, z: np.ndarray, allowed: np.ndarray) -> np.ndarray:
@@ -127,3 +129,21 @@ def issue_counts(mean: np.ndarray, scale: np.ndarray, z: np.ndarray, allowed: np
     counts = np.zeros(mean.shape[0])
     none = _issue_counts_kernel(mean, scale, z, allowed, priority, cost_term, float(threshold), counts)
     return counts, none
+
+
+def load_kernels() -> None:
+    """Load the compiled kernels now (from numba's disk cache, tens of ms; compiled on a cold
+    cache) by calling each once on tiny inputs of the argument types the decisions pass —
+    float64 C arrays, a bool mask, Python int sizes, a float threshold / noise scale — so the
+    first decision inside a running trial does not pay for it. Once per process; nothing
+    without numba."""
+    global _KERNELS_LOADED
+    if _KERNELS_LOADED or _numba is None:
+        return
+    k, d = 2, 1
+    mean, scale = mean_std(np.zeros(k * (d + 1)), k, d, 0.5)
+    z = np.zeros((2, k))
+    allowed = np.ones(k, dtype=bool)
+    argmax_counts(mean, scale, z, allowed)
+    issue_counts(mean, scale, z, allowed, np.ones(k), np.zeros(k), 0.0)
+    _KERNELS_LOADED = True

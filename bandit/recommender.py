@@ -29,6 +29,7 @@ from .dynamic import DynamicChannel, ThompsonDynamicChooser
 from .features import FeatureError
 from .heuristic import HeuristicDynamicChooser, HeuristicInfoChooser
 from .info import InfoChannel, ThompsonInfoChooser
+from ._kernels import load_kernels
 from .lints import PriorMismatchError, compare_metadata
 from .records import BanditRecord
 
@@ -181,6 +182,7 @@ class BanditRecommender(_ChannelRecommender):
             raise ParameterError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         self.dynamic_chooser = ThompsonDynamicChooser(config, rng)
         self.info_chooser = ThompsonInfoChooser(config, rng)
+        load_kernels()  # here, not at the first decision inside a running trial
         super().__init__(config, self.dynamic_chooser, self.info_chooser, catalogue, ranges, base, record_sink)
         if prior is not None:
             load_prior_into(self, prior)

@@ -3,7 +3,13 @@ formulas they replace: equal exactly (same float operations in the same order, n
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+import textwrap
+
 import numpy as np
+import pytest
 
 from teleonudge.bandit import _kernels as K
 from teleonudge.bandit.config import BanditConfig
@@ -117,3 +123,48 @@ def test_mean_std_equal_the_norm_of_the_factor_rows():
         mean, std = K.mean_std(w, k, d, v)
         assert np.array_equal(mean, rows[:, d])
         assert np.array_equal(std, v * np.linalg.norm(rows[:, :d], axis=1))
+
+
+# run in a fresh process: in this one earlier tests may have loaded the kernels already
+_TRIAL_SCRIPT = textwrap.dedent("""
+    import json
+    import numpy as np
+    from teleonudge.bandit import _kernels as K
+    from teleonudge.bandit.config import BanditConfig
+    from teleonudge.bandit.recommender import BanditRecommender
+    from teleonudge.bandit.synthetic import ReachingWorld
+
+    def signatures():
+        return sorted(str(s) for f in (K._argmax_counts_kernel, K._issue_counts_kernel, K._mean_std_kernel)
+                      for s in f.nopython_signatures)
+
+    fresh = signatures()
+    rec = BanditRecommender(BanditConfig.load(), np.random.default_rng(0))
+    loaded = signatures()
+    world = ReachingWorld(np.random.default_rng(100))
+    s = world.snapshot()
+    dynamic = info = 0
+    for _ in range(300):
+        n = rec.decide(s)
+        dynamic += "propensity" in n.diagnostics["dynamic"]
+        info += "propensity" in n.diagnostics["info"] or "propensity_none" in n.diagnostics["info"]
+        out = world.step(n)
+        rec.observe(out)
+        s = out.snapshot
+        if out.trial_done:
+            break
+    print(json.dumps({"fresh": fresh, "loaded": loaded, "after": signatures(), "dynamic": dynamic, "info": info}))
+""")
+
+
+@pytest.mark.skipif(not K.COMPILED, reason="needs numba")
+def test_recommender_creation_loads_every_kernel_signature_a_trial_uses():
+    """BanditRecommender loads the Monte-Carlo kernels when it is created (load_kernels), with
+    the argument types its decisions pass: a trial afterwards adds no signature (it would
+    otherwise load or compile one at its first decision, inside the running plant loop)."""
+    out = subprocess.run([sys.executable, "-c", _TRIAL_SCRIPT], capture_output=True, text=True, check=True)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["fresh"] == []
+    assert len(got["loaded"]) == 3  # one signature per kernel
+    assert got["dynamic"] > 0 and got["info"] > 0  # both Monte-Carlo paths ran in the trial
+    assert got["after"] == got["loaded"]

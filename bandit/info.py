@@ -358,8 +358,13 @@ class InfoChannel:
         return rec
 
     def _close_due(self, t: float, force: bool = False) -> list[BanditRecord]:
-        due = [p for p in self.pending if force or t >= p.t0 + self.config.info.reward.window - _EPS]
-        self.pending = [p for p in self.pending if p not in due]
+        if not self.pending:
+            return []
+        window = self.config.info.reward.window
+        due, keep = [], []
+        for p in self.pending:  # one pass, order kept (no _Pending equality tests)
+            (due if force or t >= p.t0 + window - _EPS else keep).append(p)
+        self.pending = keep
         return [r for r in (self._score(p, t) for p in due) if r is not None]
 
     def _phase_terms(self, phase: str, spec: InfoPhase) -> tuple[tuple[Cue, ...], list[CueSpec], _Score]:
@@ -396,20 +401,22 @@ class InfoChannel:
             return InfoStep(frozenset(a.cue for a in self.ledger.active), None, diag, tuple(records))
         cues, specs, score = self._phase_terms(phase, spec)
         rejected = {}
-        feasible = np.zeros(len(cues), dtype=bool)
+        allowed = []
         reasons_of = self.ledger.reasons
         load = self.ledger.load()
-        for i, cs in enumerate(specs):
+        for cs in specs:
             reasons = reasons_of(cs, t, spec, snapshot, load)
-            feasible[i] = not reasons
+            allowed.append(not reasons)
             if reasons:
                 rejected[cs.cue.value] = reasons
+        rem = self.ledger._remaining
         diag.update({"phase": phase, "considered": [c.value for c in cues], "rejected": rejected,
-                     "budgets": {m: round(self.ledger.remaining(m), 4) for m in ("visual", "audio")}})
-        if not feasible.any():
+                     "budgets": {"visual": round(rem[Modality.visual], 4), "audio": round(rem[Modality.audio], 4)}})
+        if not any(allowed):
             diag["issued"] = None
             diag["why_none"] = "no feasible cue"
             return InfoStep(frozenset(a.cue for a in self.ledger.active), None, diag, tuple(records))
+        feasible = np.array(allowed, dtype=bool)
         a, p, p_none, cdiag = self.chooser.choose(phase, fv, snapshot, cues, feasible, score)
         diag.update(cdiag)
         issued = None

@@ -214,3 +214,28 @@ def test_snapshot_budgets_and_cooldowns_from_the_nudge_manager_are_respected():
         assert n.assist == rec.base  # every group is in the manager's cool-down: hold
         rej = n.diagnostics["info"]["rejected"]
         assert all(any("snapshot budget" in r for r in reasons) for reasons in rej.values())
+
+
+def test_reward_windows_of_the_same_cue_close_one_at_a_time():
+    """With a repeat cool-down shorter than the reward window two windows of one cue can be
+    open at once; closing the older leaves the newer pending (scored later, in issue order)."""
+    from teleonudge.bandit.heuristic import HeuristicInfoChooser
+    from teleonudge.bandit.info import _Pending
+
+    cfg = BanditConfig.load()
+    ch = InfoChannel(cfg, HeuristicInfoChooser(cfg, np.random.default_rng(0)), CATALOGUE)
+    phase, spec = next(iter(cfg.info.phases.items()))
+    cue = spec.cues[0]
+    d = len(cfg.info.features)
+    K = len(spec.cues)
+
+    def pending(t0, fill):
+        return _Pending(phase, cue, 0, np.full(d, fill), t0, (True,) * K, np.full(K, 1.0 / K), 0.0, 0.0, {}, {})
+
+    first, second = pending(0.0, 0.25), pending(1.0, 0.5)
+    ch.pending = [first, second]
+    window = cfg.info.reward.window
+    recs = ch._close_due(window + 0.5)  # the first window is over, the second is not
+    assert [r.t for r in recs] == [0.0] and ch.pending == [second]
+    recs = ch._close_due(1.0 + window)
+    assert [r.t for r in recs] == [1.0] and ch.pending == []

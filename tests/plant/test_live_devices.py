@@ -112,12 +112,13 @@ def _avatar(tmp_path, config):
     return dev, ep
 
 
-def _step(dev, ep, n: int = 1, *, dt: float = 0.001, state_every: int = 10, feed=None) -> None:
+def _step(dev, ep, n: int = 1, *, dt: float = 0.001, state_every: int = 10, state_phase: int = 0, feed=None) -> None:
+    """``n`` control ticks; a state tick on ticks ``k % state_every == state_phase``."""
     for k in range(n):
         ep.now += dt
         if feed is not None:
             feed(k)
-        if k % state_every == 0:
+        if k % state_every == state_phase:
             dev.state_tick(ep.now, 1)
         dev.control_tick(ep.now, 1)
 
@@ -169,7 +170,10 @@ def test_avatar_watchdog_holds_within_one_control_period(tmp_path, avatar_parts)
     for k in range(200):
         ep.now += 0.001
         ep.touch("central")
-        if k % 10 == 0:
+        # state ticks half a period off the watchdog's fire tick (~k = 99): were one to land on
+        # it, the state-machine path (which also sees the silent link) would take the hold
+        # first, and which tick is first past the deadline depends on the rounding of ep.now
+        if k % 10 == 5:
             dev.state_tick(ep.now, 1)
         dev.control_tick(ep.now, 1)
         if dev.holds and held_ref is None:
@@ -267,7 +271,7 @@ def test_haptic_feedback_watchdog_stops_rendering(tmp_path):
 
     assert np.linalg.norm(dev.ctrl.hap[R_TOTAL][:3]) > 0.2  # ~k_c * 1 cm / s_ws, minus what the free handle followed
     # the avatar falls silent: after feedback_timeout_s the render stops and ramps to zero
-    _step(dev, ep, 130, feed=lambda k: ep.touch("central"))
+    _step(dev, ep, 130, feed=lambda k: ep.touch("central"), state_phase=5)  # state ticks off the fire tick (as above)
     assert dev.holds and dev.holds[0]["reason"].startswith("feedback watchdog")
     assert dev.holds[0]["hold_latency_s"] <= 0.0011
     np.testing.assert_array_equal(dev.ctrl.hap[R_TOTAL], np.zeros(6))

@@ -596,6 +596,25 @@ _TABLE_KINDS = ("f1", "f1", "f1", "f1", "f2", "f2", "f2", "f2", "f2", "f1", "f1"
                 "i1", "i1", "f1", "f1", "f1", "f1")  # head
 
 
+#: the names of those arrays (error messages)
+_TABLE_NAMES = ("qpos", "qvel", "qfrc_constraint", "ctrl", "site_xpos", "site_xmat", "xanchor", "xaxis", "subtree_com",
+                "subtree_mass", "gravity", "qadr", "vadr", "act", "jnt_ids", "body_ids",
+                "arm_gains.packed", "arm_gains.q0", "arm_gains.null_stiffness", "arm_gains.null_damping",
+                "arm_gains.torque_limits", "haptic.packed", "dev_params", "R_WH",
+                "ctl", "mapping", "op", "grip", "tau", "tau_ext", "ee", "wext_raw", "wext", "tare", "ref", "cmd", "handle",
+                "hap", "cmd_line", "fb_line", "fb_delayed", "counters", "J", "grav", "L", "_sv", "_sm",
+                "recorder.ints", "recorder.arm", "recorder.haptic", "recorder.head", "recorder.head_cmd",
+                "recorder.head_qadr", "recorder.finger_qadr", "recorder.acc",
+                "head_i", "head_act", "head_cam", "head_params", "head_state", "head_out")
+
+#: TeleopCore attributes whose (re)binding makes the fused loop's table stale (TeleopCore.__setattr__)
+_TABLE_ATTRIBUTES = frozenset({
+    "arm_gains", "haptic", "dev_params", "R_WH", "ctl", "mapping", "op", "grip", "tau", "tau_ext", "ee", "wext_raw",
+    "wext", "tare", "ref", "cmd", "handle", "hap", "cmd_line", "fb_line", "fb_delayed", "counters", "J", "grav", "L",
+    "_sv", "_sm", "_views", "head_i", "head_act", "head_cam", "head_tool_offset", "head_params", "head_state", "head_out",
+    "recorder", "_idle_recorder"})
+
+
 def _pack_fused_args(args: tuple) -> tuple:
     """(args, table, site, tool_offset) for :func:`_teleop_run_table` from the argument tuple of
     :func:`_teleop_run_rec` (after ``n``): ``args`` keeps every array alive as long as the table
@@ -608,10 +627,13 @@ def _pack_fused_args(args: tuple) -> tuple:
     if len(arrays) != len(_TABLE_KINDS):
         raise RuntimeError(f"fused loop table: {len(arrays)} arrays, expected {len(_TABLE_KINDS)}")
     tab = np.zeros((len(arrays), 4), dtype=np.int64)
-    for k, (a, kind) in enumerate(zip(arrays, _TABLE_KINDS)):
+    for k, (a, kind, name) in enumerate(zip(arrays, _TABLE_KINDS, _TABLE_NAMES)):
         want = np.float64 if kind[0] == "f" else np.int64
         if not (isinstance(a, np.ndarray) and a.dtype == want and a.ndim == int(kind[1]) and a.flags.c_contiguous):
-            raise RuntimeError(f"fused loop table: argument {k} is not a C-contiguous {want.__name__} array of rank {kind[1]}")
+            got = (f"a {'C-contiguous' if a.flags.c_contiguous else 'strided'} {a.dtype} array of rank {a.ndim}"
+                   if isinstance(a, np.ndarray) else f"a {type(a).__name__}")
+            raise RuntimeError(f"fused loop table: argument {k} ({name}) must be a C-contiguous {want.__name__} array of "
+                               f"rank {kind[1]}, got {got}")
         tab[k, 0] = a.ctypes.data
         tab[k, 1:1 + a.ndim] = a.shape
     return args, tab, int(site), float(tool_offset)
@@ -699,6 +721,14 @@ class TeleopCore:
     ``delay_steps`` is the one-way channel delay in control ticks. ``fused`` selects the
     execution path (default: fused when available)."""
 
+    def __setattr__(self, name: str, value: Any) -> None:
+        # the fused loop reads its arrays through a table of addresses built once
+        # (_pack_fused_args): binding any of them anew must rebuild it, or the loop would keep
+        # using the old array
+        object.__setattr__(self, name, value)
+        if name in _TABLE_ATTRIBUTES:
+            object.__setattr__(self, "_fused_args", None)
+
     def __init__(self, plant: Any, arm_gains: ImpedanceGains, haptic: HapticGains, device: DeviceConfig,
                  R_WH: np.ndarray, delay_steps: int, filter_cutoff_hz: float, fused: bool | None = None) -> None:
         if delay_steps < 0:
@@ -763,9 +793,9 @@ class TeleopCore:
         # without a recorder the loop still runs the recording driver (accumulators only), so a
         # process loads one fused function (compiling it costs seconds; it is cached on disk)
         self._idle_recorder: LoopRecorder | None = None
-        #: the fused loop's argument tuple (68 objects: building it cost ~3 us per call), built
-        #: at the first advance and again after attach_head / attach_recorder, the only places
-        #: that rebind an array or value in it (every other change is in place)
+        #: the fused loop's argument table (_pack_fused_args), built at the first advance and
+        #: again after any of its arrays is bound anew (__setattr__; the set_* methods and the
+        #: loop change them in place)
         self._fused_args: tuple | None = None
         if self.fused:
             # load the compiled loop now (from the disk cache: ~50 ms; compiled on a cold
@@ -866,7 +896,6 @@ class TeleopCore:
         self.head_cam = cam_xpos
         self.head_tool_offset = float(tool_offset)
         self.head_state = new_state()
-        self._fused_args = None
 
     def head_step(self) -> None:
         """The head step of the current tick now, if it is a head tick (once per tick: the loop
@@ -913,7 +942,6 @@ class TeleopCore:
         if recorder is not None:
             recorder.ints[RI_ORIGIN] = self.counters[K_TICKS]
         self.recorder = recorder
-        self._fused_args = None
 
     def _rec_args(self, r: LoopRecorder) -> tuple:
         return (r.ints, r.arm, r.haptic, r.head, r.head_cmd, r.head_qadr, r.finger_qadr)

@@ -35,9 +35,9 @@ def test_table_rows_are_the_arrays_addresses_and_shapes(core):
 
 
 @pytest.mark.parametrize("k, bad, what", [
-    (0, np.zeros((4, 8))[:, ::2], "argument 0 is not a C-contiguous float64 array of rank 1"),  # strided view
-    (11, np.zeros(7), "argument 11 is not a C-contiguous int64 array of rank 1"),  # float where int64 is read
-    (4, np.zeros(18), "argument 4 is not a C-contiguous float64 array of rank 2"),  # wrong rank
+    (0, np.zeros(16)[::2], r"argument 0 \(qpos\) must be a C-contiguous float64 array of rank 1, got a strided"),
+    (11, np.zeros(7), r"argument 11 \(qadr\) must be a C-contiguous int64 array of rank 1, got a C-contiguous float64"),
+    (4, np.zeros(18), r"argument 4 \(site_xpos\) must be a C-contiguous float64 array of rank 2, got .* rank 1"),
 ])
 def test_arrays_the_kernel_would_misread_are_refused(core, k, bad, what):
     args = list(_args(core))
@@ -54,6 +54,14 @@ def test_scalars_in_the_wrong_place_are_refused(core):
         T._pack_fused_args(tuple(args))
 
 
+def test_names_cover_every_table_row():
+    assert len(T._TABLE_NAMES) == len(T._TABLE_KINDS) == 61
+
+
+def _op_row(core) -> int:
+    return T._TABLE_NAMES.index("op")
+
+
 def test_table_is_rebuilt_after_rebinding(core):
     core.advance(1)
     first = core._fused_args
@@ -62,3 +70,26 @@ def test_table_is_rebuilt_after_rebinding(core):
     assert core._fused_args is None
     core.advance(1)
     assert core._fused_args is not first
+    # any covered attribute bound anew (not only through attach_*): the loop must read the new array
+    old_op = core.op
+    core.op = np.zeros(6)
+    assert core._fused_args is None
+    core.advance(1)
+    assert core._fused_args[1][_op_row(core), 0] == core.op.ctypes.data != old_op.ctypes.data
+    core.head_out = core.head_out.copy()  # a head array (attach_head binds these)
+    assert core._fused_args is None
+    core.advance(1)
+    assert core._fused_args[1][T._TABLE_NAMES.index("head_out"), 0] == core.head_out.ctypes.data
+
+
+def test_kernel_reads_each_row_as_the_kind_the_table_checks():
+    """The table kernel's accessors (_f1/_f2/_f3/_i1(tab, k)) are written by hand: row k must be
+    read with the dtype and rank _TABLE_KINDS[k] checks, each row once, in order — a mismatch
+    would read the wrong memory."""
+    import inspect
+    import re
+
+    src = inspect.getsource(T._teleop_run_table.py_func)
+    reads = [(int(k), kind) for kind, k in re.findall(r"_(f1|f2|f3|i1)\(tab, (\d+)\)", src)]
+    assert [k for k, _ in reads] == list(range(len(T._TABLE_KINDS)))
+    assert [kind for _, kind in reads] == list(T._TABLE_KINDS)

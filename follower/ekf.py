@@ -314,7 +314,8 @@ except ImportError:  # pragma: no cover
     _numba = None
 
 def step_block_offsets(nx: int, ny: int, nu: int) -> tuple[int, ...]:
-    """Where :func:`compiled_step_block` writes its outputs in the block: the starts of the
+    """Where :func:`compiled_step_block` writes its outputs in the block (its o1..o8 are the
+    same sums, tested): the starts of the
     posterior mean (nx), posterior covariance (nx, nx), innovation (ny), S (ny, ny), K (nx, ny),
     command (nu), prior mean (nx), prior covariance (nx, nx), applied force (nu), and the size."""
     o = [0]
@@ -508,18 +509,6 @@ if _numba is not None:
                 out[i, j] = 0.5 * (p[i, j] + p[j, i])
 
     @_njit
-    def compiled_noise_var(addr, xb, thb, phib, r_out, mean, theta, phi):  # pragma: no cover - compiled
-        """diag R(mean, theta, phi) (ny,) into a fresh array (also loads theta and phi)."""
-        for i in range(mean.shape[0]):
-            xb[i] = mean[i]
-        for i in range(theta.shape[0]):
-            thb[i] = theta[i]
-        for i in range(phi.shape[0]):
-            phib[i] = phi[i]
-        _eval_fn(addr, 2)
-        return r_out.copy()
-
-    @_njit
     def _update_command_into(addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, mean, cov, y, r_in, have_r, theta,
                                 phi, x_ref, u_ref, gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u,
                                 forward_theta, gain_factor, y_noise, mean_post, cov_post, innov, s,
@@ -540,7 +529,8 @@ if _numba is not None:
 
         ``y_noise`` (ny,) standard normal draws: the observation is ``y + sqrt(r) y_noise``
         (perception noise at the R used for the update: ``r_in`` or R at ``mean``); 0 entries:
-        ``y`` itself."""
+        ``y`` itself. Status 1 then also covers an R that is not finite or negative (math.sqrt
+        gives NaN): FollowerOperator evaluates R again in Python to name the rows."""
         nx = mean.shape[0]
         ny = y.shape[0]
         perceive = y_noise.shape[0] > 0
@@ -768,8 +758,11 @@ if _numba is not None:
                             forward_theta, gain_factor, y_noise, q, noise, noise_std, noise_fraction,
                             block):  # pragma: no cover - compiled
         """:func:`compiled_step_into` with its nine outputs as consecutive regions of one fresh
-        ``block`` (:func:`step_block_offsets`): one allocation in the caller instead of nine, and
-        the posterior and diagnostics need no array objects until they are read."""
+        ``block`` at :func:`step_block_offsets` (the offsets o1..o8 below are the same sums;
+        tests/follower/test_follower_compiled_ekf.py holds them together): one allocation in the
+        Python caller instead of nine, and the posterior and diagnostics need no array objects
+        until they are read. Called through :func:`compiled_step_packed`, the entry point
+        FollowerOperator uses."""
         nx = mean.shape[0]
         ny = y.shape[0]
         nu = u_ref.shape[0]
@@ -809,10 +802,12 @@ if _numba is not None:
                            innov, s, gain, u_cmd, mean_prior, cov_prior, applied):  # pragma: no cover - compiled
         """:func:`compiled_update_command` then :func:`compiled_predict` with the command itself
         (no reaction delay), in one call, writing the nine arrays (posterior mean and covariance,
-        innovation, S, K, the command, prior mean and covariance, the applied force) into the
-        caller's fresh ``mean_post`` ... ``applied`` (valid only when status is 0): boxing
-        arrays allocated inside a kernel costs ~1 us each on return, more than the copies.
-        Returns (status, nis, log_likelihood, alpha)."""
+        innovation, S, K, the command, prior mean and covariance, the applied force) into
+        ``mean_post`` ... ``applied`` (valid only when status is 0), which
+        :func:`compiled_step_block` passes as regions of its block (boxing arrays allocated inside
+        a kernel costs ~1 us each on return, more than the copies). The body of
+        :func:`compiled_step_packed` (via :func:`compiled_step_block`), not called from Python
+        itself. Returns (status, nis, log_likelihood, alpha)."""
         status, nis, loglik, alpha = _update_command_into(
             addr, xb, ub, thb, phib, h_out, c_out, r_out, f_out, mean, cov, y, r_in, have_r, theta, phi, x_ref, u_ref,
             gain_k, rp_lo, rp_hi, kappa, sigma_ref, scaling, max_force, forward_u, forward_theta, gain_factor, y_noise,

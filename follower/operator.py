@@ -260,6 +260,25 @@ class FollowerOperator:
             self._kernel_args_of = F
         return self._kernel_args
 
+    def _raise_bad_observation(self, y: np.ndarray, theta: np.ndarray, phi: np.ndarray, perceive: bool) -> None:
+        """The error of a compiled step's status 1 (a non-finite observation, or with
+        ``perceive`` a perceived y + sqrt(R) z that is not finite), naming the observation rows:
+        evaluated here, on the error path only, so the normal step pays nothing for it."""
+        names = self.observation.row_names()
+        bad = [names[i] for i in np.nonzero(~np.isfinite(y))[0]]
+        if bad:
+            raise ParameterError(f"observation has non-finite entries: {bad}")
+        if perceive:
+            r = np.asarray(self.observation.noise_var(self.belief.mean, theta, phi), dtype=float)
+            nonfinite = [names[i] for i in np.nonzero(~np.isfinite(r))[0]]
+            negative = [names[i] for i in np.nonzero(r < 0.0)[0]]
+            if nonfinite or negative:
+                raise ParameterError(
+                    f"perception noise variance R(mu, theta, phi) must be finite and >= 0 in every row; "
+                    f"not finite in {nonfinite}, negative in {negative} (check phi: entries in [0, 1], "
+                    f"and the observation parameters)")
+        raise ParameterError("perceived observation y + sqrt(R) z is not finite (R and y are finite)")
+
     def _act_compiled(self, y: np.ndarray, theta: np.ndarray, phi: np.ndarray, phase: str, target: np.ndarray,
                       noise_var: np.ndarray | None, perceive: bool) -> np.ndarray:
         """:meth:`act` (``perceive``: :meth:`act_perceiving`) through the compiled kernels of
@@ -316,10 +335,7 @@ class FollowerOperator:
                 *fargs[:9], b.mean, b.cov, y, r_arg, have_r, th, ph, x_ref, u_ref, k, *self._law_scalars, forward_u, thc,
                 float(gain_factor), y_noise)
         if status == 1:
-            bad = [self.observation.row_names()[i] for i in np.nonzero(~np.isfinite(y))[0]]
-            if not bad:
-                raise ParameterError("perception noise variance R(mu, theta, phi) is not finite")
-            raise ParameterError(f"observation has non-finite entries: {bad}")
+            self._raise_bad_observation(y, th, ph, perceive)
         if status == 2:
             raise ParameterError("innovation covariance S = C P C^T + R is not positive definite (check R)")
         self.last_alpha = alpha

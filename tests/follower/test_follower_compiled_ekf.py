@@ -156,3 +156,85 @@ def test_act_perceiving_is_noise_at_the_belief_then_act(operator, compiled_follo
     perceiving.act_perceiving(obs.observe(world.x, theta), theta, phi, phase, TARGET)
     b.mean_post = np.zeros(model.nx)
     assert b.cov_post is b.last_update.cov and not np.array_equal(b.last_update.mean, b.mean_post)
+
+
+class _NegativeDistanceVariance(ObservationModel):
+    """An observation model whose distance row has R < 0 (an invalid model, for the error)."""
+
+    def _r_expr(self, ops, x, theta, phi):
+        r = super()._r_expr(ops, x, theta, phi)
+        sign = np.ones(self.ny)
+        sign[self.blocks["distance"].start] = -1.0
+        return r * sign
+
+
+def test_compiled_perceiving_names_the_rows_of_a_bad_noise_variance(compiled_follower_world):
+    """act_perceiving on the compiled path: an R that is not finite (phi far outside [0, 1]
+    overflows the distance row's exp) or negative (a model built so) is refused naming the
+    row and what is allowed, not reported as a non-finite observation."""
+    params, phases, gains, model, obs, functions = compiled_follower_world
+    theta = model.theta(AssistParams.base(), TARGET)
+    phase = phases.names[0]
+    phi = obs.phi(())
+    phi[0] = -100.0  # distance cue: exp(log 1e12 + 100 * 42.8) = inf
+    assert not np.isfinite(obs.noise_var(model.rest_state(theta), theta, phi)[obs.blocks["distance"].start])
+    _, fast = _pair(model, obs, gains, OperatorParams(), functions, 0, phi, theta)
+    y = obs.observe(fast.belief.mean, theta)
+    with pytest.raises(ParameterError, match=r"not finite in \['distance'\], negative in \[\]"):
+        fast.act_perceiving(y, theta, phi, phase, TARGET)
+
+    from teleonudge.follower.ekf import CompiledModelFunctions
+
+    negative = _NegativeDistanceVariance(model)
+    phi = negative.phi(())
+    assert negative.noise_var(model.rest_state(theta), theta, phi)[negative.blocks["distance"].start] < 0
+    neg_functions = CompiledModelFunctions.create(model, negative)
+    _, fast = _pair(model, negative, gains, OperatorParams(), neg_functions, 0, phi, theta)
+    with pytest.raises(ParameterError, match=r"must be finite and >= 0.*not finite in \[\], negative in \['distance'\]"):
+        fast.act_perceiving(y, theta, phi, phase, TARGET)
+    # a non-finite clean observation is still reported as such, by row
+    y_bad = y.copy()
+    y_bad[obs.blocks["force_warning"].start] = np.inf
+    _, fast = _pair(model, obs, gains, OperatorParams(), functions, 0, obs.phi(()), theta)
+    with pytest.raises(ParameterError, match=r"observation has non-finite entries: \['force_warning'\]"):
+        fast.act_perceiving(y_bad, theta, obs.phi(()), phase, TARGET)
+
+
+def test_step_block_offsets_match_the_kernels_regions(compiled_follower_world, monkeypatch):
+    """compiled_step_block writes its nine outputs at hand-written offsets o1..o8;
+    step_block_offsets (where FollowerOperator reads them) must be the same: one compiled step's
+    block, cut at step_block_offsets, equals the same step done by compiled_update_command then
+    compiled_predict (the same code into separate arrays: bit for bit), and every entry of the
+    block is written (filled with NaN first)."""
+    from teleonudge.follower import ekf
+
+    params, phases, gains, model, obs, functions = compiled_follower_world
+    theta = model.theta(AssistParams.base(), TARGET)
+    phi = obs.phi((Cue.distance,))
+    _, fast = _pair(model, obs, gains, OperatorParams(), functions, 0, phi, theta)
+    captured = []
+    real = ekf.compiled_step_packed
+    monkeypatch.setattr(ekf, "compiled_step_packed", lambda *args: captured.append(args) or real(*args))
+    y = obs.observe(fast.belief.mean, theta)
+    fast.act_perceiving(y, theta, phi, phases.names[0], TARGET)
+    monkeypatch.undo()
+    (args,) = captured
+    (addr, buffers, offsets, mean, cov, y, r_in, have_r, th, ph, x_ref, u_ref, gain_k, law, forward_u, thc, gain_factor,
+     y_noise, q, noise, block) = args
+    nx, ny, nu = model.nx, obs.ny, model.nu
+    o = ekf.step_block_offsets(nx, ny, nu)
+    assert o[9] == block.size
+    block = np.full(o[9], np.nan)
+    status, nis, loglik, alpha = real(addr, buffers, offsets, mean, cov, y, r_in, have_r, th, ph, x_ref, u_ref, gain_k,
+                                      law, forward_u, thc, gain_factor, y_noise, q, noise, block)
+    assert status == 0 and not np.any(np.isnan(block))
+    F = functions
+    status, m_post, c_post, innov, s, gain, nis2, loglik2, u_cmd, alpha2 = ekf.compiled_update_command(
+        F.addresses, F.x, F.u, F.theta, F.phi, F.out[0], F.out[1], F.out[2], F.out[3], mean, cov, y, r_in, have_r, th,
+        ph, x_ref, u_ref, gain_k, int(law[0]), int(law[1]), law[2], law[3], law[4] != 0.0, law[5], forward_u, thc,
+        gain_factor, y_noise)
+    assert status == 0 and (nis2, loglik2, alpha2) == (nis, loglik, alpha)
+    m_prior, c_prior, applied = ekf.compiled_predict(F.addresses, F.x, F.u, F.theta, F.out[3], F.out[4], m_post, c_post,
+                                                     u_cmd, th, q, noise, law[6], law[7])
+    for k, part in enumerate((m_post, c_post, innov, s, gain, u_cmd, m_prior, c_prior, applied)):
+        assert np.array_equal(block[o[k]:o[k + 1]], np.ravel(part)), k

@@ -63,6 +63,8 @@ from fractions import Fraction
 
 import numpy as np
 
+from teleonudge.models.config import ParameterError
+
 from ._jit import COMPILED, fma, njit
 from teleonudge.models.jit import numba as _numba
 
@@ -465,10 +467,20 @@ def _python_row(row_format: str, t: float, row: list[float], is_int: np.ndarray)
 def format_rows(t: np.ndarray, values: np.ndarray, is_int: np.ndarray, prec: int, row_format: str) -> str:
     """The text of ``len(t)`` sensor-log rows (``repr`` times, ``%.{prec}g`` floats, integer
     columns of whole values as integers), identical to ``row_format % (t, *row)`` per row;
-    rows the compiled path flags are formatted with ``row_format``."""
-    n = t.shape[0]
+    rows the compiled path flags are formatted with ``row_format``. Integer columns must hold
+    finite whole numbers (:func:`block_fault` checks them; the writers call it first); the
+    compiled path writes ``;`` between values and ``\n`` after a row, as the writers' formats do.
+
+    Raises :class:`~teleonudge.models.config.ParameterError` for ``prec`` < 1 or shapes that do
+    not match (``t`` (n,), ``values`` (n, m), ``is_int`` (m,))."""
     vals = np.ascontiguousarray(values, dtype=float)
     tt = np.ascontiguousarray(t, dtype=float)
+    if not (isinstance(prec, (int, np.integer)) and prec >= 1):
+        raise ParameterError(f"format_rows: prec = {prec!r} must be an integer >= 1 (significant digits)")
+    if vals.ndim != 2 or tt.shape != (vals.shape[0],) or np.shape(is_int) != (vals.shape[1],):
+        raise ParameterError(f"format_rows: shapes t {tt.shape}, values {vals.shape}, is_int {np.shape(is_int)} must be "
+                             "(n,), (n, m), (m,)")
+    n = tt.shape[0]
     if prec > MAX_PRECISION or not COMPILED:  # N >= 2**53: beyond the exact double-double rounding
         return "".join(_python_row(row_format, a, row, is_int) for a, row in zip(tt.tolist(), vals.tolist()))
     # per row: a time <= 24 bytes, per value ';' and <= 22 bytes ('-' 15 digits '.' 'e-100',

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from teleonudge.models.config import ParameterError
 from teleonudge.plant import _logfmt as F
 from teleonudge.plant.logs import ARM_SCHEMA, HAPTIC_SCHEMA, LogConfig, SensorLogWriter
 
@@ -277,3 +278,16 @@ def test_writer_creation_loads_every_kernel_signature_a_trial_uses(tmp_path):
     assert len(loaded) >= 3  # block_fault: contiguous and strided rows; _format_block
     LockstepRuntime(TrialSpec(operator="scripted", duration=0.5, seed=0, out=tmp_path / "trial")).run()
     assert signatures() == loaded
+
+
+@pytest.mark.parametrize("prec, t, values, is_int, what", [
+    (0, np.zeros(2), np.zeros((2, 3)), np.zeros(3, bool), r"prec = 0 must be an integer >= 1"),
+    (12, np.zeros(3), np.zeros((2, 3)), np.zeros(3, bool), r"shapes t \(3,\), values \(2, 3\), is_int \(3,\)"),
+    (12, np.zeros(2), np.zeros((2, 3)), np.zeros(2, bool), r"is_int \(2,\) must be"),
+    (12, np.zeros(2), np.zeros(2), np.zeros(1, bool), r"values \(2,\)"),
+])
+def test_format_rows_refuses_what_it_cannot_format_exactly(prec, t, values, is_int, what):
+    """A precision below 1 digit printed wrong text (e.g. '0e-198' for Python's '1e-198' at
+    prec 0) and a short is_int was read past its end: both are refused, naming the problem."""
+    with pytest.raises(ParameterError, match=what):
+        F.format_rows(t, values, is_int, prec, "%r;%.12g;%.12g;%.12g\n")

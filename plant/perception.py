@@ -109,6 +109,17 @@ def _pose(T: np.ndarray, field: str) -> np.ndarray:
     return T
 
 
+def _frozen_offsets(tag_offsets: Mapping[str, np.ndarray] | None) -> Mapping[str, np.ndarray]:
+    """Checked copies of ``T_object_tag`` per object as a read-only mapping of read-only arrays:
+    the detector and the tracker derive caches from them, so they cannot change afterwards."""
+    frozen = {}
+    for k, v in (tag_offsets or {}).items():
+        T = _pose(v, f"tag_offsets[{k}]").copy()
+        T.flags.writeable = False
+        frozen[k] = T
+    return types.MappingProxyType(frozen)
+
+
 #: models.geometry's threshold for a zero quaternion (quat_normalize), for the compiled replica
 _EPS = 1e-12
 _EYE4 = np.eye(4)
@@ -270,8 +281,13 @@ def _tags_in_view(T_obj, offs, T_CW, K, lo_u, hi_u, lo_v, hi_v, faults, vis, T_t
     """SimulatedDetector.detect's per-object geometry for a stack of object poses (n, 4, 4):
     ``faults[i]`` = :func:`_pose_fault` of pose i, ``T_tag[i]`` = ``T_obj[i] @ offs[i]`` (as
     numpy), ``vis[i]`` = 1 visible / 0 not (:meth:`SimulatedDetector.visible`'s test) / 2 too
-    close to an edge of the test to decide here (summation order differs from numpy's by a few
-    ulps; the caller asks the numpy formula): the bands (1e-9 of the magnitudes) are ~10^5 ulps."""
+    close to an edge of the test to decide here (the caller asks the numpy formula). The
+    summation order of p differs from numpy's, so p differs by a few ulps of its terms' size
+    ``mag``; the bands are 1e-9 of the magnitudes (~4.5e6 ulps). Dividing by p[2] amplifies the
+    difference of u, v by ~mag / p[2], so points nearer the camera plane than
+    p[2] < 1e-3 max(1 m, mag) (depth under 1 mm for magnitudes up to 1 m) go to the numpy
+    formula too: elsewhere mag / p[2] <= 1e3 and the difference (~1e-12 of f + |u|) stays far
+    inside the band, so the compiled decisions are numpy's bit for bit."""
     for i in range(T_obj.shape[0]):
         faults[i] = _pose_fault(T_obj[i])
         if faults[i]:
@@ -293,7 +309,7 @@ def _tags_in_view(T_obj, offs, T_CW, K, lo_u, hi_u, lo_v, hi_v, faults, vis, T_t
         if p[2] <= 1e-6 - band_z:
             vis[i] = 0
             continue
-        if p[2] <= 1e-6 + band_z:
+        if p[2] < 1e-3 * max(1.0, mag[0], mag[1], mag[2]):  # near the camera plane (incl. z = 1e-6 +- band)
             vis[i] = 2
             continue
         code = 1
@@ -456,10 +472,15 @@ class PoseTracker:
     def __init__(self, T_WC: np.ndarray, config: PerceptionConfig | None = None, tag_offsets: Mapping[str, np.ndarray] | None = None) -> None:
         self.T_WC = _pose(T_WC, "T_WC")
         self.config = config or PerceptionConfig()
-        self.tag_offsets = types.MappingProxyType({k: _pose(v, f"tag_offsets[{k}]") for k, v in (tag_offsets or {}).items()})
-        self._T_tag_object = {k: G.transform_inverse(v) for k, v in self.tag_offsets.items()}
+        self._tag_offsets = _frozen_offsets(tag_offsets)
+        self._T_tag_object = {k: G.transform_inverse(v) for k, v in self._tag_offsets.items()}
         self._states: dict[str, FilterState] = {}
         self._published_cache: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    @property
+    def tag_offsets(self) -> Mapping[str, np.ndarray]:
+        """``T_object_tag`` per object (read-only: the tracker's inverses are derived from it)."""
+        return self._tag_offsets
 
     def update(self, detections: Iterable[Detection], t: float | None = None) -> None:
         """Fold in the detections of one frame (each carries its own time)."""
@@ -480,11 +501,16 @@ class PoseTracker:
             require_finite("detection t", t)
         faults = np.zeros(len(names), dtype=np.int64)
         _stack_faults(T, faults)
-        T_WC = np.ascontiguousarray(self.T_WC, dtype=float)
-        out = np.empty(14)
+        # every check before the first fold: a bad frame leaves the tracker as it was
         for j, name in enumerate(names):
             if faults[j]:
                 _pose(T[j], f"detection[{name}].T_camera_tag")  # raises, naming the fault
+            st = self._states.get(name)
+            if st is not None and t < st.t_detected:
+                raise ParameterError(f"detection time t = {t} is earlier than the last one ({st.t_detected})")
+        T_WC = np.ascontiguousarray(self.T_WC, dtype=float)
+        out = np.empty(14)
+        for j, name in enumerate(names):
             self._fold(name, T[j], t, T_WC, out)
 
     def _fold(self, object_id: str, T_cam: np.ndarray, t_det: float, T_WC: np.ndarray, out: np.ndarray) -> None:
@@ -588,7 +614,7 @@ class SimulatedDetector:
         self.camera = camera
         self.rng = rng
         self.config = config or PerceptionConfig()
-        self.tag_offsets = {k: _pose(v, f"tag_offsets[{k}]") for k, v in (tag_offsets or {}).items()}
+        self._tag_offsets = _frozen_offsets(tag_offsets)
         self.T_CW = G.transform_inverse(camera.T_WC)
         self.K = camera.intrinsics
         self.period = 1.0 / camera.frame_rate
@@ -599,6 +625,11 @@ class SimulatedDetector:
         m = self.config.image_margin  # visible(): m <= u <= width - m and m <= v <= height - m
         self._image_box = (float(m), float(camera.width - m), float(m), float(camera.height - m))
         self._offsets: dict[tuple[str, ...], np.ndarray] = {}  # names -> their tag offsets (n, 4, 4)
+
+    @property
+    def tag_offsets(self) -> Mapping[str, np.ndarray]:
+        """``T_object_tag`` per object (read-only: the detector caches stacks of them per name tuple)."""
+        return self._tag_offsets
 
     def frame_due(self, t: float) -> bool:
         return self._next is None or t >= self._next - 1e-12
@@ -640,22 +671,25 @@ class SimulatedDetector:
         n = len(names)
         if poses.shape != (n, 4, 4):
             raise ParameterError(f"poses must have shape ({n}, 4, 4) for {n} names, got {poses.shape}")
+        offs = self._offsets.get(names)
+        if offs is None:
+            offs = self._offsets[names] = np.array([self._tag_offsets.get(name, _EYE4) for name in names]).reshape(n, 4, 4)
+        faults, vis, tags = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.empty((n, 4, 4))
+        _tags_in_view(poses, offs, self.T_CW, self.K, *self._image_box, faults, vis, tags)
+        # a bad pose raises before the frame clock advances or a random number is drawn: the
+        # detector is left as it was
+        for i, fault in enumerate(faults.tolist()):
+            if fault:
+                _pose(poses[i], f"true_poses[{names[i]}]")  # raises, naming the fault
         self._next = (t if self._next is None else self._next) + self.period
         while self._next <= t:  # caller skipped frames: resynchronise
             self._next += self.period
-        offs = self._offsets.get(names)
-        if offs is None:
-            offs = self._offsets[names] = np.array([self.tag_offsets.get(name, _EYE4) for name in names]).reshape(n, 4, 4)
-        faults, vis, tags = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.empty((n, 4, 4))
-        _tags_in_view(poses, offs, self.T_CW, self.K, *self._image_box, faults, vis, tags)
         found: list[str] = []
         kept = np.empty(n, dtype=np.int64)
         Z = np.empty((n, 6))  # the kept tags' draws
         rng = self.rng
         p_drop = self.config.dropout_probability
-        for i, (name, fault, seen) in enumerate(zip(names, faults.tolist(), vis.tolist())):
-            if fault:
-                _pose(poses[i], f"true_poses[{name}]")  # raises, naming the fault
+        for i, (name, seen) in enumerate(zip(names, vis.tolist())):
             if seen == 2:  # at an edge of the image or of the camera's front: the numpy test decides
                 seen = self.visible(tags[i])
             if not seen:

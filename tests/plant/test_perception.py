@@ -328,3 +328,94 @@ def test_array_path_equals_the_detection_path() -> None:
         P.PoseTracker(CAM.T_WC).update_stack(["a"], bad, 1.0)
     with pytest.raises(ParameterError, match="finite"):
         P.PoseTracker(CAM.T_WC).update_stack(["a"], bad[:1], math.nan)
+
+
+def test_tag_offsets_are_read_only() -> None:
+    """The detector caches stacks of tag offsets and the tracker their inverses: both mappings and
+    their arrays refuse changes (a change would otherwise be ignored silently), and they are
+    copies (the caller's arrays stay writeable and are not aliased)."""
+    given = {"a": _pose(0.0, 0.0, 0.01)}
+    det = P.SimulatedDetector(CAM, np.random.default_rng(0), NO_NOISE, tag_offsets=given)
+    tracker = P.PoseTracker(CAM.T_WC, NO_NOISE, tag_offsets=given)
+    for offsets in (det.tag_offsets, tracker.tag_offsets):
+        with pytest.raises(TypeError):
+            offsets["a"] = G.transform(np.eye(3), [0.05, 0.0, 0.0])
+        with pytest.raises(TypeError):
+            offsets["b"] = np.eye(4)
+        with pytest.raises(ValueError, match="read-only"):
+            offsets["a"][0, 3] = 0.05
+        assert offsets["a"] is not given["a"] and np.array_equal(offsets["a"], given["a"])
+    with pytest.raises(AttributeError):
+        det.tag_offsets = {}
+    with pytest.raises(AttributeError):
+        tracker.tag_offsets = {}
+    given["a"][0, 3] = 0.05  # the caller's array is untouched by the detector and tracker
+    assert det.tag_offsets["a"][0, 3] == 0.0 and tracker.tag_offsets["a"][0, 3] == 0.0
+
+
+def test_a_bad_frame_leaves_detector_and_tracker_unchanged() -> None:
+    """update_stack and detect_stack_arrays check every pose before changing state: after the
+    error the tracker knows what it knew, the detector's clock and random stream have not
+    moved, and the next good frame gives what a fresh detector/tracker fed only the good
+    frames gives (bit for bit)."""
+    cfg = P.PerceptionConfig(dropout_probability=0.2)
+    good = np.array([_pose(0.4, 0.45, 0.02), _pose(0.42, 0.40, 0.03, (0.0, 0.0, 0.4))])
+    bad = good.copy()
+    bad[1] = np.nan
+    names = ("a", "b")
+    det, fresh_det = (P.SimulatedDetector(CAM, np.random.default_rng(7), cfg) for _ in range(2))
+    tr, fresh_tr = P.PoseTracker(CAM.T_WC, cfg), P.PoseTracker(CAM.T_WC, cfg)
+    for k in range(3):
+        t = k * det.period
+        if k == 1:  # a bad frame between good ones, at a due time
+            with pytest.raises(ParameterError, match=r"true_poses\[b\] contains NaN"):
+                det.detect_stack_arrays(names, bad, t)
+            assert det._next == t  # the frame clock did not advance
+            before = dict(tr._states)
+            with pytest.raises(ParameterError, match=r"detection\[b\].T_camera_tag contains NaN"):
+                tr.update_stack(["a", "b"], np.stack([np.eye(4), np.full((4, 4), np.nan)]), t)
+            assert tr.known == tuple(sorted(before)) and all(tr._states[n] is before[n] for n in before)
+            t = (k + 0.5) * det.period  # the next good frame is still due
+        seen, T_cam = det.detect_stack_arrays(names, good, t)
+        seen_f, T_cam_f = fresh_det.detect_stack_arrays(names, good, t)
+        assert seen == seen_f
+        assert np.array_equal(T_cam, T_cam_f)
+        tr.update_stack(seen, T_cam, t)
+        fresh_tr.update_stack(seen_f, T_cam_f, t)
+        assert tr.known == fresh_tr.known
+        for n in tr.known:
+            a, b = tr._states[n], fresh_tr._states[n]
+            assert all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("position", "quaternion", "published_position", "published_quaternion"))
+            assert (a.t_detected, a.t_updated, a.detections) == (b.t_detected, b.t_updated, b.detections)
+    assert tr.known and det.rng.random() == fresh_det.rng.random()
+    # a fresh tracker: the first object is not folded in when the second is bad
+    fresh = P.PoseTracker(CAM.T_WC)
+    with pytest.raises(ParameterError, match=r"detection\[b\].T_camera_tag contains NaN"):
+        fresh.update_stack(["a", "b"], [np.eye(4), np.full((4, 4), np.nan)], 1.0)
+    assert fresh.known == ()
+    # a detection older than the last one: also refused before anything is folded
+    tr2 = P.PoseTracker(CAM.T_WC)
+    tr2.update_stack(["b"], np.eye(4)[None], 2.0)
+    with pytest.raises(ParameterError, match="earlier than the last one"):
+        tr2.update_stack(["a", "b"], np.stack([np.eye(4), np.eye(4)]), 1.0)
+    assert tr2.known == ("b",)
+
+
+def test_points_near_the_camera_plane_are_decided_by_numpy() -> None:
+    """Depths under 1 mm (where dividing by p[2] amplifies the compiled/numpy summation
+    difference) are handed to the numpy visibility test (vis code 2); ordinary depths are not."""
+    T_CW = np.ascontiguousarray(G.transform_inverse(CAM.T_WC))
+    K = np.ascontiguousarray(CAM.intrinsics)
+    depths = [1e-6, 2e-6, 1e-4, 9.9e-4, 5e-3, 0.5, 1.0]
+    poses = np.array([G.transform(np.eye(3), CAM.T_WC[:3, 3] + d * CAM.T_WC[:3, 2]) for d in depths])
+    n = len(depths)
+    offs = np.array([np.eye(4)] * n)
+    faults, vis, tags = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.empty((n, 4, 4))
+    P._tags_in_view(poses, offs, T_CW, K, 0.0, float(CAM.width), 0.0, float(CAM.height), faults, vis, tags)
+    mag = np.abs(T_CW[:3, 3]) + np.abs(poses[:, None, :3, 3] * T_CW[None, :3, :3]).sum(axis=2)
+    assert mag.max() < 3.0  # magnitudes ~2 m here: the cut-off 1e-3 max(1, mag) is under 3 mm
+    assert vis[:4].tolist() == [2, 2, 2, 2] and vis[4:].tolist() == [1, 1, 1]
+    det = P.SimulatedDetector(CAM, np.random.default_rng(0), NO_NOISE)
+    for T, code in zip(poses, vis.tolist()):
+        if code != 2:
+            assert bool(code) == det.visible(T)

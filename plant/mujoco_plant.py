@@ -27,7 +27,7 @@ from teleonudge.models import geometry as G
 from teleonudge.models.config import ParameterError
 from teleonudge.models.robot import EE_FRAME, HEAD_CAMERA, HEAD_JOINTS, RobotConfig
 
-from ._jit import njit
+from ._jit import COMPILED, njit
 from .perception import PerceptionConfig, PoseTracker, SimulatedDetector, default_perception
 from .scenes import Scene
 
@@ -134,6 +134,24 @@ class MujocoPlant:
         self._perceived_names = tuple(sorted(scene.parts))
         self._perceived_bodies = np.array([scene.part_body[n] for n in self._perceived_names], dtype=np.int64)
         self._perceived_poses = np.zeros((len(self._perceived_names), 4, 4))
+        self._load_kernels(perception)
+
+    def _load_kernels(self, perception: PerceptionConfig | None) -> None:
+        """Load the compiled perception and contact kernels now (numba's disk cache: tens of ms),
+        not at the first camera frame or contact query inside a running loop: one frame of a
+        throwaway detector and tracker (their own generator; the plant's perception state and
+        random stream are untouched) and one contact query (read-only)."""
+        if not COMPILED:
+            return
+        det, trk = default_perception(self.robot, np.random.default_rng(0), perception)
+        poses = np.zeros_like(self._perceived_poses)
+        _gather_poses(self.data.xpos, self.data.xmat, self._perceived_bodies, poses)
+        seen, T_cam = det.detect_stack_arrays(self._perceived_names, poses, 0.0)  # the first frame is always due
+        trk.update_stack(seen, T_cam, 0.0)
+        trk.fresh_poses(0.0)
+        for name in self._part_geom:
+            self._part_contacts(name)
+            break
 
     # -- stepping -----------------------------------------------------------------------------
     @property

@@ -553,7 +553,10 @@ class AvatarDevice(LiveDevice):
             fired = self._watchdog_fire_time(now)
             with self.lock:
                 if fired is not None and self._hold_event is None:
-                    self._hold_event = ("local state " + prev.value + " -> standby", fired)
+                    # recorded only when a peer's link is silent past the watchdog (fired is its
+                    # fire time): the same watchdog as the control path's, seen by the state
+                    # machine first — which of the two threads records it first is a race
+                    self._hold_event = ("link watchdog: local state " + prev.value + " -> standby", fired)
         r = self.endpoint.latest("central", "assist_params")
         if r is not None:
             with self.lock:

@@ -399,7 +399,7 @@ class HapticDevice(LiveDevice):
                 w = self.endpoint.config.link.watchdog_s
                 silent = [s.last_seen + w for s in st if s.last_seen is not None and time.monotonic() - s.last_seen > w]
                 if silent:
-                    self._hold_event = (f"local state {prev.value} -> standby", min(silent))
+                    self._hold_event = (f"link watchdog: local state {prev.value} -> standby", min(silent))  # as the avatar names it
             self._mode = mode
             self._op_engaged = new is LocalState.engaged
 

@@ -49,14 +49,16 @@ class ParameterError(ValueError):
 # --------------------------------------------------------------------------------------------
 
 
-def require_finite(field: str, value: Any) -> float:
-    """Return ``float(value)``; raise :class:`ParameterError` if it is NaN or infinite."""
+def require_finite(field: str, value: Any, error: type[ParameterError] = ParameterError) -> float:
+    """Return ``float(value)``; raise ``error`` (:class:`ParameterError` or a subclass naming
+    the room, e.g. a log's or the head controller's input error) if it is not a number, NaN or
+    infinite."""
     try:
         x = float(value)
     except (TypeError, ValueError) as exc:
-        raise ParameterError(f"{field} must be a real number, got {value!r}") from exc
+        raise error(f"{field} must be a real number, got {value!r}") from exc
     if not math.isfinite(x):
-        raise ParameterError(f"{field} must be finite, got {x!r}")
+        raise error(f"{field} must be finite, got {x!r}")
     return x
 
 

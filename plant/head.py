@@ -614,10 +614,4 @@ class HeadController:
 
 
 def _finite_time(t: Any) -> float:
-    try:
-        x = float(t)
-    except (TypeError, ValueError) as exc:
-        raise HeadInputError(f"time t must be a number, got {t!r}") from exc
-    if not math.isfinite(x):
-        raise HeadInputError(f"time t = {x} is not finite")
-    return x
+    return require_finite("time t", t, HeadInputError)

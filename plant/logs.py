@@ -53,6 +53,7 @@ from teleonudge.models.config import (
     ParameterError,
     load_section,
     packaged_config_path,
+    require_finite,
     require_nonnegative,
     require_positive,
 )
@@ -292,12 +293,7 @@ class _LineWriter:
         self.fsyncs = 0
 
     def check_time(self, t: Any) -> float:
-        try:
-            x = float(t)
-        except (TypeError, ValueError) as exc:
-            raise LogError(f"{self._who}: t = {t!r} is not a number") from exc
-        if not math.isfinite(x):
-            raise LogError(f"{self._who}: t = {x} is not finite (every row needs a time)")
+        x = require_finite(f"{self._who}: t (every row needs a time)", t, LogError)
         if self._last_t is not None and x < self._last_t:
             raise LogError(f"{self._who}: t = {x} s is earlier than the previous row at {self._last_t} s")
         return x

@@ -28,7 +28,7 @@ from teleonudge.models.config import ParameterError
 from teleonudge.models.robot import EE_FRAME, HEAD_CAMERA, HEAD_JOINTS, RobotConfig
 
 from ._jit import COMPILED, njit
-from .perception import PerceptionConfig, PoseTracker, SimulatedDetector, default_perception
+from .perception import PerceptionConfig, default_perception
 from .scenes import Scene
 
 __all__ = ["LoopViews", "MujocoPlant"]
@@ -149,9 +149,9 @@ class MujocoPlant:
         seen, T_cam = det.detect_stack_arrays(self._perceived_names, poses, 0.0)  # the first frame is always due
         trk.update_stack(seen, T_cam, 0.0)
         trk.fresh_poses(0.0)
-        for name in self._part_geom:
-            self._part_contacts(name)
-            break
+        first_part = next(iter(self._part_geom), None)
+        if first_part is not None:
+            self._part_contacts(first_part)
 
     # -- stepping -----------------------------------------------------------------------------
     @property

@@ -586,26 +586,25 @@ else:  # pragma: no cover
 
 
 #: the arrays of :func:`_teleop_run_rec`'s arguments in order (its scalars ``site`` and
-#: ``tool_offset`` left out): dtype and number of dimensions, checked when the table is built
-_TABLE_KINDS = ("f1", "f1", "f1", "f1", "f2", "f2", "f2", "f2", "f2", "f1", "f1",  # MuJoCo views
-                "i1", "i1", "i1", "i1", "i1",  # qadr, vadr, act, jnt_ids, body_ids
-                "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f2",  # gains, device, R_WH
-                "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f1", "f1",  # ctl .. handle
-                "f2", "f2", "f2", "f1", "i1", "f2", "f1", "f2", "f2", "f3",  # hap .. sm
-                "i1", "f2", "f2", "f2", "f1", "i1", "i1", "f1",  # recorder
-                "i1", "i1", "f1", "f1", "f1", "f1")  # head
-
-
-#: the names of those arrays (error messages)
-_TABLE_NAMES = ("qpos", "qvel", "qfrc_constraint", "ctrl", "site_xpos", "site_xmat", "xanchor", "xaxis", "subtree_com",
-                "subtree_mass", "gravity", "qadr", "vadr", "act", "jnt_ids", "body_ids",
-                "arm_gains.packed", "arm_gains.q0", "arm_gains.null_stiffness", "arm_gains.null_damping",
-                "arm_gains.torque_limits", "haptic.packed", "dev_params", "R_WH",
-                "ctl", "mapping", "op", "grip", "tau", "tau_ext", "ee", "wext_raw", "wext", "tare", "ref", "cmd", "handle",
-                "hap", "cmd_line", "fb_line", "fb_delayed", "counters", "J", "grav", "L", "_sv", "_sm",
-                "recorder.ints", "recorder.arm", "recorder.haptic", "recorder.head", "recorder.head_cmd",
-                "recorder.head_qadr", "recorder.finger_qadr", "recorder.acc",
-                "head_i", "head_act", "head_cam", "head_params", "head_state", "head_out")
+#: ``tool_offset`` left out): name (error messages) and kind — dtype ("f" float64, "i" int64)
+#: and number of dimensions — checked when the table is built
+_TABLE = (
+    ("qpos", "f1"), ("qvel", "f1"), ("qfrc_constraint", "f1"), ("ctrl", "f1"), ("site_xpos", "f2"),
+    ("site_xmat", "f2"), ("xanchor", "f2"), ("xaxis", "f2"), ("subtree_com", "f2"), ("subtree_mass", "f1"),
+    ("gravity", "f1"), ("qadr", "i1"), ("vadr", "i1"), ("act", "i1"), ("jnt_ids", "i1"), ("body_ids", "i1"),
+    ("arm_gains.packed", "f1"), ("arm_gains.q0", "f1"), ("arm_gains.null_stiffness", "f1"),
+    ("arm_gains.null_damping", "f1"), ("arm_gains.torque_limits", "f1"), ("haptic.packed", "f1"),
+    ("dev_params", "f1"), ("R_WH", "f2"), ("ctl", "f1"), ("mapping", "f1"), ("op", "f1"), ("grip", "f1"),
+    ("tau", "f1"), ("tau_ext", "f1"), ("ee", "f1"), ("wext_raw", "f1"), ("wext", "f1"), ("tare", "f1"),
+    ("ref", "f1"), ("cmd", "f1"), ("handle", "f1"), ("hap", "f2"), ("cmd_line", "f2"), ("fb_line", "f2"),
+    ("fb_delayed", "f1"), ("counters", "i1"), ("J", "f2"), ("grav", "f1"), ("L", "f2"), ("_sv", "f2"), ("_sm", "f3"),
+    ("recorder.ints", "i1"), ("recorder.arm", "f2"), ("recorder.haptic", "f2"), ("recorder.head", "f2"),
+    ("recorder.head_cmd", "f1"), ("recorder.head_qadr", "i1"), ("recorder.finger_qadr", "i1"),
+    ("recorder.acc", "f1"), ("head_i", "i1"), ("head_act", "i1"), ("head_cam", "f1"), ("head_params", "f1"),
+    ("head_state", "f1"), ("head_out", "f1"),
+)
+_TABLE_NAMES = tuple(name for name, _ in _TABLE)
+_TABLE_KINDS = tuple(kind for _, kind in _TABLE)
 
 #: TeleopCore attributes whose (re)binding makes the fused loop's table stale (TeleopCore.__setattr__)
 _TABLE_ATTRIBUTES = frozenset({
@@ -618,16 +617,16 @@ _TABLE_ATTRIBUTES = frozenset({
 def _pack_fused_args(args: tuple) -> tuple:
     """(args, table, site, tool_offset) for :func:`_teleop_run_table` from the argument tuple of
     :func:`_teleop_run_rec` (after ``n``): ``args`` keeps every array alive as long as the table
-    is used; each array must be C-contiguous with the dtype and rank :data:`_TABLE_KINDS` says
+    is used; each array must be C-contiguous with the dtype and rank :data:`_TABLE` says
     (a mismatch would be read as the wrong memory, so it is refused here)."""
     site, tool_offset = args[16], args[59]
     if not (isinstance(site, (int, np.integer)) and isinstance(tool_offset, (float, np.floating))):
         raise RuntimeError(f"fused loop table: site {site!r} / tool_offset {tool_offset!r} are not the int / float scalars expected")
     arrays = args[:16] + args[17:59] + args[60:]
-    if len(arrays) != len(_TABLE_KINDS):
-        raise RuntimeError(f"fused loop table: {len(arrays)} arrays, expected {len(_TABLE_KINDS)}")
+    if len(arrays) != len(_TABLE):
+        raise RuntimeError(f"fused loop table: {len(arrays)} arrays, expected {len(_TABLE)}")
     tab = np.zeros((len(arrays), 4), dtype=np.int64)
-    for k, (a, kind, name) in enumerate(zip(arrays, _TABLE_KINDS, _TABLE_NAMES)):
+    for k, (a, (name, kind)) in enumerate(zip(arrays, _TABLE)):
         want = np.float64 if kind[0] == "f" else np.int64
         if not (isinstance(a, np.ndarray) and a.dtype == want and a.ndim == int(kind[1]) and a.flags.c_contiguous):
             got = (f"a {'C-contiguous' if a.flags.c_contiguous else 'strided'} {a.dtype} array of rank {a.ndim}"

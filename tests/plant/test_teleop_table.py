@@ -54,12 +54,19 @@ def test_scalars_in_the_wrong_place_are_refused(core):
         T._pack_fused_args(tuple(args))
 
 
-def test_names_cover_every_table_row():
-    assert len(T._TABLE_NAMES) == len(T._TABLE_KINDS) == 61
+def test_table_rows_are_the_recording_loops_array_arguments():
+    """Against the kernel it feeds: _teleop_run_rec's parameters after (step1, step2, mp, dp, n)
+    are the table's 61 arrays plus the scalars site and tool_offset at the positions
+    _pack_fused_args takes them from (16 and 59)."""
+    import inspect
 
-
-def _op_row(core) -> int:
-    return T._TABLE_NAMES.index("op")
+    params = list(inspect.signature(T._teleop_run_rec.py_func).parameters)[5:]
+    assert params.index("site") == 16 and params.index("tool_offset") == 59
+    arrays = [p for p in params if p not in ("site", "tool_offset")]
+    assert len(arrays) == len(T._TABLE)
+    # where the table's name is the loop's own parameter name, the two agree position by position
+    same = [(a, n) for a, n in zip(arrays, T._TABLE_NAMES) if "." not in n and not n.startswith("_") and not n.startswith("head_")]
+    assert all(a == n for a, n in same), [(a, n) for a, n in same if a != n]
 
 
 def test_table_is_rebuilt_after_rebinding(core):
@@ -75,7 +82,7 @@ def test_table_is_rebuilt_after_rebinding(core):
     core.op = np.zeros(6)
     assert core._fused_args is None
     core.advance(1)
-    assert core._fused_args[1][_op_row(core), 0] == core.op.ctypes.data != old_op.ctypes.data
+    assert core._fused_args[1][T._TABLE_NAMES.index("op"), 0] == core.op.ctypes.data != old_op.ctypes.data
     core.head_out = core.head_out.copy()  # a head array (attach_head binds these)
     assert core._fused_args is None
     core.advance(1)

@@ -89,3 +89,26 @@ def compiled_follower_world():
     if functions is None:
         pytest.skip("numba or a C compiler is unavailable: no compiled path to compare")
     return params, phases, gains, model, obs, functions
+
+
+def _follower_pair_step(plain, fast, world, truth, obs, theta, phi, target, k):
+    """One step of a compiled-vs-reference follower comparison on a ModelWorld: the ground-truth
+    phase and its goal, theta with that goal (a new array), the world's observation, and both
+    followers' act — the compiled one given the noise variance on odd steps (both entry points).
+    Returns ``(theta, phase, goal, u_ref, u_fast)``."""
+    phase = truth.update(world.robot_position, target, world.t)
+    goal = truth.target_for(phase, target)
+    theta = theta.copy()
+    theta[4:] = goal
+    world.set_theta(theta)
+    y = world.observe()
+    r = obs.noise_var(fast.belief.mean, theta, phi) if k % 2 else None
+    u_ref = plain.act(y, theta, phi, phase, goal)
+    u_fast = fast.act(y, theta, phi, phase, goal, noise_var=r)
+    return theta, phase, goal, u_ref, u_fast
+
+
+@pytest.fixture(scope="session")
+def follower_pair_step():
+    """:func:`_follower_pair_step`, shared by the follower's and the studies' compiled-step tests."""
+    return _follower_pair_step

@@ -35,7 +35,7 @@ def _pair(model, obs, gains, operator, functions, seed, phi, theta):
 
 @pytest.mark.parametrize("operator", [OperatorParams(), OperatorParams(reaction_delay=0.02, uncertainty_scaling=False)],
                          ids=["no-delay", "delay-unscaled"])
-def test_compiled_step_equals_reference(operator, compiled_follower_world):
+def test_compiled_step_equals_reference(operator, compiled_follower_world, follower_pair_step):
     params, phases, gains, model, obs, functions = compiled_follower_world
     truth = GroundTruthPhases(phases, model)
     theta = model.theta(AssistParams.base(), TARGET)
@@ -43,15 +43,7 @@ def test_compiled_step_equals_reference(operator, compiled_follower_world):
     plain, fast = _pair(model, obs, gains, operator, functions, 7, phi, theta)
     world = ModelWorld(model, obs, model.rest_state(theta), theta, np.random.default_rng(1), phi, True)
     for k in range(400):  # 4 s: approach and the first phase switches
-        phase = truth.update(world.robot_position, TARGET, world.t)
-        goal = truth.target_for(phase, TARGET)
-        theta = theta.copy()
-        theta[4:] = goal
-        world.set_theta(theta)
-        y = world.observe()
-        r = obs.noise_var(fast.belief.mean, theta, phi) if k % 2 else None  # both entry points
-        u_ref = plain.act(y, theta, phi, phase, goal)
-        u_fast = fast.act(y, theta, phi, phase, goal, noise_var=r)
+        theta, phase, goal, u_ref, u_fast = follower_pair_step(plain, fast, world, truth, obs, theta, phi, TARGET, k)
         np.testing.assert_allclose(u_fast, u_ref, rtol=0, atol=1e-12)
         np.testing.assert_allclose(fast.belief.mean, plain.belief.mean, rtol=0, atol=1e-12)
         scale = np.max(np.abs(plain.belief.cov))

@@ -48,7 +48,7 @@ def _random_state(model, theta, rng):
 
 
 @pytest.mark.parametrize("delay_steps", range(9))
-def test_compiled_delayed_follower_equals_numpy(setup, delay_steps):
+def test_compiled_delayed_follower_equals_numpy(setup, delay_steps, follower_pair_step):
     params, phases, gains, model, obs, functions = setup
     rng = np.random.default_rng(100 + delay_steps)
     target = np.array([0.55, 0.05, 0.20]) + rng.normal(0.0, 0.05, 3)
@@ -64,15 +64,7 @@ def test_compiled_delayed_follower_equals_numpy(setup, delay_steps):
     for k in range(150):
         gain = 1.0 if k % 3 == 0 else float(rng.uniform(0.3, 1.6))  # both branches of the gain factor
         plain.gain_factor = fast.gain_factor = gain
-        phase = truth.update(world.robot_position, target, world.t)
-        goal = truth.target_for(phase, target)
-        theta = theta.copy()
-        theta[4:] = goal
-        world.set_theta(theta)
-        y = world.observe()
-        r = obs.noise_var(fast.belief.mean, theta, phi) if k % 2 else None  # both entry points
-        u_ref = plain.act(y, theta, phi, phase, goal)
-        u_fast = fast.act(y, theta, phi, phase, goal, noise_var=r)
+        theta, phase, goal, u_ref, u_fast = follower_pair_step(plain, fast, world, truth, obs, theta, phi, target, k)
         force_tol = TOL * operator.max_force  # [N]
         np.testing.assert_allclose(u_fast, u_ref, rtol=0, atol=force_tol)
         np.testing.assert_allclose(fast.last_command, plain.last_command, rtol=0, atol=force_tol)

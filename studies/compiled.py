@@ -3,7 +3,7 @@
 :class:`BatchFunction` evaluates a CasADi Function (dense column-vector inputs and outputs) for
 B argument rows at once: CasADi's own code generator writes the C of the Function (the same
 expression graph the model evaluates one state at a time), a small wrapper loops over the
-batch, and the shared library is compiled once (``cc -O2``, no fast-math, so the results equal
+batch, and the shared library is compiled once (``cc -O2 -fno-math-errno``, no fast-math: so the results equal
 CasADi's own evaluation to the last bit, which a test checks) and kept in the cache directory
 under the hash of its source. Without a C compiler it falls back to evaluating the Function's
 ``map`` (slower, same numbers).
@@ -31,6 +31,19 @@ from teleonudge.models.symbolic import compile_library
 __all__ = ["BatchFunction", "BatchStep", "BatchOutputs", "BatchObservation", "FusedTrials"]
 
 _LIBS: dict[str, ctypes.CDLL] = {}
+
+#: Compiler flags of the batch libraries and the fused loop; neither extra flag changes a value.
+#: ``-fno-semantic-interposition``: CasADi's helpers (``casadi_sq``, ``casadi_fabs``,
+#: ``casadi_log1p``, ``casadi_fmax``) are global functions, which in a ``-fPIC`` library are
+#: otherwise called through the PLT, never inlined (another library could interpose them).
+#: ``-fno-math-errno``: the compiler need not keep ``errno`` up to date, so the math functions are
+#: pure to it and a repeated ``exp`` / ``log1p`` / ``tanh`` of the same argument — the generated
+#: code recomputes many — is evaluated once (the same function of the same argument: the same
+#: bits); ``sqrt`` is the ``sqrtsd`` instruction without its errno branch. f_discrete: 2.4 -> 1.3 us
+#: per call. Nothing that reorders or contracts arithmetic: no fast-math, no ``-ffp-contract``
+#: (without ``-march`` baseline x86-64 has no FMA to contract into), no ``-march`` (the cache may
+#: be shared between machines; its key does not include the CPU).
+_CFLAGS = ("-O2", "-fno-math-errno", "-fno-semantic-interposition", "-shared", "-fPIC")
 
 
 def _wrapper(name: str, n_in: int, n_out: int) -> str:
@@ -65,7 +78,7 @@ def _build(function) -> ctypes.CDLL | None:
     wrapper = _wrapper(name, function.n_in(), function.n_out())
     try:
         lib_path = compile_library([function], name, header=True, extra_sources={"wrap.c": wrapper},
-                                   flags=("-O2", "-shared", "-fPIC"))
+                                   flags=_CFLAGS)
     except (OSError, RuntimeError, subprocess.SubprocessError):
         return None
     if lib_path is None:
@@ -322,10 +335,14 @@ static int numeric_step(ws_t* s, void** P, int64_t r, double tl) {
   int64_t delay = I(DELAY)[r];
   const int64_t PD = (int64_t)par[Q_pend_depth];
   double* pend = D(PEND) + r * PD * NU;
-  double xh[NX], tmp[NX];
+  double xh[NX], tmp[NX], mu_next[NX];
   for (int i = 0; i < NX; ++i) xh[i] = post[i];
   for (int64_t j = 0; j < delay; ++j) {
     f_step(s, xh, pend + j * NU, thi, tmp);
+    /* the first predictor step is f_step(post, pend[0], thi): with a delay, pend[0] is the input
+       executed now (uexec below), so this is also the belief's own step — computed once */
+    if (j == 0)
+      for (int i = 0; i < NX; ++i) mu_next[i] = tmp[i];
     for (int i = 0; i < NX; ++i) xh[i] = tmp[i];
   }
   const double* kp = D(KP) + r * NU * NX;
@@ -349,8 +366,8 @@ static int numeric_step(ws_t* s, void** P, int64_t r, double tl) {
   }
   double sig0 = D(SIG0)[r], sig1 = D(SIG1)[r];
   for (int a = 0; a < NU; ++a) applied[a] = uexec[a] + (sig0 + sig1 * fabs(uexec[a])) * zu[a];
-  f_step(s, post, uexec, thi, tmp);
-  for (int i = 0; i < NX; ++i) mu[i] = tmp[i];
+  if (delay == 0) f_step(s, post, uexec, thi, mu_next); /* with a delay: the first predictor step */
+  for (int i = 0; i < NX; ++i) mu[i] = mu_next[i];
   double xn[NX];
   f_step(s, x, applied, thd, xn);
   const double* fac = D(FAC) + r * NX * NW;
@@ -446,7 +463,7 @@ class FusedTrials:
         self.failure: str | None = None
         try:
             lib_path = compile_library(fns, stem, header=True, extra_sources={"fused.c": src},
-                                       flags=("-O2", "-shared", "-fPIC"))
+                                       flags=_CFLAGS)
             if lib_path is None:
                 self.failure = "no C compiler (none on PATH or $CC, or TELEONUDGE_JIT=0)"
             else:

@@ -17,7 +17,9 @@ Each trial keeps its own step count, so none waits for its companions. Per step:
   of its Riccati recursion for the participant's current regime — the nearest gain-grid point
   of the perceived parameters, the cues it has noticed, and the distance to the target in four
   bands (the visual noise grows with it) — linearised at rest in free space as the LQG gains are
-  (the classical infinite-horizon LQG: LQR gains with a steady-state Kalman filter). The mean is
+  (the classical infinite-horizon LQG: LQR gains with a steady-state Kalman filter; the regimes
+  are derived offline with the gains — :func:`prepare_beliefs`, run by ``prepare_trial`` — and
+  kept in the disk cache, and computed on first use where that has not run). The mean is
   propagated through the participant's internal (nonlinear, compiled) model and corrected each
   step with the regime's gain for the linear rows (proprioception, vision, alignment cue); the
   distance cue is fused as a sequential scalar update along the current line of sight. Contact
@@ -30,7 +32,8 @@ Each trial keeps its own step count, so none waits for its companions. Per step:
   exact engine's code), and — in modes with a recommender — the plant's task coordinator and
   nudge manager at f_dist and the recommender at f_nudge. In modes without a recommender the
   parameters are the trial's fixed set, so the coordinator (whose target would only steer a
-  guidance field that is off) is not run and no ``target``/``sequence`` records are written.
+  guidance field that is off) is not run and no ``target``/``sequence`` records are written;
+  without standard indicators either (manual, base) the trial does not stop at f_dist at all.
 
 Logs are the plant's formats: the loop fills each trial's row buffer, written in blocks
 (:meth:`SensorLogWriter.write_rows`). Without a C compiler the same steps run in numpy, one step
@@ -40,7 +43,11 @@ of all trials per call (``tests/studies`` checks that both give the same logs to
 from __future__ import annotations
 
 import math
+import os
+import tempfile
 import time as _time
+import zipfile
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -56,7 +63,7 @@ from .compiled import (FUSED_ARRAYS, FUSED_PARAMS, STATUS_BOUNDARY, STATUS_EVENT
                        BatchObservation, BatchOutputs, BatchStep, FusedTrials)
 from .trial import StudyContext, TrialJob, _ModelTrial
 
-__all__ = ["run_batch", "SteadyStateBelief", "DISTANCE_BANDS"]
+__all__ = ["run_batch", "prepare_beliefs", "SteadyStateBelief", "DISTANCE_BANDS"]
 
 #: Representative distances [m] of the four distance bands of the belief regimes.
 DISTANCE_BANDS = (0.005, 0.02, 0.06, 0.15)
@@ -85,6 +92,70 @@ class SteadyStateBelief:
         self.seen_idx = (np.arange(lay.index("robot_history", 0, d), lay.index("robot_history", 0, d) + min(model.n, 3))
                          if d > 0 else np.arange(lay["robot_position"].start, lay["robot_position"].start + min(model.n, 3)))
         self.rp = lay["robot_position"]
+
+    #: version of the regime file format (:meth:`save`)
+    FORMAT = "teleonudge.belief-regimes/1"
+
+    def cache_key(self) -> str:
+        """What the regimes are computed from, hashed: the internal model, the observation model,
+        the gain grid and phases (alpha), the bands and the linear rows, and the numeric
+        libraries (a regime file is reused only where it would be derived again bit for bit)."""
+        import hashlib
+        import json
+
+        blob = json.dumps({
+            "format": self.FORMAT, "model": self.model.params.fingerprint(), "observation": repr(self.obs.params),
+            "gains": self.gains.params.fingerprint(), "grid": hashlib.sha256(np.ascontiguousarray(self.gains.grid).tobytes()).hexdigest(),
+            "phases": repr(self.gains.phases), "bands": DISTANCE_BANDS, "rows": _LINEAR_ROWS,
+            "numpy": np.__version__, "scipy": scipy.__version__,
+        }, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+    def derive_all(self) -> int:
+        """Compute every regime (grid point x alignment cue x distance band); returns how many."""
+        keys = [(g, align, band) for g in range(self.gains.grid.shape[0]) for align in (False, True)
+                for band in range(len(DISTANCE_BANDS))]
+        for key in keys:
+            self.regime(*key)
+        return len(keys)
+
+    def save(self, path: str | Path) -> Path:
+        """Write the computed regimes to ``path`` (.npz, atomically: temporary file, then rename)."""
+        path = Path(path)
+        keys = sorted(self._cache)
+        arrays = {
+            "format": np.array(self.FORMAT), "key": np.array(self.cache_key()),
+            "regimes": np.array(keys, dtype=np.int64).reshape(-1, 3),
+            "gain": np.array([self._cache[k][0] for k in keys]), "posterior": np.array([self._cache[k][1] for k in keys]),
+            "alpha": np.array([self._cache[k][2] for k in keys]), "std": np.array([self._cache[k][3] for k in keys]),
+        }
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        os.close(fd)
+        try:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return path
+
+    def load(self, path: str | Path) -> bool:
+        """Take the regimes of a file :meth:`save` wrote for the same :meth:`cache_key`; False
+        (nothing taken) for a missing, stale or unreadable file — the regimes are then computed."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["format"]) != self.FORMAT or str(z["key"]) != self.cache_key():
+                    return False
+                regimes, gain, post, alpha, std = z["regimes"], z["gain"], z["posterior"], z["alpha"], z["std"]
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # missing or torn
+            return False
+        shape = (self.model.nx, self.obs.ny)
+        if gain.shape[1:] != shape or post.shape[1:] != (self.model.nx, self.model.nx):
+            return False
+        for j, (g, align, band) in enumerate(regimes.tolist()):
+            self._cache[(int(g), bool(align), int(band))] = (gain[j], post[j], float(alpha[j]), float(std[j]))
+        return True
 
     def _theta(self, g: int) -> np.ndarray:
         from teleonudge.models.vocabulary import AssistParams
@@ -168,11 +239,30 @@ _FUNCS: dict[tuple, Any] = {}
 _FACTORS: dict[tuple[str, bytes], np.ndarray] = {}
 
 
-def _belief_for(model: Any, obs: ObservationModel, gains: Any) -> SteadyStateBelief:
-    key = model.params.fingerprint() + gains.params.fingerprint()
+def _regime_file(task: str, belief: SteadyStateBelief) -> Path:
+    return cache.cache_dir() / f"beliefs-{task}-{belief.cache_key()}.npz"
+
+
+def _belief_for(model: Any, obs: ObservationModel, gains: Any, task: str) -> SteadyStateBelief:
+    """The steady-state belief of (internal model, observation model, gains), once per process,
+    with the regimes :func:`prepare_beliefs` derived (if it has run on this machine)."""
+    key = (model.params.fingerprint(), repr(obs.params), gains.params.fingerprint(), id(gains))
     if key not in _BELIEFS:
-        _BELIEFS[key] = SteadyStateBelief(model, obs, gains)
+        belief = _BELIEFS[key] = SteadyStateBelief(model, obs, gains)
+        belief.load(_regime_file(task, belief))
     return _BELIEFS[key]
+
+
+def prepare_beliefs(model: Any, obs: ObservationModel, gains: Any, task: str) -> Path:
+    """Derive every belief regime of the batched engine for this internal model, observation
+    model and gain grid, offline (as the gains are), into the disk cache — once per machine; the
+    batched engine's trials then only look them up. Returns the file."""
+    belief = _belief_for(model, obs, gains, task)
+    path = _regime_file(task, belief)
+    if not path.is_file() or not belief.load(path):
+        belief.derive_all()
+        belief.save(path)
+    return path
 
 
 def _compiled(obj: Any, key: str, kind: str) -> Any:
@@ -251,7 +341,7 @@ class _Batch:
         self.fingerprint = cache.fingerprint(self.model.params)
         self.obs = first.obs_internal
         self.obs_key = self.fingerprint + repr(first.obs_world_nominal)
-        self.belief = _belief_for(self.model, first.obs_internal, first.gains)
+        self.belief = _belief_for(self.model, first.obs_internal, first.gains, first.job.spec.task)
         self.gains = first.gains
         mdl, obs = self.model, self.obs
         C = self.C
@@ -294,6 +384,8 @@ class _Batch:
         self.reanchors: list[list[np.ndarray]] = [[] for _ in range(C)]
         self._keys: list[dict[str, Any]] = [{} for _ in range(C)]  # what each slot's arrays were last computed from
         self._grid: dict[bytes, int] = {}
+        self._vectors: dict[int, tuple[Any, np.ndarray]] = {}
+        self._laws: dict[tuple[str, bytes], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # (x_ref, u_ref, K) per (phase, theta)
         self.results: list[dict[str, Any] | None] = [None] * len(self.jobs)
         self.next_job = 0
         self.wall_start: dict[int, float] = {}
@@ -304,6 +396,10 @@ class _Batch:
             self.cc = first.coordinator.config
         tr0 = first
         self.div_decide, self.div_coord, self.div_oplog = tr0.div_decide, tr0.div_coord, tr0.div_oplog
+        # coordination steps run Python only with a recommender (coordinator, nudge manager) or
+        # standard indicators to glance at; otherwise (manual, base) they change nothing: the
+        # participant is shown no cue and has no indicator to notice, which draws no random number
+        self.coordinating = self.dynamic or bool(self.mode.indicator_cues)
         self.shift = wd.tool0_w - wd.p_bh + [0.0, 0.0, wd.tool_offset]
         self.lever = self.model.params.contact.lever_arm
         par = {"dt": self.dt, "decimation": self.cfg.sensor_log_decimation, "success_hold": self.cfg.success_hold,
@@ -368,39 +464,79 @@ class _Batch:
         self._refresh(slot)
 
     # -- per-trial state that changes on events -------------------------------------------------
+    def _vector(self, assist: Any) -> np.ndarray:
+        """``assist.as_vector()``, memoised per object (AssistParams are frozen; a trial reuses
+        the few it has — the fixed set, the nudge manager's distributions, the perceived ones)."""
+        hit = self._vectors.get(id(assist))
+        if hit is not None and hit[0] is assist:
+            return hit[1]
+        if len(self._vectors) > 4096:  # keep the memo small: objects of finished trials go
+            self._vectors.clear()
+        vec = assist.as_vector()
+        self._vectors[id(assist)] = (assist, vec)
+        return vec
+
     def _refresh(self, i: int) -> None:
+        """The slot's arrays from its trial's Python state (after an event or coordination).
+        Each group of arrays is recomputed only when what it is computed from changed: the
+        inputs are compared by identity (ground-truth phases, targets and AssistParams are
+        replaced, never mutated; the memo holds them, so no id is reused) and the coordinator's
+        target by value, so an unchanged trial costs a few comparisons."""
         tr = self.trials[i]
         p = tr.participant
-        mdl = self.model
+        keys = self._keys[i]
+        truth = p.truth
+        phase = p.phase
+        targets = p.targets
         goal = p.goal()
-        th_int = mdl.theta(p.perceived, goal)
-        key_int = (p.phase, th_int.tobytes())
-        if self._keys[i].get("int") != key_int:  # the participant's law and gain-grid point
-            x_ref, u_ref, kp = p.follower._reference(p.phase, th_int)
-            self.TH_INT[i], self.XREF[i], self.UREF[i], self.KP[i] = th_int, x_ref, u_ref, kp
-            g = self._grid.get(key_int[1][:32])  # the grid point depends on the assist entries only
-            if g is None:
-                g = self._grid[key_int[1][:32]] = tr.gains.grid_index(th_int)
-            self.G[i] = g
-            self._keys[i]["int"] = key_int
-        self.TH_OBS[i] = mdl.theta(tr.assist, goal)
-        th_dyn = tr._theta_dynamics()
-        if not np.array_equal(th_dyn, self.TH_DYN[i]) or "dyn" not in self._keys[i]:
-            self.TH_DYN[i] = th_dyn
-            self.FAC[i] = self._factor(th_dyn)
-            self._keys[i]["dyn"] = True
-        spec = p.truth.phases.phases[p.truth.index]
-        self.REF[i] = p.truth.reference(spec.name, p.targets)[:3]
-        self.TOL[i] = spec.tolerance
+        perceived, assist = p.perceived, tr.assist
+        if not (keys.get("phase") == phase and keys.get("goal") is goal and keys.get("perceived") is perceived):
+            th_int = np.concatenate([self._vector(perceived), goal])  # TeleopModel.theta(perceived, goal)
+            key_int = (phase, th_int.tobytes())
+            if keys.get("int") != key_int:  # the participant's law and gain-grid point
+                law = self._laws.get(key_int)  # every trial of the batch has the same internal model and gains
+                if law is None:
+                    if len(self._laws) > 4096:
+                        self._laws.clear()
+                    law = self._laws[key_int] = p.follower._reference(phase, th_int)
+                x_ref, u_ref, kp = law
+                self.TH_INT[i], self.XREF[i], self.UREF[i], self.KP[i] = th_int, x_ref, u_ref, kp
+                g = self._grid.get(key_int[1][:32])  # the grid point depends on the assist entries only
+                if g is None:
+                    g = self._grid[key_int[1][:32]] = tr.gains.grid_index(th_int)
+                self.G[i] = g
+                keys["int"] = key_int
+            keys["phase"], keys["perceived"] = phase, perceived
+        if not (keys.get("assist") is assist and keys.get("goal") is goal):
+            vec = self._vector(assist)
+            self.TH_OBS[i] = np.concatenate([vec, goal])
+            self.ASSIST[i] = vec
+            keys["assist"] = assist
+        st = tr._state
+        # the coordinator hands out a new target array at every update: compared by value
+        target_tool = st.target_tool.tobytes() if st is not None and st.target_tool is not None else None
+        if not ("dyn" in keys and keys["dyn"] is assist and keys["dyn_target"] == target_tool
+                and (target_tool is not None or keys.get("goal") is goal)):
+            th_dyn = tr._theta_dynamics()
+            if not np.array_equal(th_dyn, self.TH_DYN[i]) or "dyn" not in keys:
+                self.TH_DYN[i] = th_dyn
+                self.FAC[i] = self._factor(th_dyn)
+            keys["dyn"], keys["dyn_target"] = assist, target_tool
+        keys["goal"] = goal
+        ref = keys.get("ref")  # (truth, index, targets): the objects themselves, so no id is reused
+        if ref is None or ref[0] is not truth or ref[1] != truth.index or ref[2] is not targets:
+            spec = truth.phases.phases[truth.index]
+            self.REF[i] = truth.reference(spec.name, targets)[:3]
+            self.TOL[i] = spec.tolerance
+            keys["ref"] = (truth, truth.index, targets)
         self._refresh_cues(i)
         shown = (tr.shown | self.mode.indicator_cues) & _INFO_SET
-        if self._keys[i].get("phi") != shown:
+        if keys.get("phi") != shown:
             self.PHI[i] = ObservationModel.phi(tuple(shown))
-            self._keys[i]["phi"] = shown
+            keys["phi"] = shown
         self.SLOW[i] = p._slow_until
         self.PROG[i] = tr._progress_at
         self.SUCC[i] = np.nan if tr.success_at is None else tr.success_at
-        self.ASSIST[i] = tr.assist.as_vector()
         self.GRASP[i] = 1.0 if tr.grasped else 0.0
 
     def _refresh_cues(self, i: int) -> None:
@@ -443,7 +579,7 @@ class _Batch:
     def run(self) -> list[dict[str, Any]]:
         for slot in range(self.C):
             self._admit(slot)
-        divs = [self.div_coord, self.div_oplog] + ([self.div_decide] if self.dynamic else [])
+        divs = ([self.div_coord] if self.coordinating else []) + [self.div_oplog] + ([self.div_decide] if self.dynamic else [])
         while self.active.any():
             idx = np.flatnonzero(self.active)
             ks = self.KS[idx]
@@ -493,7 +629,7 @@ class _Batch:
         if self.dynamic and kk > 0 and kk % self.div_decide == 0:
             self._sync_out(i)
             tr._decide(t)
-        if kk % self.div_coord == 0:
+        if self.coordinating and kk % self.div_coord == 0:
             if self.dynamic:
                 self._sync_out(i)
                 tr._coordinate(t)

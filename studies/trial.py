@@ -281,12 +281,19 @@ def _intent_config():
 
 
 def prepare_trial(job: TrialJob, context: StudyContext = StudyContext()) -> str:
-    """Derive (or load) and cache the follower gains ``job`` needs; returns the cache key's file."""
+    """Derive (or load) and cache what ``job`` needs offline: the follower gains and the batched
+    engine's steady-state belief regimes (:func:`~teleonudge.studies.batch.prepare_beliefs`);
+    returns the fingerprint of the trial's teleoperation model."""
+    from .batch import prepare_beliefs
+
     modes = context.modes()
     mode = modes[job.spec.mode]
-    world = task_world(job.spec.task, context.model_level, job.spec.peg)
+    cfg = context.model_level
+    world = task_world(job.spec.task, cfg, job.spec.peg)
     params = mode_teleop_params(mode, world.params, modes.rendering)
-    cache.gains_for(params, job.spec.task, _gain_grid(context.model_level))
+    gains = cache.gains_for(params, job.spec.task, _gain_grid(cfg))
+    obs_internal = cache.observation_model(params, cache.config(ObservationParams.from_config, cfg.teleop))
+    prepare_beliefs(cache.teleop_model(params), obs_internal, gains, job.spec.task)
     return params.fingerprint()
 
 
@@ -381,6 +388,7 @@ class _ModelTrial:
         self._progress_at = 0.0
         self._stalls = 0
         self._now = 0.0
+        self._perceived_record: tuple[AssistParams | None, list[float]] = (None, [])
 
     def _divider(self, rate: float, name: str) -> int:
         n = 1.0 / (rate * self.dt)
@@ -635,10 +643,13 @@ class _ModelTrial:
     def _log_operator(self, t: float) -> None:
         p = self.participant
         u = p.last_u
+        if self._perceived_record[0] is not p.perceived:  # AssistParams are frozen: listed once per object
+            self._perceived_record = (p.perceived, [float(v) for v in p.perceived.as_vector()])
         self.logs.recommender.operator_input(
             t, human_force=[float(u[0]), float(u[1]), float(u[2])], max_force=float(p.follower.params.max_force),
-            belief_std=self._belief_std(), phase=p.phase, part=p.part, noticed=sorted(c.value for c in p.noticed),
-            perceived_assist=[float(v) for v in p.perceived.as_vector()])
+            belief_std=self._belief_std(), phase=p.phase, part=p.part,
+            noticed=sorted(c.value for c in p.noticed) if p.noticed else [],
+            perceived_assist=list(self._perceived_record[1]))
 
     def _belief_std(self) -> float:
         """The participant's believed robot-position std [m] (the batched engine overrides it)."""

@@ -229,3 +229,55 @@ def test_full_row_buffers_are_written_out_mid_chunk(tmp_path, monkeypatch, compi
     assert tiny[0]["completion_time"] == normal[0]["completion_time"]
     for name in ("arm.csv", "haptic.csv", "recommender.jsonl"):
         assert (tmp_path / "t" / name).read_bytes() == (tmp_path / "n" / name).read_bytes(), name
+
+
+def test_belief_regimes_saved_offline_are_reused_bit_for_bit(tmp_path):
+    """The batched engine's steady-state regimes (derived offline by prepare_trial) load back
+    exactly as computed, and a file derived for other inputs or a torn file is refused."""
+    from teleonudge.models.observation import ObservationParams
+    from teleonudge.models.vocabulary import AssistParams
+    from teleonudge.studies.batch import SteadyStateBelief
+    from teleonudge.studies.trial import _gain_grid
+
+    cfg = ModelLevelConfig.load()
+    w = task_world("insertion", cfg, "peg_medium")
+    model = cache.teleop_model(w.params)
+    gains = cache.gains_for(w.params, "insertion", _gain_grid(cfg))
+    obs = cache.observation_model(w.params, ObservationParams.from_config(cfg.teleop))
+    made = SteadyStateBelief(model, obs, gains)
+    wanted = [(0, False, 0), (3, True, 2), (gains.grid.shape[0] - 1, False, 3)]
+    for key in wanted:
+        made.regime(*key)
+    path = made.save(tmp_path / "regimes.npz")
+    loaded = SteadyStateBelief(model, obs, gains)
+    assert loaded.load(path)
+    assert sorted(loaded._cache) == sorted(wanted)
+    for key in wanted:
+        for a, b in zip(made.regime(*key), loaded.regime(*key)):
+            assert np.array_equal(a, b)  # bit for bit: the file holds the derived values
+    # the stored posterior is the fixed point of the Kalman recursion it was solved from:
+    # predict P = A P+ A^T + Q, update P+ = P - P C^T (C P C^T + R)^-1 C P (free space, band 0,
+    # no alignment cue: the rows of regime()); relative tolerance 1e-6 (DARE solver residual)
+    k, post, _, _ = loaded.regime(0, False, 0)
+    th = model.theta(AssistParams.from_vector(gains.grid[0]), model.params.axis_offset())
+    x0 = model.rest_state(th)
+    a = model.state_jacobian(x0, model.holding_force(x0, th), th)
+    xb = x0.copy()
+    off = np.array([0.0, 0.0, 0.005])
+    xb[loaded.rp] += off
+    xb[loaded.seen_idx] += off
+    rows = [i for i in loaded.rows_all if i not in loaded.align_rows]
+    c = obs.jacobian(xb, th)[rows]
+    r = np.diag(obs.noise_var(xb, th, obs.phi([]))[rows])
+    prior = a @ post @ a.T + model.process_noise_cov(th)
+    again = prior - prior @ c.T @ np.linalg.solve(c @ prior @ c.T + r, c @ prior)
+    assert np.allclose(again, post, rtol=1e-6, atol=1e-6 * np.abs(post).max())
+    assert np.allclose(k[:, rows], prior @ c.T @ np.linalg.inv(c @ prior @ c.T + r), rtol=1e-6, atol=1e-9)
+    other = SteadyStateBelief(model, cache.observation_model(w.params, dataclasses.replace(
+        ObservationParams.from_config(cfg.teleop), proprioception_std=0.004)), gains)
+    assert other.cache_key() != loaded.cache_key()
+    assert not other.load(path) and not other._cache  # derived for another observation model
+    torn = tmp_path / "torn.npz"
+    torn.write_bytes(path.read_bytes()[:1000])
+    assert not SteadyStateBelief(model, obs, gains).load(torn)
+    assert not SteadyStateBelief(model, obs, gains).load(tmp_path / "missing.npz")

@@ -120,6 +120,17 @@ class AssistParams:
             object.__setattr__(self, name, value)
 
     @classmethod
+    def _checked(cls, values: Mapping[str, float], ranges: AssistRanges) -> AssistParams:
+        """An instance from ``values`` (every field, floats) already known to lie inside
+        ``ranges`` — what ``__init__`` would build, without validating them a second time."""
+        out = object.__new__(cls)
+        d = out.__dict__
+        for name in ASSIST_FIELDS:  # the fields in __init__'s order
+            d[name] = values[name]
+        d["ranges"] = ranges
+        return out
+
+    @classmethod
     def base(cls, source: str | Path = "assist") -> AssistParams:
         """The fixed base parameter set of ``[base]`` in the assist config (no nudging)."""
         data = load_toml(source)
@@ -142,7 +153,12 @@ class AssistParams:
         return cls(**dict(zip(ASSIST_FIELDS, map(float, v))), ranges=ranges or AssistRanges.default())
 
     def as_vector(self) -> np.ndarray:
-        return np.array([getattr(self, n) for n in ASSIST_FIELDS], dtype=float)
+        """``[s_g, s_ws, s_hap, insertion_gain]`` (the order of :data:`ASSIST_FIELDS`), a new array."""
+        vec = self.__dict__.get("_vector")
+        if vec is None:  # frozen: built once per instance (the teleoperation model asks per step)
+            vec = np.array([getattr(self, n) for n in ASSIST_FIELDS], dtype=float)
+            object.__setattr__(self, "_vector", vec)
+        return vec.copy()
 
     @classmethod
     def clamped(
@@ -151,30 +167,44 @@ class AssistParams:
         """Clamp raw ``values`` into ``ranges``; return the params and the names that were
         clamped. A NaN is replaced by the lower bound and reported (never passed through)."""
         ranges = ranges or AssistRanges.default()
-        unknown = sorted(set(values) - set(ASSIST_FIELDS))
-        if unknown:
+        if not _FIELD_SET.issuperset(values):
+            unknown = sorted(set(values) - _FIELD_SET)
             raise ParameterError(f"unknown assist parameter(s) {unknown}; allowed: {ASSIST_FIELDS}")
         out: dict[str, float] = {}
         changed: list[str] = []
         for name in ASSIST_FIELDS:
             lo, hi = getattr(ranges, name)
-            x = float(values.get(name, _field_default(name)))
+            x = float(values[name] if name in values else _FIELD_DEFAULTS[name])
             if math.isnan(x):
-                out[name] = lo
+                out[name] = float(lo)
                 changed.append(name)
                 continue
             c = min(max(x, lo), hi)
             if c != x:
                 changed.append(name)
-            out[name] = c
+            out[name] = float(c)  # a bound may be an int (a TOML integer)
+        if cls is AssistParams and type(ranges) is AssistRanges:
+            # every value is a float inside its (validated) range now: nothing to check again
+            return cls._checked(out, ranges), tuple(changed)
         return cls(**out, ranges=ranges), tuple(changed)
 
     def replace(self, **changes: float) -> AssistParams:
-        return dataclasses.replace(self, **changes)
+        """A copy with ``changes``; only the changed fields are validated (the others were on
+        construction)."""
+        if not _FIELD_SET.issuperset(changes):
+            return dataclasses.replace(self, **changes)  # e.g. new ranges: everything is checked
+        values = {name: getattr(self, name) for name in ASSIST_FIELDS}
+        for name in ASSIST_FIELDS:  # __post_init__'s order: the same first error
+            if name in changes:
+                lo, hi = getattr(self.ranges, name)
+                values[name] = require_range(name, require_finite(name, changes[name]), lo, hi)
+        return AssistParams._checked(values, self.ranges)
 
 
-def _field_default(name: str) -> float:
-    return {f.name: f.default for f in dataclasses.fields(AssistParams)}[name]  # type: ignore[return-value]
+_FIELD_SET = frozenset(ASSIST_FIELDS)
+#: the fields' defaults (what :meth:`AssistParams.clamped` uses for a missing name)
+_FIELD_DEFAULTS: dict[str, float] = {f.name: f.default for f in dataclasses.fields(AssistParams)  # type: ignore[misc]
+                                     if f.name in _FIELD_SET}
 
 
 # --------------------------------------------------------------------------------------------
@@ -403,15 +433,21 @@ class TaskSnapshot:
 
     def has_nonfinite(self) -> bool:
         """True if any numeric field holds NaN or inf (stale or broken sensor data)."""
+        known = self.__dict__.get("_nonfinite")
+        if known is not None:  # the snapshot is immutable (frozen, read-only arrays): asked once
+            return known
         if not (math.isfinite(self.handle_workspace_margin) and math.isfinite(self.intent_entropy)
                 and math.isfinite(self.suboptimality)):
-            return True
-        arrays = [self.ee_position, self.ee_orientation, self.ee_twist, self.handle_position,
-                  self.handle_twist, self.handle_wrench, self.contact_wrench, *self.object_poses.values()]
-        if self.target_pose is not None:
-            arrays.append(self.target_pose)
-        # one check over one concatenated array: called per snapshot by every recommender
-        return not np.isfinite(np.concatenate([np.ravel(a) for a in arrays])).all()
+            known = True
+        else:
+            arrays = [self.ee_position, self.ee_orientation, self.ee_twist, self.handle_position,
+                      self.handle_twist, self.handle_wrench, self.contact_wrench, *self.object_poses.values()]
+            if self.target_pose is not None:
+                arrays.append(self.target_pose)
+            # one check over one concatenated array (all are 1-D: __post_init__ checked their shapes)
+            known = not np.isfinite(np.concatenate(arrays)).all()
+        object.__setattr__(self, "_nonfinite", known)
+        return known
 
 
 @dataclasses.dataclass(frozen=True)

@@ -136,22 +136,30 @@ class NudgeManager:
         start = float(nudge.start_time)
         if not math.isfinite(start) or start > t + 1e-9:
             start = t
-        if nudge.assist is None:
+        assist = nudge.assist
+        if assist is None:
             if nudge.is_empty:
                 return None
             return dataclasses.replace(nudge, start_time=start, duration=duration)
-        try:
-            values = {name: float(getattr(nudge.assist, name)) for name in ASSIST_FIELDS}
-        except (TypeError, ValueError, AttributeError) as exc:
-            return self._fallback(t, f"unreadable assist parameters: {exc}")
-        bad = sorted(n for n, v in values.items() if not math.isfinite(v))
-        if bad:
-            return self._fallback(t, f"non-finite assist parameter(s) {bad}", values={n: repr(v) for n, v in values.items()})
-        params, clamped = AssistParams.clamped(values, self.ranges)
-        if clamped:
-            self.clamps += 1
-            if self.log is not None:
-                self.log.parameters(t, params, clamped=clamped, requested=values, source=nudge.source)
+        if type(assist) is AssistParams and assist.ranges is self.ranges:
+            # validated against these very ranges on construction: finite, inside, floats —
+            # clamping would return the same values and clamp nothing
+            params = assist
+        else:
+            try:
+                values = {name: float(getattr(assist, name)) for name in ASSIST_FIELDS}
+            except (TypeError, ValueError, AttributeError) as exc:
+                return self._fallback(t, f"unreadable assist parameters: {exc}")
+            bad = sorted(n for n, v in values.items() if not math.isfinite(v))
+            if bad:
+                return self._fallback(t, f"non-finite assist parameter(s) {bad}", values={n: repr(v) for n, v in values.items()})
+            params, clamped = AssistParams.clamped(values, self.ranges)
+            if clamped:
+                self.clamps += 1
+                if self.log is not None:
+                    self.log.parameters(t, params, clamped=clamped, requested=values, source=nudge.source)
+        if params is assist and start is nudge.start_time and duration is nudge.duration:
+            return nudge  # float start and duration, kept: nothing to replace (nudges are frozen)
         return dataclasses.replace(nudge, assist=params, start_time=start, duration=duration)
 
     def _push(self, nudge: Nudge, t: float) -> Nudge:
@@ -195,7 +203,7 @@ class NudgeManager:
         self._in_force, self._cues = params, frozenset(cues)
         if changed and self.log is not None:
             self.log.parameters(t, params, clamped=(), reason="distributed")
-        self._last = Distribution(params, frozenset(cues), tuple(self.active), gated)
+        self._last = Distribution(params, self._cues, tuple(self.active), gated)
         return self._last
 
     @property

@@ -220,6 +220,8 @@ class ModeGate:
         self.catalogue = catalogue or CueCatalogue.default()
         self.decision_period = float(decision_period)
         self.source = f"mode:{mode.name}"
+        #: the cues this mode lets through (fixed by the mode and the catalogue)
+        self._allowed_cues = frozenset(c for c in Cue if self._allowed_cue(c))
 
     def helper_gain(self, task: str, phase: str) -> float:
         """The insertion-helper gain the mode sets for a task phase."""
@@ -242,7 +244,7 @@ class ModeGate:
                          source=self.source, diagnostics={"mode": self.mode.name})
         inner = self.inner.decide(snapshot)
         removed: dict[str, Any] = {}
-        cues = frozenset(c for c in inner.cues if self._allowed_cue(c))
+        cues = inner.cues & self._allowed_cues
         if cues != inner.cues:
             removed["cues"] = sorted(c.value for c in inner.cues - cues)
         if self.mode.dynamic_channel and inner.assist is not None:

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import io
 import json
 import math
@@ -114,6 +115,13 @@ class LogConfig:
         return load_section(cls, packaged_config_path("plant/logs") if source is None else source)
 
 
+@functools.cache
+def _default_config() -> LogConfig:
+    """The packaged log config, read once per process (a frozen record, so sharing is safe):
+    every writer created without a config uses it (reading the TOML was ~0.8 ms per trial)."""
+    return LogConfig.from_config()
+
+
 # --------------------------------------------------------------------------------------------
 # sensor-log schemas
 # --------------------------------------------------------------------------------------------
@@ -155,19 +163,33 @@ class SensorSchema:
         if len(set(names)) != len(names) or "t" in names:
             raise ParameterError(f"schema {self.device}: duplicate column names or a reserved 't'")
 
-    @property
+    # derived once per schema (a frozen record: the cached values are stored in the instance's
+    # __dict__ by functools.cached_property, outside the fields that equality and hashing use)
+    @functools.cached_property
     def columns(self) -> tuple[str, ...]:
         """All column names, ``t`` first."""
         return ("t", *(c for g in self.groups for c in g.columns))
 
-    @property
+    @functools.cached_property
     def width(self) -> int:
         """Number of values per row after ``t``."""
         return sum(len(g.columns) for g in self.groups)
 
-    @property
+    @functools.cached_property
     def integer_columns(self) -> frozenset[str]:
         return frozenset(c for g in self.groups if g.integer for c in g.columns)
+
+    def _writer_layout(self, digits: int) -> _WriterLayout:
+        """The immutable parts of a :class:`SensorLogWriter` of this schema with ``digits``
+        significant float digits, built once per (schema, digits)."""
+        cache = self.__dict__.get("_layouts")
+        if cache is None:
+            cache = {}
+            object.__setattr__(self, "_layouts", cache)
+        layout = cache.get(digits)
+        if layout is None:
+            layout = cache[digits] = _WriterLayout.build(self, digits)
+        return layout
 
     @property
     def units(self) -> dict[str, str]:
@@ -293,7 +315,10 @@ class _LineWriter:
         self.fsyncs = 0
 
     def check_time(self, t: Any) -> float:
-        x = require_finite(f"{self._who}: t (every row needs a time)", t, LogError)
+        if type(t) is float and t - t == 0.0:  # a finite float (the common case): float(t) is t
+            x = t
+        else:
+            x = require_finite(f"{self._who}: t (every row needs a time)", t, LogError)
         if self._last_t is not None and x < self._last_t:
             raise LogError(f"{self._who}: t = {x} s is earlier than the previous row at {self._last_t} s")
         return x
@@ -384,6 +409,44 @@ class _LineWriter:
 _float_repr = float.__repr__
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class _WriterLayout:
+    """What a sensor-log writer derives from its schema and float precision alone: built once
+    per (schema, digits) (:meth:`SensorSchema._writer_layout`) instead of at every writer's
+    creation (~0.5 ms per trial of list building and column look-ups). The arrays are passed
+    to the compiled formatter as they are (a read-only flag would be a new numba signature);
+    nothing writes to them."""
+
+    who: str
+    header: str  # the header line, ``t;col1;col2;...\n``
+    columns: tuple[str, ...]  # the columns after ``t``
+    int_idx: list[int]  # positions (after ``t``) of the integer columns
+    int_idx_arr: np.ndarray  # the same as int64
+    format: str  # one precompiled %-format per row
+    is_int: np.ndarray  # bool per column after ``t``
+    compiled_format: bool  # the compiled formatter handles this precision
+
+    @classmethod
+    def build(cls, schema: SensorSchema, digits: int) -> _WriterLayout:
+        columns = schema.columns[1:]
+        ints = schema.integer_columns
+        int_idx = [i for i, c in enumerate(columns) if c in ints]
+        # one precompiled format per row: t exact (repr), floats with float_digits
+        # significant digits, integer columns as integers (a single % is ~3x faster than
+        # repr per value, which dominated the cost of a 200 Hz row)
+        fields = ["%d" if c in ints else f"%.{digits}g" for c in columns]
+        return cls(
+            who=f"{schema.device} sensor log",
+            header=";".join(schema.columns) + "\n",
+            columns=columns,
+            int_idx=int_idx,
+            int_idx_arr=np.array(int_idx, dtype=np.int64),
+            format=";".join(["%r", *fields]) + "\n",
+            is_int=np.array([c in ints for c in columns], dtype=np.bool_),
+            compiled_format=_logfmt.COMPILED and digits <= _logfmt.MAX_PRECISION,
+        )
+
+
 class SensorLogWriter:
     """Write one device's 200 Hz sensor log: a header line, then ``t;v1;v2;...`` rows.
 
@@ -401,22 +464,19 @@ class SensorLogWriter:
         overwrite: bool = False,
     ) -> None:
         self.schema = schema
-        self.config = config if config is not None else LogConfig.from_config()
-        self._who = f"{schema.device} sensor log"
+        self.config = config if config is not None else _default_config()
+        layout = schema._writer_layout(self.config.float_digits)
+        self._who = layout.who
         self._out = _LineWriter(path, self.config, clock, overwrite, self._who)
-        self._columns = schema.columns[1:]
-        self._int_idx = [i for i, c in enumerate(self._columns) if c in schema.integer_columns]
-        self._int_idx_arr = np.array(self._int_idx, dtype=np.int64)
-        # one precompiled format per row: t exact (repr), floats with float_digits
-        # significant digits, integer columns as integers (a single % is ~3x faster than
-        # repr per value, which dominated the cost of a 200 Hz row)
-        digits = self.config.float_digits
-        fields = ["%d" if c in schema.integer_columns else f"%.{digits}g" for c in self._columns]
-        self._format = ";".join(["%r", *fields]) + "\n"
-        self._is_int = np.array([c in schema.integer_columns for c in self._columns], dtype=np.bool_)
-        self._compiled_format = _logfmt.COMPILED and digits <= _logfmt.MAX_PRECISION
+        # shared by every writer of this schema and precision; none of them mutates these
+        self._columns = layout.columns
+        self._int_idx = layout.int_idx
+        self._int_idx_arr = layout.int_idx_arr
+        self._format = layout.format
+        self._is_int = layout.is_int
+        self._compiled_format = layout.compiled_format
         _logfmt.load_kernels()  # at the writer's creation, not at the first block of a running loop
-        self._out.write_now(";".join(schema.columns) + "\n")
+        self._out.write_now(layout.header)
 
     @property
     def path(self) -> Path:
@@ -580,6 +640,7 @@ RECORD_KINDS: tuple[str, ...] = (
 )
 
 _RESERVED = frozenset({"t", "kind"})
+_KIND_SET = frozenset(RECORD_KINDS)
 
 
 def to_jsonable(obj: Any, where: str = "record") -> Any:
@@ -589,20 +650,60 @@ def to_jsonable(obj: Any, where: str = "record") -> Any:
     value; sets -> sorted lists; dataclasses -> dicts of their shown fields (so AssistParams
     omits its ranges); objects with ``as_dict()`` (TransitionRecord) -> that. Anything else
     raises :class:`LogError` naming where it was found."""
+    try:
+        return _plain(obj)
+    except _NotPlain:
+        pass
+    # something cannot be written: walk again, keeping track of where, for the message
+    return _located(obj, where)
+
+
+class _NotPlain(Exception):
+    """Raised by :func:`_plain` for a value :func:`_located` refuses."""
+
+
+#: dataclass type -> the names of its shown (``repr``) fields, for types that reached the
+#: dataclass branch of :func:`_plain` once (every type test before it depends on the type only)
+_SHOWN_FIELDS: dict[type, tuple[str, ...]] = {}
+
+
+def _plain(obj: Any) -> Any:
+    """:func:`_located` without the location bookkeeping (the common case: every value is
+    writable; a refused one raises :class:`_NotPlain`). Same branches in the same order, so
+    the same result; the location strings it skips (an f-string per dict value) were most of
+    the cost of a record."""
     tp = type(obj)
-    # fast paths by exact type: a TaskSnapshot per 5 ms is mostly floats, arrays and dicts
     if tp is float:
         return obj if obj - obj == 0.0 else None  # inf - inf and nan - nan are nan
     if tp is str or tp is int or tp is bool or obj is None:
         return obj
-    if tp is np.ndarray:
-        return _array(obj)
     if tp is list or tp is tuple:
-        return [to_jsonable(v, where) for v in obj]
+        return [(v if v - v == 0.0 else None) if type(v) is float else _plain(v) for v in obj]
     if tp is dict or tp is types.MappingProxyType:
-        return {str(to_jsonable(k, where)): to_jsonable(v, f"{where}.{k}") for k, v in obj.items()}
+        out = {}
+        for k, v in obj.items():  # key before value, as a comprehension evaluates them
+            if type(k) is not str:
+                k = str(_plain(k))
+            tv = type(v)  # the exact-type cases above inline: most values of a record are these
+            if tv is float:
+                out[k] = v if v - v == 0.0 else None
+            elif tv is str or tv is int or tv is bool or v is None:
+                out[k] = v
+            elif tv is list or tv is tuple:
+                out[k] = [(x if x - x == 0.0 else None) if type(x) is float else _plain(x) for x in v]
+            else:
+                out[k] = _plain(v)
+        return out
+    if tp is np.ndarray:
+        return _array(obj, _plain)
+    names = _SHOWN_FIELDS.get(tp)
+    if names is not None:  # a dataclass type seen before
+        as_dict = getattr(obj, "as_dict", None)
+        if callable(as_dict):
+            return _plain(as_dict())
+        return {n: _plain(getattr(obj, n)) for n in names}
     if isinstance(obj, enum.Enum):
-        return to_jsonable(obj.value, where)
+        return _plain(obj.value)
     if isinstance(obj, bool):
         return bool(obj)
     if isinstance(obj, str):
@@ -610,31 +711,78 @@ def to_jsonable(obj: Any, where: str = "record") -> Any:
     if isinstance(obj, int):
         return int(obj)
     if isinstance(obj, float):
-        return to_jsonable(float(obj), where)
+        return _plain(float(obj))
     if isinstance(obj, np.generic):
-        return to_jsonable(obj.item(), where)
+        return _plain(obj.item())
     if isinstance(obj, np.ndarray):
-        return _array(np.asarray(obj))
+        return _array(np.asarray(obj), _plain)
     if isinstance(obj, Mapping):
-        return {str(to_jsonable(k, where)): to_jsonable(v, f"{where}.{k}") for k, v in obj.items()}
+        return {str(_plain(k)): _plain(v) for k, v in obj.items()}
     if isinstance(obj, (set, frozenset)):
-        items = [to_jsonable(v, where) for v in obj]
+        items = [_plain(v) for v in obj]
         return sorted(items, key=lambda x: json.dumps(x, sort_keys=True))
     if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v, f"{where}[{i}]") for i, v in enumerate(obj)]
+        return [_plain(v) for v in obj]
     as_dict = getattr(obj, "as_dict", None)
     if callable(as_dict):
-        return to_jsonable(as_dict(), where)
+        return _plain(as_dict())
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        names = _SHOWN_FIELDS[tp] = tuple(f.name for f in dataclasses.fields(obj) if f.repr)
+        return {n: _plain(getattr(obj, n)) for n in names}
+    raise _NotPlain
+
+
+def _located(obj: Any, where: str) -> Any:
+    """:func:`to_jsonable` keeping ``where`` (dotted path) for the error message."""
+    tp = type(obj)
+    if tp is float:
+        return obj if obj - obj == 0.0 else None
+    if tp is str or tp is int or tp is bool or obj is None:
+        return obj
+    if tp is np.ndarray:
+        return _array(obj, _in_array)
+    if tp is list or tp is tuple:
+        return [_located(v, where) for v in obj]
+    if tp is dict or tp is types.MappingProxyType:
+        return {str(_located(k, where)): _located(v, f"{where}.{k}") for k, v in obj.items()}
+    if isinstance(obj, enum.Enum):
+        return _located(obj.value, where)
+    if isinstance(obj, bool):
+        return bool(obj)
+    if isinstance(obj, str):
+        return str(obj)
+    if isinstance(obj, int):
+        return int(obj)
+    if isinstance(obj, float):
+        return _located(float(obj), where)
+    if isinstance(obj, np.generic):
+        return _located(obj.item(), where)
+    if isinstance(obj, np.ndarray):
+        return _array(np.asarray(obj), _in_array)
+    if isinstance(obj, Mapping):
+        return {str(_located(k, where)): _located(v, f"{where}.{k}") for k, v in obj.items()}
+    if isinstance(obj, (set, frozenset)):
+        items = [_located(v, where) for v in obj]
+        return sorted(items, key=lambda x: json.dumps(x, sort_keys=True))
+    if isinstance(obj, (list, tuple)):
+        return [_located(v, f"{where}[{i}]") for i, v in enumerate(obj)]
+    as_dict = getattr(obj, "as_dict", None)
+    if callable(as_dict):
+        return _located(as_dict(), where)
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {
-            f.name: to_jsonable(getattr(obj, f.name), f"{where}.{f.name}")
+            f.name: _located(getattr(obj, f.name), f"{where}.{f.name}")
             for f in dataclasses.fields(obj)
             if f.repr
         }
     raise LogError(f"{where}: cannot write a {type(obj).__name__} to the JSONL log")
 
 
-def _array(a: np.ndarray) -> Any:
+def _in_array(v: Any) -> Any:
+    return _located(v, "array")
+
+
+def _array(a: np.ndarray, convert: Callable[[Any], Any]) -> Any:
     if a.dtype.kind == "f" and a.ndim == 1 and a.size <= 64:
         # small vectors (poses, twists): a list comprehension beats numpy's reductions
         return [x if x - x == 0.0 else None for x in a.tolist()]
@@ -647,11 +795,40 @@ def _array(a: np.ndarray) -> Any:
         return o.tolist()
     if a.dtype.kind in "biu":
         return a.tolist()
-    return [to_jsonable(v, "array") for v in a.tolist()]
+    return [convert(v) for v in a.tolist()]
+
+
+#: One encoder for every record: ``json.dumps`` with these arguments builds exactly this
+#: JSONEncoder and calls its ``encode`` per call (the construction was ~a third of a small
+#: record's encoding time); ``encode`` keeps no state between calls.
+_ENCODER = json.JSONEncoder(sort_keys=True, separators=(",", ":"), allow_nan=False, ensure_ascii=True)
+
+
+def _make_encode() -> Callable[[Any], str]:
+    """``_ENCODER.encode`` for the dict records :func:`to_jsonable` returns. With the C
+    accelerator: its encoder built once, with the JSONEncoder's own settings, and without the
+    circular-reference markers (a record fresh from :func:`to_jsonable` is a tree: its dicts
+    and lists are new, built by the conversion, so there is nothing to detect; the markers
+    were rebuilt per call). Same C encoder as ``encode`` uses, so the same text."""
+    make = getattr(json.encoder, "c_make_encoder", None)
+    if make is None:  # pragma: no cover - CPython always has the accelerator
+        return _ENCODER.encode
+    e = _ENCODER
+    iterencode = make(None, e.default, json.encoder.encode_basestring_ascii, e.indent, e.key_separator,
+                      e.item_separator, e.sort_keys, e.skipkeys, e.allow_nan)
+    join = "".join
+
+    def encode(record: Any) -> str:
+        return join(iterencode(record, 0))
+
+    return encode
+
+
+_encode = _make_encode()
 
 
 def _dumps(record: Mapping[str, Any]) -> str:
-    return json.dumps(record, sort_keys=True, separators=(",", ":"), allow_nan=False, ensure_ascii=True)
+    return _encode(record)
 
 
 class RecommenderLogWriter:
@@ -668,7 +845,7 @@ class RecommenderLogWriter:
         clock: Clock | None = None,
         overwrite: bool = False,
     ) -> None:
-        self.config = config if config is not None else LogConfig.from_config()
+        self.config = config if config is not None else _default_config()
         self._out = _LineWriter(path, self.config, clock, overwrite, "recommender log")
 
     @property
@@ -681,16 +858,15 @@ class RecommenderLogWriter:
 
     def record(self, kind: str, t: float, /, **fields: Any) -> None:
         """Append one record of ``kind`` (one of :data:`RECORD_KINDS`) at time ``t`` [s]."""
-        if kind not in RECORD_KINDS:
+        if kind not in _KIND_SET:
             raise LogError(f"recommender log: kind {kind!r} is not one of {list(RECORD_KINDS)}")
-        clash = sorted(_RESERVED & set(fields))
-        if clash:
-            raise LogError(f"recommender log: field name(s) {clash} are reserved")
+        if "t" in fields or "kind" in fields:
+            raise LogError(f"recommender log: field name(s) {sorted(_RESERVED & set(fields))} are reserved")
         t = self._out.check_time(t)
         body = to_jsonable(fields, kind)
         body["kind"] = kind
         body["t"] = t
-        self._out.add(t, _dumps(body) + "\n")
+        self._out.add(t, _encode(body) + "\n")
 
     # typed helpers ------------------------------------------------------------------------
     def input(self, t: float, snapshot: Any) -> None:
@@ -778,7 +954,7 @@ class TrialLogs:
     ) -> None:
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
-        self.config = config if config is not None else LogConfig.from_config()
+        self.config = config if config is not None else _default_config()
         opened: list[Any] = []
         try:
             for name in ("arm", "head", "haptic"):

@@ -370,9 +370,20 @@ class TeleopParams:
 
     def fingerprint(self) -> str:
         """A stable hash of every parameter (SHA-256 of the canonical JSON), for files derived
-        from this model (gains, priors): loading them against a different model is refused."""
-        text = json.dumps(self.to_dict(), sort_keys=True, default=_json_default)
-        return hashlib.sha256(text.encode()).hexdigest()
+        from this model (gains, priors): loading them against a different model is refused.
+
+        Computed once per instance (~0.2-0.6 ms of ``asdict`` and JSON each time otherwise) and
+        kept in the instance's ``__dict__`` under ``_fingerprint``, outside the fields: equality,
+        hashing and ``dataclasses.replace`` (a new instance, computed afresh) ignore it; a copy
+        or an unpickled instance carries it along with the equal fields it was computed from.
+        The record is frozen and its fields are numbers, strings, tuples and frozen records, so
+        the fields it was computed from cannot change afterwards."""
+        cached = self.__dict__.get("_fingerprint")
+        if cached is None:
+            text = json.dumps(self.to_dict(), sort_keys=True, default=_json_default)
+            cached = hashlib.sha256(text.encode()).hexdigest()
+            object.__setattr__(self, "_fingerprint", cached)
+        return cached
 
     def differences(self, other: TeleopParams) -> list[str]:
         """Human-readable list of the fields where ``other`` differs from ``self``."""

@@ -64,7 +64,11 @@ _FINGERPRINTS: dict[TeleopParams, str] = {}
 
 
 def fingerprint(params: TeleopParams) -> str:
-    """``params.fingerprint()`` memoised on the (frozen, hashable) record."""
+    """``params.fingerprint()`` computed once per distinct value: a record keeps its own once
+    computed (:meth:`TeleopParams.fingerprint`; returned without hashing the record), an equal
+    record built anew (e.g. per trial) finds it here by value."""
+    if "_fingerprint" in params.__dict__:
+        return params.fingerprint()
     hit = _FINGERPRINTS.get(params)
     if hit is None:
         hit = _FINGERPRINTS[params] = params.fingerprint()

@@ -208,10 +208,12 @@ class LinearTS:
         self._M_diag = self._M.reshape(-1)[:: D + 1]
         self._neg_strict_lower = -np.tril(np.ones((D, D)), -1)
         self._ones = np.ones(D)
-        self._z = np.empty((0, K * D))
+        self._z_rows = 0  # rows of the current block of normals (0: none drawn yet)
         self._z_next = 0
-        self._z_block: np.ndarray | None = None
-        self._z_draw: np.ndarray | None = None
+        self._z_draw: np.ndarray | None = None  # (NORMAL_BLOCK, K, d) standard normals
+        self._z_row = np.ones((K, D))  # one row scaled by v, 1 on the mean rows (_normals)
+        self._z_row_flat = self._z_row.reshape(K * D)
+        self._z_row_scaled = self._z_row[:, :d]
         self.last_values: np.ndarray = np.zeros(K)
 
     def _reset_prior(self) -> None:
@@ -263,18 +265,17 @@ class LinearTS:
         """The next row of pre-drawn v * N(0, 1) values, shape (K * D,), with 1 on the
         mean rows (module docstring)."""
         j = self._z_next
-        if j >= self._z.shape[0]:
-            K, d, D = self._K, self._d, self._D
-            if self._z_block is None:  # reused: a row is consumed before the next refill
-                self._z_block = np.ones((self.NORMAL_BLOCK, K, D))
-                self._z_draw = np.empty((self.NORMAL_BLOCK, K, d))
-            block = self._z_block
+        if j >= self._z_rows:
+            if self._z_draw is None:  # reused: a row is consumed before the next refill
+                self._z_draw = np.empty((self.NORMAL_BLOCK, self._K, self._d))
             self.rng.standard_normal(out=self._z_draw)  # the same stream as standard_normal(shape)
-            np.multiply(self._v, self._z_draw, out=block[:, :, :d])
-            self._z = block.reshape(self.NORMAL_BLOCK, K * D)
+            self._z_rows = self.NORMAL_BLOCK
             j = 0
         self._z_next = j + 1
-        return self._z[j]
+        # scaled when consumed (a trial uses a few rows of a block): the same products v * z;
+        # the returned buffer is overwritten by the next call
+        np.multiply(self._v, self._z_draw[j], out=self._z_row_scaled)
+        return self._z_row_flat
 
     # ----------------------------------------------------------------------------------------
     # eqs. 4.29–4.31

@@ -61,6 +61,7 @@ __all__ = [
     "IntentConfig",
     "IntentEstimate",
     "IntentFilter",
+    "CandidatePositions",
     "intent_log_likelihood",
     "transition_matrix",
     "bayes_filter_step",
@@ -333,6 +334,38 @@ def _new_estimate() -> IntentEstimate:
     return object.__new__(IntentEstimate)
 
 
+class CandidatePositions(Mapping):
+    """A fixed candidate set — part id -> position [m] (n,) — validated and stacked once, for
+    candidates that do not move (the holes of a receptacle): :meth:`IntentFilter.update` takes
+    it in place of a mapping and skips re-reading the positions at every update. Read-only."""
+
+    __slots__ = ("ids", "positions", "_index")
+
+    def __init__(self, part_positions: Mapping[Hashable, Any]) -> None:
+        if not isinstance(part_positions, Mapping):
+            raise ParameterError(
+                f"part_positions must be a mapping part id -> position, got {type(part_positions).__name__}"
+            )
+        ids = tuple(part_positions)
+        rows = [_vector(f"part_positions[{pid!r}]", part_positions[pid]) for pid in ids]
+        if len({r.size for r in rows}) > 1:
+            raise ParameterError(f"part_positions must all have one shape, got {[r.shape for r in rows]}")
+        positions = np.array(rows, dtype=float).reshape(len(ids), -1) if ids else np.zeros((0, 0))
+        positions.setflags(write=False)
+        self.ids: tuple[Hashable, ...] = ids
+        self.positions: np.ndarray = positions  # (K, n), in the order of ids
+        self._index = {pid: i for i, pid in enumerate(ids)}
+
+    def __getitem__(self, pid: Hashable) -> np.ndarray:
+        return self.positions[self._index[pid]]
+
+    def __iter__(self):
+        return iter(self.ids)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
 class IntentFilter:
     """The intent filter of eq. 4.21 over a changing set of candidate parts.
 
@@ -348,6 +381,9 @@ class IntentFilter:
         if not isinstance(config, IntentConfig):
             raise ParameterError(f"config must be an IntentConfig, got {type(config).__name__}")
         self.config = config
+        # the likelihood's squared scales (fixed by the frozen config; the same floats per update)
+        self._near_radius2 = config.near_radius**2
+        self._speed_threshold2 = config.speed_threshold**2
         self._order: tuple[Hashable, ...] = ()
         self.set_order(order)
         self.reset()
@@ -398,8 +434,8 @@ class IntentFilter:
     ) -> IntentEstimate:
         """One Bayes step (eq. 4.21) with the current candidates; see the class docstring."""
         x, v = ee_position, ee_velocity
-        if (_KERNEL_OK and type(x) is np.ndarray and type(v) is np.ndarray and type(part_positions) is dict
-                and x.dtype == _F64 and v.dtype == _F64 and x.ndim == 1 and x.shape == v.shape
+        if (_KERNEL_OK and type(x) is np.ndarray and type(v) is np.ndarray
+                and (type(part_positions) is dict or type(part_positions) is CandidatePositions) and x.dtype == _F64 and v.dtype == _F64 and x.ndim == 1 and x.shape == v.shape
                 and 0 < x.size <= 128 and 0 < len(part_positions) <= 128):
             # the common case, compiled (same float operations); non-finite or odd input takes
             # the general path below, which validates and names the field
@@ -414,12 +450,15 @@ class IntentFilter:
                          order: Sequence[Hashable] | None) -> IntentEstimate | None:
         """The update of :meth:`_update_general` through the kernel; None (and no state
         changed) where the general path must decide (non-finite or malformed input)."""
-        ids = tuple(part_positions)
+        if type(part_positions) is CandidatePositions:  # stacked (and checked) once
+            ids, pos = part_positions.ids, part_positions.positions
+        else:
+            ids = tuple(part_positions)
+            try:
+                pos = np.array(list(part_positions.values()), dtype=float)
+            except (ValueError, TypeError):
+                return None
         k = len(ids)
-        try:
-            pos = np.array(list(part_positions.values()), dtype=float)
-        except (ValueError, TypeError):
-            return None
         n = x.size
         if pos.ndim != 2 or pos.shape[1] != n:  # odd shapes: the general path reshapes or names them
             return None
@@ -441,12 +480,12 @@ class IntentFilter:
         align = speed > 0.0 and cfg.alignment_concentration > 0.0
         if align:  # the terms of intent_log_likelihood, in its order
             cos_raw = rel @ (v / speed)
-            gain = cfg.alignment_concentration * (speed**2 / (speed**2 + cfg.speed_threshold**2))
+            gain = cfg.alignment_concentration * (speed**2 / (speed**2 + self._speed_threshold2))
         else:
             cos_raw, gain = predicted, 0.0
         buf = np.empty((4, max(k, n)))
         loglik, lik, post = buf[0, :k], buf[1, :k], buf[2, :k]
-        best, entropy = _intent_kernel(rel, cos_raw, align, cfg.distance_scale, gain, cfg.near_radius**2,
+        best, entropy = _intent_kernel(rel, cos_raw, align, cfg.distance_scale, gain, self._near_radius2,
                                        predicted, loglik, lik, post, buf[3])
         if best < 0:  # a non-finite distance: x or a part position is NaN/inf
             self._order, self._ids, self._belief = saved

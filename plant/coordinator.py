@@ -155,6 +155,7 @@ class TaskCoordinator:
         #: where the parts started (the planner's pick positions; picks before a detection)
         self.layout = layout if layout is not None else getattr(task, "nominal_layout", lambda: None)()
         self._holes: dict[str, np.ndarray] | None = None
+        self._hole_candidates: Any = None  # the holes as the intent filter's fixed candidate set
         self._target_cache: dict[tuple[str, str | None], tuple[np.ndarray, np.ndarray]] = {}
         self._place_cache: dict[str, np.ndarray] = {}
         self._down = G.matrix_to_quat(top_down_rotation(0.0))  # pick-and-place TCP orientation
@@ -258,7 +259,11 @@ class TaskCoordinator:
         lost = st.lost
         st.end_reason = None
         if self.kind == "insertion":
-            candidates = self._insertion_targets()
+            if self._hole_candidates is None:  # static fixture: stacked once for the intent filter
+                from teleonudge.follower.intent import CandidatePositions
+
+                self._hole_candidates = CandidatePositions(self._insertion_targets())
+            candidates = self._hole_candidates
             admissible = {grasped or self.task.active_peg} - placed
             planner_next = next(iter(admissible), None)
             sequence = (planner_next,) if planner_next else ()
@@ -275,7 +280,7 @@ class TaskCoordinator:
                 st.end_reason = (f"no admissible part left: {', '.join(f'{k} ({v})' for k, v in sorted(lost.items()))} "
                                  "lost, experimenter must restore")
         est = self.intent.update(tool_position, tool_velocity, candidates) if candidates else None
-        st.intent = {str(k): float(v) for k, v in (est.posterior.items() if est else ())}
+        st.intent = {str(k): float(v) for k, v in zip(est.part_ids, est.probabilities.tolist())} if est else {}
         st.intent_target = str(est.target) if est and est.target is not None else None
         st.intent_confidence = float(est.confidence) if est else 0.0
         st.intent_entropy = float(est.entropy) if est else 0.0

@@ -207,3 +207,26 @@ def test_statistics_from_data_equal_sequential_updates_and_round_trip(tmp_path):
     lam = _model(K, d, regularization=1.0)
     with pytest.raises(PriorMismatchError, match="regularization: saved 2.0 vs configured 1.0"):
         lam.load(path)
+
+
+def test_thompson_values_use_the_pre_drawn_block_in_stream_order():
+    """Each decision's draw is the next row of one block of standard normals drawn from the
+    model's Generator at the first decision (and again after NORMAL_BLOCK decisions): the value
+    of every action is x^T mu_a + v (R_a x)^T z_a with z_a that row (eq. 4.30)."""
+    K, d = 3, 4
+    m = _model(K, d, 5)
+    rng_copy = np.random.default_rng(5)
+    rng_copy.bit_generator.state = m.rng.bit_generator.state
+    x = np.array([0.3, -0.2, 0.5, 1.0])
+    for _ in range(7):
+        m.update(1, x * 0.5, 0.4)
+    z = rng_copy.standard_normal((m.NORMAL_BLOCK, K, d))
+    v = m.params.noise_scale
+    R = m._Rt[:, :d, :d]
+    for j in range(m.NORMAL_BLOCK + 3):
+        q = m.sample_values(x)
+        if j == m.NORMAL_BLOCK:  # a second block, drawn after the first was used up
+            z = rng_copy.standard_normal((m.NORMAL_BLOCK, K, d))
+        row = z[j % m.NORMAL_BLOCK]
+        expected = m.mean() @ x + np.array([(v * row[a]) @ (R[a] @ x) for a in range(K)])
+        np.testing.assert_allclose(q, expected, rtol=1e-12, atol=1e-12)  # float reassociation only

@@ -701,7 +701,7 @@ def _plain(obj: Any) -> Any:
         as_dict = getattr(obj, "as_dict", None)
         if callable(as_dict):
             return _plain(as_dict())
-        return {n: _plain(getattr(obj, n)) for n in names}
+        return _shown_fields(obj, names)
     if isinstance(obj, enum.Enum):
         return _plain(obj.value)
     if isinstance(obj, bool):
@@ -728,8 +728,23 @@ def _plain(obj: Any) -> Any:
         return _plain(as_dict())
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         names = _SHOWN_FIELDS[tp] = tuple(f.name for f in dataclasses.fields(obj) if f.repr)
-        return {n: _plain(getattr(obj, n)) for n in names}
+        return _shown_fields(obj, names)
     raise _NotPlain
+
+
+def _shown_fields(obj: Any, names: tuple[str, ...]) -> dict[str, Any]:
+    """``{name: _plain(getattr(obj, name))}`` with the exact-type cases of :func:`_plain` inline."""
+    out = {}
+    for n in names:
+        v = getattr(obj, n)
+        tv = type(v)
+        if tv is float:
+            out[n] = v if v - v == 0.0 else None
+        elif tv is str or tv is int or tv is bool or v is None:
+            out[n] = v
+        else:
+            out[n] = _plain(v)
+    return out
 
 
 def _located(obj: Any, where: str) -> Any:

@@ -3,7 +3,8 @@
 A *work unit* is a list of :class:`~teleonudge.studies.trial.TrialJob` run together by one
 worker (one trial for the exact engine; many for a batched engine). The worker runs each trial
 into a scratch directory, packs the trial's log directory into bytes and returns
-``(summary, packed logs)``; the driver unpacks them under the study's ``logs/`` and then writes
+``(summary, packed logs)`` (or, on the same machine, the scratch directory's path); the driver
+unpacks them (or renames / copies the directory) under the study's ``logs/`` and then writes
 the trial's result file ``results/<arm>/<trial_id>.json`` atomically (temporary file, then
 ``os.replace``). A result file exists only for a trial whose logs are complete, so after a crash
 :func:`pending` re-runs exactly the trials without one (their partial log directories are
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import io
 import json
 import os
@@ -185,7 +187,8 @@ def run_unit(unit: WorkUnit, context: Any, packed: bool = True,
     """Worker side: run every trial of ``unit`` in a scratch directory; return (summary, logs)
     per trial, in order: the logs packed as bytes (for a worker on another machine), or with
     ``packed = False`` the path of the trial's scratch directory, left for the driver on the same
-    machine to copy into the study (:func:`store`) — no compression on either side. ``owner``:
+    machine to move (rename, or copy across filesystems) into the study (:func:`store`) — no
+    compression on either side. ``owner``:
     the pid of the process that removes the directory (default this one; with ``packed = False``
     the driver's), recorded in its name for :func:`sweep_scratch`."""
     from .trial import run_model_trial
@@ -225,8 +228,11 @@ def run_unit(unit: WorkUnit, context: Any, packed: bool = True,
 
 
 def store(root: str | Path, job: Any, summary: dict[str, Any], logs: bytes | str) -> Path:
-    """Driver side: put a trial's logs into the study (unpacked from bytes, or copied from the
-    worker's scratch directory, which is then removed) and write its result file atomically."""
+    """Driver side: put a trial's logs into the study (unpacked from bytes, or the worker's
+    scratch directory: renamed into place on one filesystem, else copied and removed) and write
+    its result file atomically (fsync'd, then renamed). The trial's log directory appears only
+    complete (one rename of a finished directory or of a ``.partial`` copy); a crash before the
+    result file leaves a trial :func:`pending`, whose directories the next run removes."""
     final = log_dir(root, job)
     partial = final.with_name(final.name + ".partial")
     for d in (partial, final):
@@ -235,27 +241,82 @@ def store(root: str | Path, job: Any, summary: dict[str, Any], logs: bytes | str
     if isinstance(logs, (bytes, bytearray)):
         partial.mkdir(parents=True)
         _unpack(bytes(logs), partial)
+        os.replace(partial, final)
     else:
-        partial.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copytree(logs, partial)
-        shutil.rmtree(logs, ignore_errors=True)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            # the worker's finished trial directory becomes the study's in one rename when both
+            # are on one filesystem (scratch and study on /dev/shm, or a scratch root beside the
+            # study): atomic, so the final directory still only ever appears complete
+            os.rename(logs, final)
+        except OSError as exc:
+            if exc.errno != errno.EXDEV:
+                raise
+            _copy_trial_dir(Path(logs), partial)  # /dev/shm scratch, study on disk: copied
+            shutil.rmtree(logs, ignore_errors=True)
+            os.replace(partial, final)
         try:
             Path(logs).parent.rmdir()  # the unit's scratch directory, once its last trial is stored
         except OSError:
             pass
-    os.replace(partial, final)
     res = result_path(root, job)
     res.parent.mkdir(parents=True, exist_ok=True)
     body = dict(summary)
     body["log_dir"] = str(final.relative_to(Path(root)))
+    text = json.dumps(body, sort_keys=True, indent=1) + "\n"  # json.dump's text, written at once
     fd, tmp = tempfile.mkstemp(dir=res.parent, prefix=res.name, suffix=".tmp")
     with os.fdopen(fd, "w") as fh:
-        json.dump(body, fh, sort_keys=True, indent=1)
-        fh.write("\n")
+        fh.write(text)
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, res)
     return res
+
+
+def _copy_trial_dir(src: Path, dst: Path) -> None:
+    """Copy the trial directory ``src`` to the new directory ``dst`` (another filesystem):
+    regular files by ``sendfile(2)`` inside the kernel (their bytes and permission bits; not
+    their times, which no reader uses), anything else as ``shutil.copytree`` / ``copy2`` would.
+    Why not copytree: its per-file stat / utime / chmod / xattr calls and Python file objects
+    cost ~1.1 ms per trial (5 files, ~220 kB) against ~0.45 ms here (/tmp/lg/copy_bench.py).
+    Like copytree, it does not fsync: the copies are as durable as before."""
+    os.mkdir(dst, os.stat(src).st_mode & 0o777)
+    with os.scandir(src) as entries:
+        for e in entries:
+            target = os.path.join(dst, e.name)
+            if e.is_dir(follow_symlinks=False):
+                shutil.copytree(e.path, target)
+            elif e.is_file(follow_symlinks=False):
+                _copy_file(e.path, target)
+            else:
+                shutil.copy2(e.path, target)
+
+
+def _copy_file(src: str, dst: str) -> None:
+    fin = os.open(src, os.O_RDONLY)
+    try:
+        st = os.fstat(fin)
+        fout = os.open(dst, os.O_WRONLY | os.O_CREAT | os.O_EXCL, st.st_mode & 0o777)
+        try:
+            done, size = 0, st.st_size
+            try:
+                while done < size:
+                    sent = os.sendfile(fout, fin, done, size - done)
+                    if sent == 0:
+                        break  # the source shrank (nothing writes it now): what is there is copied
+                    done += sent
+            except OSError as exc:
+                if exc.errno not in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP) or done:
+                    raise
+                os.lseek(fin, 0, os.SEEK_SET)  # no sendfile between these files: read and write
+                while chunk := os.read(fin, 1 << 20):
+                    view = memoryview(chunk)
+                    while view:
+                        view = view[os.write(fout, view):]
+        finally:
+            os.close(fout)
+    finally:
+        os.close(fin)
 
 
 class Progress:
@@ -467,7 +528,8 @@ def _drive(executor: Any, root: str | Path, jobs: Sequence[Any], context: Any, e
     sweep_scratch()  # scratch directories of earlier runs that were killed
     todo = pending(root, jobs)
     for j in todo:  # partial logs of an interrupted run
-        for d in (log_dir(root, j), log_dir(root, j).with_name(log_dir(root, j).name + ".partial")):
+        final = log_dir(root, j)
+        for d in (final, final.with_name(final.name + ".partial")):
             if d.exists():
                 shutil.rmtree(d)
     units = _units(todo, engine, batch_size)

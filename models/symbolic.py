@@ -254,8 +254,21 @@ def _cache_dir() -> Path:
     return Path(root) / "casadi"
 
 
+#: Compiler flags that change no value of generated code, only its speed.
+#: ``-fno-semantic-interposition``: CasADi's helpers (``casadi_sq``, ``casadi_fabs``,
+#: ``casadi_log1p``, ``casadi_fmax``) are global functions, which in a ``-fPIC`` library are
+#: otherwise called through the PLT and never inlined (another library could interpose them).
+#: ``-fno-math-errno``: the compiler need not keep ``errno`` up to date, so the math functions are
+#: pure to it and a repeated ``exp`` / ``log1p`` / ``tanh`` of the same argument — generated code
+#: recomputes many — is evaluated once (the same function of the same argument: the same bits);
+#: ``sqrt`` is the correctly rounded ``sqrtsd`` without its errno branch. Nothing that reorders or
+#: contracts arithmetic: no fast-math, no ``-ffp-contract=fast`` (and without ``-march`` baseline
+#: x86-64 has no FMA instruction to contract into), no ``-march`` (the cache may be shared between
+#: machines; its key does not include the CPU).
+EXACT_SPEED_FLAGS = ("-fno-math-errno", "-fno-semantic-interposition")
+
 #: no fast-math: generated code performs the virtual machine's operations in its order
-DEFAULT_FLAGS = ("-O1", "-fPIC", "-shared")
+DEFAULT_FLAGS = ("-O1", *EXACT_SPEED_FLAGS, "-fPIC", "-shared")
 
 
 def compile_library(functions: Sequence[ca.Function], stem: str, *, header: bool = False,

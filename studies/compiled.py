@@ -3,10 +3,10 @@
 :class:`BatchFunction` evaluates a CasADi Function (dense column-vector inputs and outputs) for
 B argument rows at once: CasADi's own code generator writes the C of the Function (the same
 expression graph the model evaluates one state at a time), a small wrapper loops over the
-batch, and the shared library is compiled once (``cc -O2 -fno-math-errno``, no fast-math: so the results equal
-CasADi's own evaluation to the last bit, which a test checks) and kept in the cache directory
-under the hash of its source. Without a C compiler it falls back to evaluating the Function's
-``map`` (slower, same numbers).
+batch, and the shared library is compiled once (``cc -O2`` with speed-only flags, no fast-math,
+so the results equal CasADi's own evaluation to the last bit, which tests check) and kept in the
+cache directory under the hash of its source. Without a C compiler it falls back to evaluating
+the Function's ``map`` (slower, same numbers).
 
 :class:`BatchStep` is ``f_discrete(x, u, theta)`` of a
 :class:`~teleonudge.models.teleop.TeleopModel`; :class:`BatchOutputs` its ``f_outputs(x,
@@ -26,24 +26,16 @@ import warnings
 
 import numpy as np
 
-from teleonudge.models.symbolic import compile_library
+from teleonudge.models.symbolic import EXACT_SPEED_FLAGS, compile_library
 
 __all__ = ["BatchFunction", "BatchStep", "BatchOutputs", "BatchObservation", "FusedTrials"]
 
 _LIBS: dict[str, ctypes.CDLL] = {}
 
-#: Compiler flags of the batch libraries and the fused loop; neither extra flag changes a value.
-#: ``-fno-semantic-interposition``: CasADi's helpers (``casadi_sq``, ``casadi_fabs``,
-#: ``casadi_log1p``, ``casadi_fmax``) are global functions, which in a ``-fPIC`` library are
-#: otherwise called through the PLT, never inlined (another library could interpose them).
-#: ``-fno-math-errno``: the compiler need not keep ``errno`` up to date, so the math functions are
-#: pure to it and a repeated ``exp`` / ``log1p`` / ``tanh`` of the same argument — the generated
-#: code recomputes many — is evaluated once (the same function of the same argument: the same
-#: bits); ``sqrt`` is the ``sqrtsd`` instruction without its errno branch. f_discrete: 2.4 -> 1.3 us
-#: per call. Nothing that reorders or contracts arithmetic: no fast-math, no ``-ffp-contract``
-#: (without ``-march`` baseline x86-64 has no FMA to contract into), no ``-march`` (the cache may
-#: be shared between machines; its key does not include the CPU).
-_CFLAGS = ("-O2", "-fno-math-errno", "-fno-semantic-interposition", "-shared", "-fPIC")
+#: Compiler flags of the batch libraries and the fused loop: -O2 and the speed-only flags
+#: (:data:`~teleonudge.models.symbolic.EXACT_SPEED_FLAGS`: CasADi's helpers inlined, repeated math
+#: calls of one argument evaluated once; f_discrete 2.4 -> 1.3 us per call, the same bits).
+_CFLAGS = ("-O2", *EXACT_SPEED_FLAGS, "-shared", "-fPIC")
 
 
 def _wrapper(name: str, n_in: int, n_out: int) -> str:

@@ -43,6 +43,12 @@ _ASSIST = ("guidance_scale", "workspace_scale", "haptic_resistance_scale", "inse
 __all__ = ["DynamicChooser", "ThompsonDynamicChooser", "DynamicChannel", "DynamicStep", "dynamic_reward"]
 
 
+def _mean(values: list[float]) -> float:
+    """``float(np.mean(values))`` for a non-empty list of floats: numpy's (pairwise) sum of the
+    values over their count, without np.mean's dispatch."""
+    return float(np.add.reduce(np.array(values, dtype=float))) / len(values)
+
+
 def dynamic_reward(prog_n: float, prog_dot_n: float, effort_n: float, config: BanditConfig) -> float:
     """Eq. 4.33: w_p prog_n - w_o |prog_dot_n| - w_e effort_n, clipped to the configured range."""
     rw = config.dynamic.reward
@@ -145,15 +151,15 @@ class DynamicChannel:
         ep, self.episode = self.episode, None
         if ep is None or not ep.rewards:
             return None
-        reward = float(np.mean(ep.rewards))
+        reward = _mean(ep.rewards)
         self.chooser.learn(ep.phase, ep.action, ep.x, reward)
-        spec = self.config.dynamic.phases[ep.phase]
+        names = self.config.dynamic.phases[ep.phase].names
         rec = BanditRecord(
             policy=self.chooser.name, channel="dynamic", phase=ep.phase, t=ep.t0, t_end=t,
-            features=self.features.names, x=tuple(float(v) for v in ep.x), actions=spec.names,
-            action=spec.names[ep.action], allowed=ep.allowed,
+            features=self.features.names, x=tuple(ep.x.tolist()), actions=names,
+            action=names[ep.action], allowed=ep.allowed,
             propensity=float(ep.propensities[ep.action]),
-            propensities=tuple(float(v) for v in ep.propensities), reward=reward,
+            propensities=tuple(ep.propensities.tolist()), reward=reward,
             reward_terms={"ticks": float(len(ep.rewards)), "min_instantaneous": float(min(ep.rewards)),
                           "max_instantaneous": float(max(ep.rewards))},
             config_digest=self.digest,

@@ -100,10 +100,13 @@ class ExponentialFilterBank:
             self.reset()
         dt = 0.0 if self.t_last is None else t - self.t_last
         out = {}
+        state, taus = self.state, self.taus
         for name, value in raw.items():
-            prev = self.state.get(name)
-            out[name] = value if prev is None else ema_step(prev, value, dt, self.taus.get(name, 0.0))
-        self.state.update(out)
+            prev = state.get(name)
+            tau = taus.get(name, 0.0)
+            # ema_step, inline (per feature and snapshot): the same operations
+            out[name] = value if prev is None or tau <= 0.0 else prev + (1.0 - math.exp(-dt / tau)) * (value - prev)
+        state.update(out)
         self.t_last = t
         return out
 
@@ -261,6 +264,10 @@ def _quat_angle(q1: np.ndarray, q2: np.ndarray, field: str) -> float:
     return 2.0 * math.acos(min(1.0, c))
 
 
+#: (modality, its remaining-budget feature)
+_BUDGET_FEATURES: tuple[tuple[str, str], ...] = tuple((m, f"budget_{m}_n") for m in ("visual", "audio"))
+
+
 class InfoFeatures(_Extractor):
     """The informational bandit's context (thesis 4.3.5); see ``INFO_FEATURES`` in config."""
 
@@ -328,8 +335,8 @@ class InfoFeatures(_Extractor):
             "suboptimality_n": _clip("suboptimality_n", subopt / sc.suboptimality, clipped),
             "cue_load_n": min(1.0, max(0.0, cue_load) / c_max),
         }
-        for m in ("visual", "audio"):
-            unfiltered[f"budget_{m}_n"] = _clip(f"budget_{m}_n", float(budget_fraction.get(m, 1.0)), clipped)
+        for m, key in _BUDGET_FEATURES:
+            unfiltered[key] = _clip(key, float(budget_fraction.get(m, 1.0)), clipped)
         raw = {
             "speed_n": min(1.0, _norm(v) / sc.speed),
             "force_n": min(1.0, _norm(w[:3]) / sc.force),

@@ -137,17 +137,17 @@ class BudgetLedger:
             rem = remaining[m]
             if cost > rem + _EPS:
                 out.append(f"budget.{mv} (cost {cost:.2f} > remaining {rem:.2f})")
-            if mv in ext_budget and cost > float(ext_budget[mv]) + _EPS:
+            if ext_budget and mv in ext_budget and cost > float(ext_budget[mv]) + _EPS:
                 out.append(f"budget.{mv} (cost {cost:.2f} > snapshot budget {float(ext_budget[mv]):.2f})")
             left = cooldown - (t - last_modality.get(m, -math.inf))
             if left > _EPS:
                 out.append(f"cooldown.{mv} ({left:.2f} s left)")
-            if float(ext_cool.get(mv, 0.0)) > 0.0:
+            if ext_cool and float(ext_cool.get(mv, 0.0)) > 0.0:
                 out.append(f"cooldown.{mv} (snapshot: {float(ext_cool[mv]):.2f} s left)")
         left = self.config.info.repeat_cooldown - (t - self.last_cue.get(cue, -math.inf))
         if left > _EPS:
             out.append(f"repeat ({left:.2f} s left)")
-        if float(ext_cool.get(cue_value, 0.0)) > 0.0:
+        if ext_cool and float(ext_cool.get(cue_value, 0.0)) > 0.0:
             out.append(f"cooldown.{cue_value} (snapshot)")
         if load is None:
             load = self.load()
@@ -211,6 +211,7 @@ class ThompsonInfoChooser:
             phase: LinearTS([c.value for c in spec.cues], config.info.features, config.lints, rng)
             for phase, spec in config.info.phases.items()
         }
+        self._names: dict[tuple[Cue, ...], tuple[str, ...]] = {}  # cue set -> the cues' values
 
     def choose(self, phase, features, snapshot, cues, feasible, score):
         m = self.models[phase]
@@ -236,7 +237,9 @@ class ThompsonInfoChooser:
                 counts[a] += 1.0
             p = counts / (M + 1)
             p_none = none / (M + 1)
-        names = [c.value for c in cues]
+        names = self._names.get(cues)
+        if names is None:
+            names = self._names[cues] = tuple(c.value for c in cues)
         diag = {"values": {c: round(v, 6) for c, v in zip(names, q.tolist())},
                 "scores": {c: round(v, 6) for c, v in zip(names, s.tolist())}}
         return a, p, float(p_none), diag
@@ -288,7 +291,7 @@ class InfoChannel:
         self.pending: list[_Pending] = []
         self.digest = config.digest()
         self._effort_n = 0.0
-        self._phase_cache: dict[str, tuple[InfoPhase, tuple[Cue, ...], list[CueSpec], _Score]] = {}
+        self._phase_cache: dict[str, tuple[InfoPhase, tuple[Cue, ...], list[CueSpec], _Score, tuple[str, ...]]] = {}
 
     # ----------------------------------------------------------------------------------------
     def reset(self, t: float, reason: str = "reset") -> list[BanditRecord]:
@@ -309,11 +312,13 @@ class InfoChannel:
             if p.t0 <= t <= p.t0 + self.config.info.reward.window + _EPS:
                 p.events.update(TaskEvent(e) for e in events)
 
-    def _track(self, fv: FeatureVector) -> None:
+    def _track(self, values: Mapping[str, float]) -> None:
+        """Fold the features ``values`` (name -> value) into the pending cues' best values."""
         for p in self.pending:
-            for k in p.best:
-                if k in fv.names:
-                    p.best[k] = min(p.best[k], fv[k])
+            best = p.best
+            for k in best:
+                if k in values:
+                    best[k] = min(best[k], values[k])
 
     def _score(self, p: _Pending, t: float) -> BanditRecord | None:
         rw = self.config.info.reward
@@ -367,16 +372,18 @@ class InfoChannel:
         self.pending = keep
         return [r for r in (self._score(p, t) for p in due) if r is not None]
 
-    def _phase_terms(self, phase: str, spec: InfoPhase) -> tuple[tuple[Cue, ...], list[CueSpec], _Score]:
-        """The phase's cues, their catalogue entries and the score (fixed by the config)."""
+    def _phase_terms(self, phase: str, spec: InfoPhase) -> tuple[tuple[Cue, ...], list[CueSpec], _Score, tuple[str, ...]]:
+        """The phase's cues, their catalogue entries, the score and the cues' values (fixed by
+        the config)."""
         hit = self._phase_cache.get(phase)
         if hit is None or hit[0] is not spec:
             cues = spec.cues
             specs = [self.catalogue[c] for c in cues]
             priority = np.array([spec.priority[c.value] for c in cues])
             cost = np.array([cs.total_cost for cs in specs])
-            hit = self._phase_cache[phase] = (spec, cues, specs, _Score(priority, self.config.info.cost_weight * cost))
-        return hit[1], hit[2], hit[3]
+            hit = self._phase_cache[phase] = (spec, cues, specs, _Score(priority, self.config.info.cost_weight * cost),
+                                              tuple(c.value for c in cues))
+        return hit[1], hit[2], hit[3], hit[4]
 
     def step(self, snapshot: TaskSnapshot, effort_n: float = 0.0, trial_done: bool = False,
              decide: bool = True, *, finite: bool = False) -> InfoStep:
@@ -388,9 +395,10 @@ class InfoChannel:
         spec = self.config.info.phases.get(phase)
         c_max = spec.c_max if spec is not None else 1.0
         fv = self.features.update(snapshot, self.ledger.fraction(), self.ledger.load(), c_max, finite=finite)
-        self._track(fv)
+        values = fv.as_dict()
+        self._track(values)
         records = self._close_due(t, force=trial_done)
-        diag: dict[str, Any] = {"features": fv.as_dict()}
+        diag: dict[str, Any] = {"features": values}
         if fv.clipped:
             diag["clipped"] = list(fv.clipped)
         if records:
@@ -399,18 +407,18 @@ class InfoChannel:
             if spec is None:
                 diag["inactive"] = f"phase {phase!r} has no informational cue set"
             return InfoStep(frozenset(a.cue for a in self.ledger.active), None, diag, tuple(records))
-        cues, specs, score = self._phase_terms(phase, spec)
+        cues, specs, score, cue_values = self._phase_terms(phase, spec)
         rejected = {}
         allowed = []
         reasons_of = self.ledger.reasons
         load = self.ledger.load()
-        for cs in specs:
+        for cs, value in zip(specs, cue_values):
             reasons = reasons_of(cs, t, spec, snapshot, load)
             allowed.append(not reasons)
             if reasons:
-                rejected[cs.cue.value] = reasons
+                rejected[value] = reasons
         rem = self.ledger._remaining
-        diag.update({"phase": phase, "considered": [c.value for c in cues], "rejected": rejected,
+        diag.update({"phase": phase, "considered": list(cue_values), "rejected": rejected,
                      "budgets": {"visual": round(rem[Modality.visual], 4), "audio": round(rem[Modality.audio], 4)}})
         if not any(allowed):
             diag["issued"] = None

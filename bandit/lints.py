@@ -378,7 +378,7 @@ class LinearTS:
         counts = argmax_counts(mean, scale, g.standard_normal((M, K)), m)  # arg-max of mean + scale z over m
         total = float(M)
         if chosen is not None:
-            counts[self.index(chosen)] += 1.0
+            counts[chosen if type(chosen) is int and 0 <= chosen < K else self.index(chosen)] += 1.0
             total += 1.0
         return counts / total
 

@@ -15,6 +15,7 @@ and closes the open episodes, and resets its filters; ``diagnostics["fallback"]`
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -73,7 +74,7 @@ class _ChannelRecommender:
 
     # ----------------------------------------------------------------------------------------
     def _fallback(self, snapshot: TaskSnapshot, reason: str) -> Nudge:
-        t = float(snapshot.t) if np.isfinite(snapshot.t) else 0.0
+        t = float(snapshot.t) if math.isfinite(snapshot.t) else 0.0
         if not self._fallen_back:
             self.dynamic.reset(t, "fallback")
             self.info.reset(t, "fallback")
@@ -121,7 +122,9 @@ class _ChannelRecommender:
         except FeatureError as exc:
             return self._fallback(snapshot, f"unusable snapshot: {exc}")
         assist = dyn.assist
-        if not _inside(assist, self.ranges):  # defence in depth: never leave the safe ranges
+        # defence in depth: never leave the safe ranges (parameters validated against these
+        # very ranges on construction are inside them)
+        if not (type(assist) is AssistParams and assist.ranges is self.ranges) and not _inside(assist, self.ranges):
             assist, _ = AssistParams.clamped({n: getattr(assist, n) for n in _FIELDS}, self.ranges)
         diag = {"dynamic": dict(dyn.diagnostics), "info": dict(info.diagnostics), "policy": self.source}
         return Nudge(assist=assist, cues=info.cues, start_time=float(snapshot.t),
@@ -132,7 +135,7 @@ class _ChannelRecommender:
         (once per snapshot time; an unusable one triggers the fallback). Observing never
         issues anything: new actions are chosen only in :meth:`decide`."""
         snap = outcome.snapshot
-        t = float(snap.t) if np.isfinite(snap.t) else None
+        t = float(snap.t) if math.isfinite(snap.t) else None
         if t is not None:
             self.info.observe_events(tuple(outcome.events), t)
         reason = self._unusable(snap)

@@ -129,7 +129,9 @@ class ParticipantTraits:
         return dataclasses.replace(self, mismatch=0.0) == ref
 
     def as_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        # the fields are scalars, None and a tuple of strings: dataclasses.asdict's recursive deep
+        # copy would return the same values, slower (it runs once per trial's start record)
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
 # --------------------------------------------------------------------------------------------

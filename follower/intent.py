@@ -216,7 +216,8 @@ def shannon_entropy(probabilities: np.ndarray) -> float:
 # first use against numpy on a probe vector, else the numpy core is used), sums replicate numpy's
 # pairwise summation (0 + pairwise(a), blocks of 8; up to 128 parts, more take the numpy path), max/argmax take the first
 # maximum. The two products whose result depends on the BLAS kernel (rel @ v_hat and
-# belief @ T) stay numpy calls. tests/follower/test_intent.py holds the kernel to the numpy core
+# belief @ T) stay numpy calls (ndarray.dot: the same BLAS routines as `@`).
+# tests/follower/test_intent.py holds the kernel to the numpy core
 # bit for bit.
 
 from teleonudge.models.jit import njit as _jit
@@ -462,7 +463,7 @@ class IntentFilter:
         n = x.size
         if pos.ndim != 2 or pos.shape[1] != n:  # odd shapes: the general path reshapes or names them
             return None
-        vv = float(v @ v)
+        vv = float(v.dot(v))  # ndarray.dot: the BLAS product of `@`, with less dispatch
         if not math.isfinite(vv):
             return None
         saved = self._order, self._ids, self._belief
@@ -473,13 +474,13 @@ class IntentFilter:
         if self._trans_key != (ids, self._order):  # rebuilt only when parts or order change
             self._trans = transition_matrix(ids, self.config, self._order)
             self._trans_key = (ids, self._order)
-        predicted = self._belief @ self._trans
+        predicted = self._belief.dot(self._trans)
         cfg = self.config
         rel = pos - x  # (K, n) towards each part
         speed = math.sqrt(vv)
         align = speed > 0.0 and cfg.alignment_concentration > 0.0
         if align:  # the terms of intent_log_likelihood, in its order
-            cos_raw = rel @ (v / speed)
+            cos_raw = rel.dot(v / speed)
             gain = cfg.alignment_concentration * (speed**2 / (speed**2 + self._speed_threshold2))
         else:
             cos_raw, gain = predicted, 0.0

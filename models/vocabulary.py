@@ -314,6 +314,9 @@ class CueCatalogue:
 
 
 
+_F64 = np.dtype(np.float64)
+
+
 def _empty() -> Mapping[str, Any]:
     return types.MappingProxyType({})
 
@@ -369,7 +372,8 @@ class TaskEvent(str, enum.Enum):
 
 
 def _array(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
-    a = np.array(value, dtype=float)
+    # a float64 array is copied as it is (what np.array(value, dtype=float) does, more directly)
+    a = value.copy() if type(value) is np.ndarray and value.dtype == _F64 else np.array(value, dtype=float)
     if a.shape != shape:
         raise ParameterError(f"TaskSnapshot.{name} must have shape {shape}, got {a.shape}")
     a.setflags(write=False)

@@ -172,6 +172,7 @@ class TaskCoordinator:
         self.workspace = workspace
         self.log = log
         self._cos_lost_tilt = math.cos(math.radians(self.config.lost_tilt_deg))
+        self._orientation: tuple[bytes, np.ndarray] | None = None  # snapshot(): last rotation -> quaternion
         self._at_place_since: dict[str, float] = {}  # part -> since when it is seen at its place, not held
 
     # -- task geometry -------------------------------------------------------------------------
@@ -417,19 +418,25 @@ class TaskCoordinator:
         if intent:
             total = sum(intent.values())
             intent = {k: v / total for k, v in intent.items()}
+        rotation = np.asarray(ee_pose, dtype=float)[:3, :3]
+        key = rotation.tobytes()
+        if self._orientation is None or self._orientation[0] != key:
+            # a pure function of the rotation, which rarely changes between snapshots (the
+            # model-level trials hold the tool top-down): computed when it does
+            self._orientation = (key, G.matrix_to_quat(rotation))
         return TaskSnapshot(
             t=t,
             task=self.kind,
             phase=phase,
             ee_position=ee_pose[:3, 3],
-            ee_orientation=G.matrix_to_quat(ee_pose[:3, :3]),
+            ee_orientation=self._orientation[1],
             ee_twist=ee_twist,
             handle_position=handle_position,
             handle_twist=handle_twist,
             handle_wrench=handle_wrench,
             handle_workspace_margin=float(min(max(handle_margin, 0.0), 1.0)) if math.isfinite(handle_margin) else handle_margin,
             contact_wrench=contact_wrench,
-            object_poses=dict(object_poses),
+            object_poses=object_poses,  # the snapshot copies (and freezes) every pose
             grasped=st.grasped,
             placed=st.placed,
             target=st.target,

@@ -53,3 +53,16 @@ def test_fixed_candidates_refuse_bad_positions_naming_the_part():
     with pytest.raises(ParameterError, match="ee_position.*NaN"):  # the tool point is still checked
         f.update(np.array([np.nan, 0.0, 0.0]), np.zeros(3), fixed)
     assert f.n_updates == 0
+
+
+def test_the_compiled_update_s_dot_products_are_the_matmul_products():
+    """The compiled update takes ndarray.dot where the numpy core writes `@` (the same BLAS
+    routines): bit-equal for the vector-vector, matrix-vector and vector-matrix products."""
+    rng = np.random.default_rng(8)
+    for _ in range(2000):
+        n, k = int(rng.integers(1, 10)), int(rng.integers(1, 40))
+        v = rng.standard_normal(n) * 10.0 ** float(rng.integers(-6, 3))
+        rel, belief, trans = rng.standard_normal((k, n)), rng.random(k), rng.random((k, k))
+        assert v.dot(v) == v @ v
+        assert rel.dot(v).tobytes() == (rel @ v).tobytes()
+        assert belief.dot(trans).tobytes() == (belief @ trans).tobytes()

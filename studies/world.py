@@ -116,14 +116,33 @@ class TaskWorld:
     def parts(self) -> tuple[str, ...]:
         return tuple(self.task.parts)
 
+    def _geometry(self, key: tuple, compute: Any) -> np.ndarray:
+        """``compute()`` once per world and key (the task's geometry is fixed; every trial's
+        phase changes and coordination ask for it again), returned as a fresh copy."""
+        memo = self.__dict__.get("_memo")
+        if memo is None:  # outside the fields: equality, repr and replace are unchanged
+            memo = {}
+            object.__setattr__(self, "_memo", memo)
+        hit = memo.get(key)
+        if hit is None:
+            hit = memo[key] = np.asarray(compute(), dtype=float)
+            hit.flags.writeable = False
+        return hit.copy()
+
     def pick_w(self, part: str) -> np.ndarray:
         """TCP position that grasps ``part`` at its nominal pose (as the plant's coordinator)."""
+        return self._geometry(("pick", part), lambda: self._pick_w(part))
+
+    def _pick_w(self, part: str) -> np.ndarray:
         if self.task_name == "training":
             c = self.task.cube(part)
             return np.array([c.position[0], c.position[1], c.edge / 2])
         return np.asarray(self.task.pick_position(part, self.task.nominal_layout()), dtype=float)
 
     def place_w(self, part: str) -> np.ndarray:
+        return self._geometry(("place", part), lambda: self._place_w(part))
+
+    def _place_w(self, part: str) -> np.ndarray:
         if self.task_name == "training":
             return np.asarray(self.task.place_positions()[part], dtype=float)
         return np.asarray(self.task.place_position(part), dtype=float)
@@ -147,11 +166,11 @@ class TaskWorld:
         t = self.task
         if where == "held":
             p = np.asarray(tcp, dtype=float) - [0.0, 0.0, t.grasp_height(part)]
-        elif where == "placed":
-            p = t.place_pose(part)[:3, 3]
-        else:
-            p = t.nominal_layout().pose(part)[:3, 3]
-        return np.concatenate([p, [1.0, 0.0, 0.0, 0.0]])
+            return np.concatenate([p, [1.0, 0.0, 0.0, 0.0]])
+        if where == "placed":
+            return self._geometry(("frame", part, where), lambda: np.concatenate([t.place_pose(part)[:3, 3], [1.0, 0.0, 0.0, 0.0]]))
+        return self._geometry(("frame", part, "pick"),
+                              lambda: np.concatenate([t.nominal_layout().pose(part)[:3, 3], [1.0, 0.0, 0.0, 0.0]]))
 
     def planner_inputs(self) -> dict[str, Any]:
         """Planner inputs (JSON-ready) for the trial start mark: parts, TCP pick/place in {W},
@@ -168,7 +187,8 @@ class TaskWorld:
 
     # -- insertion geometry -----------------------------------------------------------------
     def mouth_w(self, peg: str | None = None) -> np.ndarray:
-        return np.asarray(self.task.hole_axis_pose(peg or self.task.active_peg)[:3, 3], dtype=float)
+        peg = peg or self.task.active_peg
+        return self._geometry(("mouth", peg), lambda: self.task.hole_axis_pose(peg)[:3, 3])
 
 
 def task_world(task_name: str, config: ModelLevelConfig, peg: str = "") -> TaskWorld:

@@ -505,7 +505,7 @@ class _Batch:
                 if g is None:
                     g = self._grid[key_int[1][:32]] = tr.gains.grid_index(th_int)
                 self.G[i] = g
-                keys["int"] = key_int
+                keys["int"], keys["g"] = key_int, int(g)
             keys["phase"], keys["perceived"] = phase, perceived
         if not (keys.get("assist") is assist and keys.get("goal") is goal):
             vec = self._vector(assist)
@@ -541,18 +541,21 @@ class _Batch:
 
     def _refresh_cues(self, i: int) -> None:
         p = self.trials[i].participant
-        noticed = p.noticed | p._indicators_seen
-        self.ALIGN[i] = Cue.alignment_linear in noticed
-        self.DCUE[i] = Cue.distance in noticed
-        key = (int(self.G[i]), bool(self.ALIGN[i]))
-        if self._keys[i].get("regime") == key:
+        keys = self._keys[i]
+        align = Cue.alignment_linear in p.noticed or Cue.alignment_linear in p._indicators_seen
+        distance = Cue.distance in p.noticed or Cue.distance in p._indicators_seen
+        if keys.get("cues") != (align, distance):
+            self.ALIGN[i], self.DCUE[i] = align, distance
+            keys["cues"] = (align, distance)
+        key = (keys["g"], align)
+        if keys.get("regime") == key:
             return
         si = self.belief.seen_idx
         for band in range(len(DISTANCE_BANDS)):  # the regime's gains for each distance band
             k_gain, p_post, alpha, std = self.belief.regime(key[0], key[1], band)
             self.KB[i, band], self.PS[i, band] = k_gain, p_post[si, :]
             self.ALPHA[i, band], self.STD[i, band] = alpha, std
-        self._keys[i]["regime"] = key
+        keys["regime"] = key
 
     def _sync_out(self, i: int) -> None:
         tr = self.trials[i]

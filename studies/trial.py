@@ -407,15 +407,17 @@ class _ModelTrial:
     def tcp_w(self) -> np.ndarray:
         return self.world_def.tcp_world(self.tool_m)
 
-    def object_poses(self) -> dict[str, np.ndarray]:
+    def object_poses(self, tool_w: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Every part's pose (7,) in {W}; ``tool_w``: the tool point in {W} if the caller has it."""
         wd = self.world_def
+        tool = self.tool_w() if tool_w is None else tool_w
         if wd.task_name == "insertion":
-            peg = wd.task.active_peg
-            return {peg: np.concatenate([self.tool_w(), [1.0, 0.0, 0.0, 0.0]])}
+            return {wd.task.active_peg: np.concatenate([tool, [1.0, 0.0, 0.0, 0.0]])}
+        tcp = tool + [0.0, 0.0, wd.tool_offset]  # TaskWorld.tcp_world of the same point
         out = {}
         for p in wd.parts:
             where = "placed" if p in self.placed else ("held" if p == self.grasped else "pick")
-            out[p] = wd.part_frame_w(p, where, self.tcp_w())
+            out[p] = wd.part_frame_w(p, where, tcp)
         return out
 
     def _planner(self) -> Any:
@@ -556,7 +558,8 @@ class _ModelTrial:
     def _coordinate(self, t: float) -> None:
         placed_events = tuple(self._placed_events)
         self._placed_events.clear()
-        st = self.coordinator.update(t, self.tool_w(), self._velocity_w(), self.object_poses(),
+        tool = self.tool_w()
+        st = self.coordinator.update(t, tool, self._velocity_w(), self.object_poses(tool),
                                      self.grasped if self.world_def.task_name != "insertion" else self.world_def.task.active_peg,
                                      placed_events)
         dist = self.nudge.distribute(t, "engaged", self.job.spec.task)
@@ -597,14 +600,15 @@ class _ModelTrial:
         wrench = np.array([*f, -lever * f[1], lever * f[0], 0.0])
         ee = np.eye(4)
         ee[:3, :3] = np.diag([1.0, -1.0, -1.0])
-        ee[:3, 3] = self.tcp_w()
+        tool = self.tool_w()
+        ee[:3, 3] = tool + [0.0, 0.0, self.world_def.tool_offset]  # tcp_w()
         x_h = x[lay["handle_position"]]
         margin = 1.0 - float(np.linalg.norm(x_h)) / self.cfg.handle_radius
         return self.coordinator.snapshot(
             t, phase=self.participant.phase, ee_pose=ee, ee_twist=np.concatenate([x[lay["robot_velocity"]], np.zeros(3)]),
             handle_position=x_h, handle_twist=np.concatenate([x[lay["handle_velocity"]], np.zeros(3)]),
             handle_wrench=np.concatenate([self.participant.last_u, np.zeros(3)]), handle_margin=margin,
-            contact_wrench=wrench, object_poses=self.object_poses(), active=tuple(self.nudge.active), assist=self.assist,
+            contact_wrench=wrench, object_poses=self.object_poses(tool), active=tuple(self.nudge.active), assist=self.assist,
             global_state="engaged")
 
     def _decide(self, t: float, done: bool = False) -> None:

@@ -226,7 +226,7 @@ class DynamicFeatures(_Extractor):
         else:
             delta = tgt - ee
             dist = _norm(delta)
-            prog = 0.0 if dist < sc.min_distance else float(v @ delta) / (dist * sc.speed_scale)
+            prog = 0.0 if dist < sc.min_distance else float(v.dot(delta)) / (dist * sc.speed_scale)
         dist_n = 1.0 if not math.isfinite(dist) else min(1.0, dist / sc.saturation_distance)
         prog = min(max(prog, -1.0), 1.0)
         reach = 1.0 if not math.isfinite(dist) else min(1.0, room * sc.handle_radius * workspace_scale / max(dist, sc.min_distance))
@@ -260,7 +260,7 @@ def _quat_angle(q1: np.ndarray, q2: np.ndarray, field: str) -> float:
     n1, n2 = _norm(q1), _norm(q2)
     if n1 < 1e-9 or n2 < 1e-9:
         raise FeatureError(f"TaskSnapshot.{field} is not a unit quaternion (norm {min(n1, n2):.3g})")
-    c = abs(float(q1 @ q2)) / (n1 * n2)
+    c = abs(float(q1.dot(q2))) / (n1 * n2)
     return 2.0 * math.acos(min(1.0, c))
 
 

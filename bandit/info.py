@@ -349,13 +349,13 @@ class InfoChannel:
             terms["distraction"] = rw.distraction
         reward = min(max(sum(terms.values()), rw.clip[0]), rw.clip[1])
         self.chooser.learn(p.phase, p.index, p.x, reward)
-        cues = self.config.info.phases[p.phase].cues
+        cue_values = self._phase_terms(p.phase, self.config.info.phases[p.phase])[3]
         rec = BanditRecord(
             policy=self.chooser.name, channel="info", phase=p.phase, t=p.t0, t_end=t,
-            features=self.features.names, x=tuple(float(v) for v in p.x),
-            actions=tuple(q.value for q in cues), action=c.value, allowed=p.allowed,
+            features=self.features.names, x=tuple(p.x.tolist()),
+            actions=cue_values, action=c.value, allowed=p.allowed,
             propensity=max(float(p.propensities[p.index]), 1e-12),
-            propensities=tuple(float(v) for v in p.propensities), propensity_none=p.propensity_none,
+            propensities=tuple(p.propensities.tolist()), propensity_none=p.propensity_none,
             reward=float(reward), reward_terms=terms, config_digest=self.digest,
         )
         if self.record_sink is not None:

@@ -195,7 +195,11 @@ class NudgeManager:
         # function of the frozen parameters: done once per parameter set, not per distribution)
         if params is not self._clamp_in:
             self._clamp_in = params
-            self._clamp_out, self._clamp_names = AssistParams.clamped({k: getattr(params, k) for k in ASSIST_FIELDS}, self.ranges)
+            if type(params) is AssistParams and params.ranges is self.ranges:
+                self._clamp_out, self._clamp_names = params, ()  # validated against these ranges: inside
+            else:
+                self._clamp_out, self._clamp_names = AssistParams.clamped({k: getattr(params, k) for k in ASSIST_FIELDS},
+                                                                          self.ranges)
         params, clamped = self._clamp_out, self._clamp_names
         if clamped:  # pragma: no cover - _sanitise clamps already
             self.clamps += 1

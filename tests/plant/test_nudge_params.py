@@ -112,3 +112,18 @@ def test_sanitised_nudge_equals_the_clamped_one(assist, start, duration):
     assert out.duration == min(duration, NudgeConfig().max_duration)
     assert (out is nudge) == (assist.ranges is RANGES and type(start) is float and math.isfinite(start)
                               and duration <= NudgeConfig().max_duration)
+
+
+def test_distribution_holds_the_nudge_s_parameters_or_clamps_foreign_ones():
+    """In force: the live nudge's parameters (validated against the manager's ranges, so passed
+    on as they are); a base set validated against other, wider ranges is clamped into the
+    manager's."""
+    assist = AssistParams(guidance_scale=1.5, workspace_scale=2.0)
+    manager = NudgeManager(_Fixed(Nudge(assist=assist, start_time=2.0, duration=0.5, source="s")), NudgeConfig(), RANGES)
+    manager.decide(TaskSnapshot(t=2.0, task="insertion", phase="approach", ee_position=np.zeros(3)))
+    dist = manager.distribute(2.1, "engaged", "insertion")
+    assert _fields(dist.assist) == _fields(assist) and manager.clamps == 0
+    wide = AssistRanges(guidance_scale=(0.0, 10.0))
+    manager = NudgeManager(None, NudgeConfig(), RANGES, base=AssistParams(guidance_scale=5.0, ranges=wide))
+    dist = manager.distribute(0.0, "engaged", "insertion")
+    assert _fields(dist.assist) == _fields(AssistParams(guidance_scale=2.0)) and manager.clamps == 1

@@ -24,6 +24,7 @@ Progress goes to stderr as one line per finished unit (done/total, rate, ETA).
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import dataclasses
 import errno
 import io
@@ -263,14 +264,87 @@ def store(root: str | Path, job: Any, summary: dict[str, Any], logs: bytes | str
     res.parent.mkdir(parents=True, exist_ok=True)
     body = dict(summary)
     body["log_dir"] = str(final.relative_to(Path(root)))
-    text = json.dumps(body, sort_keys=True, indent=1) + "\n"  # json.dump's text, written at once
+    data = (json.dumps(body, sort_keys=True, indent=1) + "\n").encode()  # json.dump's text, written at once
     fd, tmp = tempfile.mkstemp(dir=res.parent, prefix=res.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, res)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+    except BaseException:
+        os.close(fd)
+        os.unlink(tmp)
+        raise
+    os.close(fd)
+    committer = _COMMITTER.get()
+    if committer is None:
+        _commit_result(tmp, res)
+    else:
+        committer.submit(tmp, res)
     return res
+
+
+def _commit_result(tmp: str, res: Path) -> None:
+    """fsync the written temporary result file (opened again: fsync syncs the file, whichever
+    descriptor names it; no descriptor changes hands between threads), then rename it onto its
+    name: a result file is complete whenever it exists, after an OS crash too."""
+    fd = os.open(tmp, os.O_WRONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, res)
+
+
+class _ResultCommitter:
+    """Commits result files (:func:`_commit_result`) on one background thread, in submission
+    order, while the driver goes on (with the in-process executor: simulates the next trials).
+    Why: the fsync is a wait for the disk, 0.3-1.1 ms per trial here on a shared disk (up to
+    12 % of a 64-trial group's wall time in one profile), not work; the thread waits in fsync
+    without the GIL. The guarantees are those of committing inline: a result file appears
+    (renamed) only after its trial's logs are in place and its bytes are synced; a run killed
+    before a commit leaves the trial pending (and a ``.tmp`` file, removed by the next run).
+    Errors surface at the next submission or at :meth:`close`, which waits for every commit."""
+
+    MAX_PENDING = 256  # uncommitted results at most (a burst of a large unit's results)
+
+    def __init__(self) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="teleonudge-results")
+        self._pending: list[Any] = []
+
+    def submit(self, tmp: str, res: Path) -> None:
+        """Commit ``tmp`` as ``res`` (after the earlier submissions); raises an earlier failure
+        instead (then ``tmp`` stays uncommitted: the trial stays pending)."""
+        self._collect(block=len(self._pending) >= self.MAX_PENDING)
+        self._pending.append(self._pool.submit(_commit_result, tmp, res))
+
+    def _collect(self, block: bool = False) -> None:
+        """Drop finished commits, raising the first failure; with ``block`` wait for the oldest."""
+        if block and self._pending:
+            wait([self._pending[0]])
+        keep = []
+        for f in self._pending:
+            if f.done():
+                f.result()
+            else:
+                keep.append(f)
+        self._pending = keep
+
+    def close(self, raise_errors: bool = True) -> None:
+        """Wait for every submitted commit; raise the first failure (``raise_errors``)."""
+        try:
+            wait(self._pending)
+            if raise_errors:
+                for f in self._pending:
+                    f.result()
+        finally:
+            self._pending = []
+            self._pool.shutdown(wait=True)
+
+
+#: The committer of the running :func:`_drive` (None: :func:`store` commits inline).
+_COMMITTER: contextvars.ContextVar[_ResultCommitter | None] = contextvars.ContextVar("_COMMITTER", default=None)
 
 
 def _copy_trial_dir(src: Path, dst: Path) -> None:
@@ -532,6 +606,7 @@ def _drive(executor: Any, root: str | Path, jobs: Sequence[Any], context: Any, e
         for d in (final, final.with_name(final.name + ".partial")):
             if d.exists():
                 shutil.rmtree(d)
+    _remove_uncommitted(root, todo)
     units = _units(todo, engine, batch_size)
     progress = Progress(len(todo), label, enabled=executor.progress and bool(todo))
 
@@ -543,12 +618,41 @@ def _drive(executor: Any, root: str | Path, jobs: Sequence[Any], context: Any, e
             _discard(results)  # what store() did not remove (it failed partway, or was interrupted)
 
     if units:
-        executor.map_units(units, context, on_result, progress)
+        committer = _ResultCommitter()
+        token = _COMMITTER.set(committer)
+        try:
+            executor.map_units(units, context, on_result, progress)
+        except BaseException:
+            committer.close(raise_errors=False)  # the results stored so far are committed
+            raise
+        else:
+            committer.close()
+        finally:
+            _COMMITTER.reset(token)
     out = {}
     for j in jobs:
         p = result_path(root, j)
         out[j.key] = json.loads(p.read_text())
     return out
+
+
+def _remove_uncommitted(root: Path, todo: Sequence[Any]) -> None:
+    """Remove the temporary result files (``<trial>.json*.tmp``) of the pending trials: left by a
+    run killed between writing a result and committing it."""
+    names: dict[Path, set[str]] = {}
+    for j in todo:
+        res = result_path(root, j)
+        names.setdefault(res.parent, set()).add(res.name)
+    for directory, wanted in names.items():
+        lengths = {len(w) for w in wanted}
+        try:
+            entries = list(os.scandir(directory))
+        except OSError:
+            continue
+        for e in entries:  # mkstemp's names: the result's name, random characters, ".tmp"
+            if e.name.endswith(".tmp") and any(e.name[:n] in wanted for n in lengths):
+                with contextlib.suppress(OSError):
+                    os.unlink(e.path)
 
 
 def make_executor(name: str, workers: int | None = None, address: str | None = None, progress: bool = True) -> Any:

@@ -22,8 +22,8 @@ FILES = {"arm.csv": b"t;q1\n0.0;1.5\n" * 3000, "head.csv": b"t\n", "recommender.
 
 
 def _job(i: int = 0) -> TrialJob:
-    spec = TrialSpec("M000", 1, "insertion", "base", 180.0, 1000 + i, peg="peg_medium", repetition=1)
-    return TrialJob(spec, model_matched("M000"), "none", "", arm="none")
+    spec = TrialSpec(f"M{i:03d}", 1, "insertion", "base", 180.0, 1000 + i, peg="peg_medium", repetition=1)
+    return TrialJob(spec, model_matched(f"M{i:03d}"), "none", "", arm="none")
 
 
 def _scratch_trial(base: Path, name: str = "t0") -> Path:
@@ -144,3 +144,70 @@ def test_other_rename_errors_are_not_taken_for_another_filesystem(tmp_path, monk
         executors.store(tmp_path / "study", _job(), SUMMARY, str(src))
     assert not executors.log_dir(tmp_path / "study", _job()).exists()
     assert executors.pending(tmp_path / "study", [_job()]) == [_job()]
+
+
+# --- result files committed in the background during a run -------------------------------------------------
+
+
+def _fake_batch(jobs, context):  # a batched unit's trials: a log file each, no simulation
+    for j in jobs:
+        Path(j.out).mkdir(parents=True)
+        (Path(j.out) / "arm.csv").write_text("t\n0\n")
+    return [{"trial_id": j.spec.trial_id, "simulated_time": 1.0} for j in jobs]
+
+
+@pytest.fixture
+def fake_engine(tmp_path, monkeypatch):
+    from teleonudge.studies import batch, cache
+
+    base = tmp_path / "shm"
+    base.mkdir()
+    monkeypatch.setattr(cache, "scratch_root", lambda: str(base))
+    monkeypatch.setattr(batch, "run_batch", _fake_batch)
+    return [_job(i) for i in range(6)]
+
+
+def test_a_run_commits_every_result_before_it_returns(tmp_path, fake_engine, monkeypatch):
+    monkeypatch.setattr(executors._ResultCommitter, "MAX_PENDING", 2)  # the driver waits for the oldest
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd)))
+    root = tmp_path / "study"
+    res = executors.LocalExecutor(workers=0, progress=False).run(root, fake_engine, None, engine="batched", batch_size=4)
+    assert sorted(res) == sorted(j.key for j in fake_engine) and executors.pending(root, fake_engine) == []
+    assert len(synced) == len(fake_engine)  # one fsync per result file, as inline
+    assert not list(root.rglob("*.tmp")) and executors._COMMITTER.get() is None
+
+
+def test_a_failed_commit_fails_the_run_and_leaves_that_trial_pending(tmp_path, fake_engine, monkeypatch):
+    real_fsync = os.fsync
+    calls = []
+
+    def fsync(fd):
+        calls.append(fd)
+        if len(calls) == 2:
+            raise OSError(errno.EIO, "I/O error")
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    root = tmp_path / "study"
+    with pytest.raises(OSError, match="I/O error"):
+        executors.LocalExecutor(workers=0, progress=False).run(root, fake_engine, None, engine="batched", batch_size=6)
+    left = executors.pending(root, fake_engine)
+    assert fake_engine[1] in left and fake_engine[0] not in left
+    assert list(root.rglob("*.tmp"))  # the uncommitted one (removed by the next run)
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    executors.LocalExecutor(workers=0, progress=False).run(root, fake_engine, None, engine="batched", batch_size=6)
+    assert executors.pending(root, fake_engine) == [] and not list(root.rglob("*.tmp"))
+
+
+def test_stale_temporary_results_of_pending_trials_are_removed(tmp_path):
+    root = tmp_path / "study"
+    done, todo = _job(0), _job(1)
+    for j in (done, todo):
+        res = executors.result_path(root, j)
+        res.parent.mkdir(parents=True, exist_ok=True)
+        (res.parent / (res.name + "ab12_xyz.tmp")).write_text("{")
+    executors._remove_uncommitted(root, [todo])
+    names = sorted(p.name for p in executors.result_path(root, done).parent.iterdir())
+    assert names == [executors.result_path(root, done).name + "ab12_xyz.tmp"]

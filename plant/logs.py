@@ -28,7 +28,9 @@ clock injected), and on close. A killed process loses only the rows since the la
 file may end in a partial line; the readers here drop an unterminated last line (a line is
 complete iff it ends in ``\\n``), which plain ``pandas.read_csv`` would instead pad with NaN.
 ``os.fsync`` (surviving OS crashes, not only process death) is separate and rate-limited by
-``fsync_interval`` (see ``configs/plant/logs.toml`` for its measured cost).
+``fsync_interval`` (see ``configs/plant/logs.toml`` for its measured cost); on close it runs
+unless ``fsync_on_close`` is off (for logs that can be produced again, such as a simulated
+trial's, which a resumed study re-runs from its seed).
 
 Writers are clock-free (time comes with each row); they refuse to overwrite an existing file
 unless asked to.
@@ -96,6 +98,7 @@ class LogConfig:
     flush_interval: float = 0.5  # [s] longest span of buffered rows before write(2)
     fsync_interval: float = 0.0  # [s] 0 = fsync only on close
     float_digits: int = 12  # significant digits of sensor floats; 17 = exact round trip
+    fsync_on_close: bool = True  # False: close flushes to the OS only (for logs that can be made again)
 
     def __post_init__(self) -> None:
         if isinstance(self.float_digits, bool) or not isinstance(self.float_digits, int) or not 6 <= self.float_digits <= 17:
@@ -108,6 +111,8 @@ class LogConfig:
                 "last second of data (thesis 5.4 requirement)"
             )
         require_nonnegative("fsync_interval", self.fsync_interval)
+        if not isinstance(self.fsync_on_close, bool):
+            raise ParameterError(f"fsync_on_close = {self.fsync_on_close!r} must be true or false")
 
     @classmethod
     def from_config(cls, source: str | Path | None = None) -> LogConfig:
@@ -391,8 +396,9 @@ class _LineWriter:
             return
         try:
             self.flush(self._last_t)
-            os.fsync(self._fd)
-            self.fsyncs += 1
+            if self._config.fsync_on_close:
+                os.fsync(self._fd)
+                self.fsyncs += 1
         finally:
             os.close(self._fd)
             self._fd = None
@@ -578,7 +584,7 @@ class SensorLogWriter:
         self._out.flush(self._out._last_t)
 
     def close(self) -> None:
-        """Flush, fsync and close (idempotent)."""
+        """Flush, fsync (unless the config's ``fsync_on_close`` is off) and close (idempotent)."""
         self._out.close()
 
     def __enter__(self) -> SensorLogWriter:
@@ -938,7 +944,7 @@ class RecommenderLogWriter:
         self._out.flush(self._out._last_t)
 
     def close(self) -> None:
-        """Flush, fsync and close (idempotent)."""
+        """Flush, fsync (unless the config's ``fsync_on_close`` is off) and close (idempotent)."""
         self._out.close()
 
     def __enter__(self) -> RecommenderLogWriter:

@@ -109,6 +109,7 @@ def _unpack(data: bytes, directory: Path) -> None:
 
 
 _SCRATCH_PREFIX = "teleonudge-trial-"
+_STUDY_SCRATCH = ".scratch"  # a study's own scratch directory (hidden: the log readers skip it)
 _SCRATCH_NAME = re.compile(r"^teleonudge-trial-(\d+)-(\d+)-[A-Za-z0-9_]+$")
 _LEGACY_NAME = re.compile(r"^teleonudge-trial-[A-Za-z0-9_]{8}$")  # before owners were named: no pid
 
@@ -184,14 +185,16 @@ def _discard(results: Iterable[tuple[Any, bytes | str]]) -> None:
 
 
 def run_unit(unit: WorkUnit, context: Any, packed: bool = True,
-             owner: int | None = None) -> list[tuple[dict[str, Any], bytes | str]]:
+             owner: int | None = None, scratch_base: str | None = None) -> list[tuple[dict[str, Any], bytes | str]]:
     """Worker side: run every trial of ``unit`` in a scratch directory; return (summary, logs)
     per trial, in order: the logs packed as bytes (for a worker on another machine), or with
     ``packed = False`` the path of the trial's scratch directory, left for the driver on the same
     machine to move (rename, or copy across filesystems) into the study (:func:`store`) — no
     compression on either side. ``owner``:
     the pid of the process that removes the directory (default this one; with ``packed = False``
-    the driver's), recorded in its name for :func:`sweep_scratch`."""
+    the driver's), recorded in its name for :func:`sweep_scratch`. ``scratch_base``: where the
+    scratch directory goes (default :func:`_scratch_base`; the local executor passes its study's
+    ``.scratch``, on the study's filesystem, so that storing a trial is a rename)."""
     from .trial import run_model_trial
 
     out: list[tuple[dict[str, Any], bytes | str]] = []
@@ -202,7 +205,7 @@ def run_unit(unit: WorkUnit, context: Any, packed: bool = True,
             prepare_trial(job, context)
         return out
     own = os.getpid() if (packed or owner is None) else int(owner)
-    scratch = tempfile.mkdtemp(prefix=f"{_SCRATCH_PREFIX}{own}-{os.getpid()}-", dir=_scratch_base())
+    scratch = tempfile.mkdtemp(prefix=f"{_SCRATCH_PREFIX}{own}-{os.getpid()}-", dir=scratch_base or _scratch_base())
     try:
         dirs = [Path(scratch) / f"t{i}" for i in range(unit.size)]
         jobs = [dataclasses.replace(j, out=str(d)) for j, d in zip(unit.jobs, dirs)]
@@ -480,11 +483,11 @@ def one_numeric_thread():
             put(n)
 
 
-def _unit_worker(unit: WorkUnit, context: Any, packed: bool = True,
-                 owner: int | None = None) -> list[tuple[dict[str, Any], bytes | str]]:
+def _unit_worker(unit: WorkUnit, context: Any, packed: bool = True, owner: int | None = None,
+                 scratch_base: str | None = None) -> list[tuple[dict[str, Any], bytes | str]]:
     """The function a pool or Ray worker process runs (not used in this process)."""
     _pin_numeric_threads()
-    return run_unit(unit, context, packed, owner)
+    return run_unit(unit, context, packed, owner, scratch_base)
 
 
 class LocalExecutor:
@@ -501,11 +504,13 @@ class LocalExecutor:
         self.progress = progress
 
     def map_units(self, units: Sequence[WorkUnit], context: Any, on_result: Callable[[WorkUnit, list], None],
-                  progress: Progress) -> None:
+                  progress: Progress, scratch_base: str | None = None) -> None:
+        """Run ``units``, handing each one's results to ``on_result``; the trials' scratch
+        directories go under ``scratch_base`` (default :func:`_scratch_base`)."""
         if self.workers == 0:
             with one_numeric_thread():  # this process is the one worker: one core, as a pool worker
                 for u in units:
-                    on_result(u, run_unit(u, context, packed=False))
+                    on_result(u, run_unit(u, context, packed=False, scratch_base=scratch_base))
                     progress.update(u.size)
             return
         import multiprocessing as mp
@@ -516,7 +521,7 @@ class LocalExecutor:
             with ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx) as pool:
                 # the workers share this machine's scratch directory: logs are handed over as paths,
                 # in directories this process owns (and removes, see _drive and the finally below)
-                futures = {pool.submit(_unit_worker, u, context, False, os.getpid()): u for u in units}
+                futures = {pool.submit(_unit_worker, u, context, False, os.getpid(), scratch_base): u for u in units}
                 try:
                     while futures:
                         finished, _ = wait(futures, return_when=FIRST_COMPLETED)
@@ -568,7 +573,9 @@ class RayExecutor:
         return ray
 
     def map_units(self, units: Sequence[WorkUnit], context: Any, on_result: Callable[[WorkUnit, list], None],
-                  progress: Progress) -> None:
+                  progress: Progress, scratch_base: str | None = None) -> None:
+        """Run ``units`` as Ray tasks; their logs come back packed (a worker may be on another
+        machine), so ``scratch_base`` is not used: each worker uses its own machine's."""
         ray = self._init()
         remote = ray.remote(num_cpus=1)(_unit_worker)
         ctx_ref = ray.put(context)
@@ -599,7 +606,12 @@ def _drive(executor: Any, root: str | Path, jobs: Sequence[Any], context: Any, e
     keys = [j.key for j in jobs]
     if len(set(keys)) != len(keys):
         raise ParameterError("study jobs must have distinct (arm, trial id) keys")
-    sweep_scratch()  # scratch directories of earlier runs that were killed
+    # running trials write into the study's .scratch (the study's filesystem: a finished trial's
+    # logs are renamed into place, not copied); a killed run's directories there and in the
+    # machine's scratch are removed first
+    scratch = root / _STUDY_SCRATCH
+    sweep_scratch()
+    sweep_scratch(scratch)
     todo = pending(root, jobs)
     for j in todo:  # partial logs of an interrupted run
         final = log_dir(root, j)
@@ -618,10 +630,11 @@ def _drive(executor: Any, root: str | Path, jobs: Sequence[Any], context: Any, e
             _discard(results)  # what store() did not remove (it failed partway, or was interrupted)
 
     if units:
+        scratch.mkdir(parents=True, exist_ok=True)
         committer = _ResultCommitter()
         token = _COMMITTER.set(committer)
         try:
-            executor.map_units(units, context, on_result, progress)
+            executor.map_units(units, context, on_result, progress, scratch_base=str(scratch))
         except BaseException:
             committer.close(raise_errors=False)  # the results stored so far are committed
             raise
@@ -629,6 +642,8 @@ def _drive(executor: Any, root: str | Path, jobs: Sequence[Any], context: Any, e
             committer.close()
         finally:
             _COMMITTER.reset(token)
+            with contextlib.suppress(OSError):
+                scratch.rmdir()  # empty once every trial is stored (a failed run's are swept next time)
     out = {}
     for j in jobs:
         p = result_path(root, j)

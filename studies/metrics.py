@@ -325,11 +325,19 @@ def trial_metrics(directory: str | Path, config: MetricsConfig | None = None,
 
 def find_trial_dirs(root: str | Path) -> list[Path]:
     """Every directory below ``root`` (or ``root`` itself) holding a ``recommender.jsonl``
-    and an ``arm.csv``, sorted."""
+    and an ``arm.csv``, sorted — except those under a hidden directory (a study's ``.scratch``,
+    where running trials write) or named ``*.partial`` (a trial's logs not yet fully in the
+    study): both are left only by a run that was stopped, whose trials are re-run on resume."""
     root = Path(root)
     if not root.exists():
         raise FileNotFoundError(f"log directory not found: {str(root)!r}")
-    dirs = {p.parent for p in root.rglob("recommender.jsonl") if (p.parent / "arm.csv").is_file()}
+    dirs = set()
+    for p in root.rglob("recommender.jsonl"):
+        parts = p.parent.relative_to(root).parts
+        if any(q.startswith(".") or q.endswith(".partial") for q in parts):
+            continue
+        if (p.parent / "arm.csv").is_file():
+            dirs.add(p.parent)
     return sorted(dirs)
 
 

@@ -274,6 +274,17 @@ def _fixed_parameters(mode: FeedbackMode, traits: ParticipantTraits) -> AssistPa
     return base
 
 
+@functools.cache
+def _simulated_log_config():
+    """The plant's log config without the fsync on close: a simulated trial's logs can be made
+    again from its seed (a study re-runs a trial that did not finish), and four fsyncs of a
+    trial's files cost milliseconds on a disk. Flushing is the plant's (complete lines, at most
+    ``flush_interval`` of log time lost if the process dies)."""
+    from teleonudge.plant.logs import LogConfig
+
+    return dataclasses.replace(LogConfig.from_config(), fsync_on_close=False)
+
+
 def _intent_config():
     from teleonudge.follower.intent import IntentConfig
 
@@ -358,7 +369,7 @@ class _ModelTrial:
         self.gate = ModeGate(self.mode, inner, self.fixed, modes.helper, self.catalogue, period)
         out = Path(job.out)
         out.mkdir(parents=True, exist_ok=True)
-        self.logs = TrialLogs(out)
+        self.logs = TrialLogs(out, _simulated_log_config())
         self.nudge = NudgeManager(self.gate, self.nudge_config, base=self.fixed, log=self.logs.recommender)
         self.coordinator = TaskCoordinator(self.world_def.task, cache.config(CoordinatorConfig.from_config, rt),
                                            cache.config(_intent_config))

@@ -278,6 +278,27 @@ def test_flush_by_log_time_and_by_wall_clock(tmp_path):
     w.close()
 
 
+def test_fsync_on_close_is_the_default_and_can_be_turned_off(tmp_path, monkeypatch):
+    """Closing fsyncs every file (a closed log survives an OS crash) unless the config says not
+    to — the studies' simulated trials, whose logs can be made again — and the flag is a bool."""
+    calls = []
+    real = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (calls.append(fd), real(fd)))
+    row = np.zeros(HEAD_SCHEMA.width)
+    with TrialLogs(tmp_path / "kept") as logs:
+        logs.head.write_values(0.0, row)
+    assert len(calls) == 4  # arm, head, haptic, recommender
+    calls.clear()
+    quiet = build(LogConfig, {"fsync_on_close": False}, "t")
+    with TrialLogs(tmp_path / "quiet", quiet) as logs:
+        logs.head.write_values(0.0, row)
+        logs.recommender.note(0.0, "x")
+    assert calls == []
+    assert (tmp_path / "quiet" / "head.csv").read_bytes().count(b"\n") == 2  # flushed all the same
+    with pytest.raises(ParameterError, match="fsync_on_close"):
+        LogConfig(fsync_on_close="no")
+
+
 def test_torn_last_line_is_dropped_by_the_readers(tmp_path):
     sensor = tmp_path / "arm.csv"
     with SensorLogWriter(sensor, ARM_SCHEMA) as w:

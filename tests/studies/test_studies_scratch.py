@@ -68,7 +68,46 @@ def test_a_failing_store_leaves_no_scratch_directories(tmp_path, shm, monkeypatc
     with pytest.raises(OSError, match="disk full"):
         LocalExecutor(workers=0, progress=False).run(tmp_path / "study", jobs, None, engine="batched", batch_size=3)
     assert len(calls) == 2 and _scratch(shm) == []
+    own = tmp_path / "study" / ".scratch"  # where this run's trials were written
+    assert not own.exists() or _scratch(own) == []
     assert len(executors.pending(tmp_path / "study", jobs)) == 2  # the stored trial stays done
+
+
+def test_trials_are_written_in_the_studys_scratch_and_renamed_into_place(tmp_path, shm, monkeypatch):
+    """Local runs write under the study's hidden .scratch (one filesystem with the study, so a
+    finished trial is renamed, not copied); a killed run's directories there are swept by the next
+    run, and the log readers never take them (nor a *.partial directory) for trials."""
+    from teleonudge.studies import batch
+    from teleonudge.studies.metrics import find_trial_dirs
+
+    seen = []
+
+    def fake_batch(jobs, context):
+        for j in jobs:
+            seen.append(Path(j.out))
+            Path(j.out).mkdir(parents=True)
+            for name in ("arm.csv", "recommender.jsonl"):
+                (Path(j.out) / name).write_text("t\n0\n")
+        return [{"trial_id": j.spec.trial_id, "simulated_time": 1.0} for j in jobs]
+
+    monkeypatch.setattr(batch, "run_batch", fake_batch)
+    root = tmp_path / "study"
+    dead = _dead_pid()
+    stale = root / ".scratch" / f"teleonudge-trial-{dead}-{dead}-stale0" / "t0"
+    stale.mkdir(parents=True)
+    for name in ("arm.csv", "recommender.jsonl"):
+        (stale / name).write_text("t\n0\n")
+    partial = root / "logs" / "none" / "X" / "X-01.partial"
+    partial.mkdir(parents=True)
+    for name in ("arm.csv", "recommender.jsonl"):
+        (partial / name).write_text("t\n0\n")
+    assert find_trial_dirs(root) == []  # neither a scratch nor a partial directory is a trial
+    jobs = [TrialJob(TrialSpec(f"P{i}", 1, "insertion", "base", 180.0, 10 + i, peg="peg_medium"), model_matched(f"P{i}"),
+                     "none", "") for i in range(2)]
+    LocalExecutor(workers=0, progress=False).run(root, jobs, None, engine="batched", batch_size=2)
+    assert all(root / ".scratch" in p.parents for p in seen) and _scratch(shm) == []
+    assert not (root / ".scratch").exists()  # the stale directory swept, this run's renamed away
+    assert [d.name for d in find_trial_dirs(root)] == sorted(executors.log_dir(root, j).name for j in jobs)
 
 
 def test_the_sweep_removes_dead_runs_directories_and_keeps_live_ones(tmp_path):
@@ -144,3 +183,14 @@ def test_results_of_pool_units_never_stored_are_removed(tmp_path, shm, monkeypat
     with pytest.raises(KeyboardInterrupt):
         LocalExecutor(workers=3, progress=False).run(tmp_path / "study", jobs, None, engine="exact")
     assert _scratch(shm) == []
+
+
+def test_simulated_trials_close_their_logs_without_fsync():
+    """A simulated trial's logs are the plant's format and flush policy without the fsync on
+    close (they can be made again from the seed; four fsyncs cost milliseconds on a disk)."""
+    import dataclasses
+
+    from teleonudge.plant.logs import LogConfig
+    from teleonudge.studies.trial import _simulated_log_config
+
+    assert _simulated_log_config() == dataclasses.replace(LogConfig.from_config(), fsync_on_close=False)

@@ -58,6 +58,7 @@ _MODELS: dict[str, TeleopModel] = {}
 _OBS: dict[tuple[str, str], ObservationModel] = {}
 _GAINS: dict[str, GainSet] = {}
 _GRID_KEYS: dict[tuple, str] = {}
+_GRID_VALUES: dict[int, tuple[Sequence[AssistParams], tuple[bytes, ...]]] = {}  # id -> (grid, its values)
 
 
 _FINGERPRINTS: dict[TeleopParams, str] = {}
@@ -109,10 +110,15 @@ def gains_for(params: TeleopParams, task: str, grid: Sequence[AssistParams]) -> 
     """The follower gains of ``task`` for the internal model ``params`` on ``grid`` (memory,
     then disk cache, else derived and stored)."""
     phases = task_phases(task)
-    key = _GRID_KEYS.get((params, task, tuple(a.as_vector().tobytes() for a in grid)))
+    held = _GRID_VALUES.get(id(grid))  # a tuple grid's values once per object (trials pass the same one)
+    if held is None or held[0] is not grid:
+        held = (grid, tuple(a.as_vector().tobytes() for a in grid))
+        if isinstance(grid, tuple):  # immutable (of frozen records): safe to remember
+            _GRID_VALUES[id(grid)] = held
+    memo = (params, task, held[1])
+    key = _GRID_KEYS.get(memo)
     if key is None:
-        key = _grid_key(params, phases, grid)
-        _GRID_KEYS[(params, task, tuple(a.as_vector().tobytes() for a in grid))] = key
+        key = _GRID_KEYS[memo] = _grid_key(params, phases, grid)
     if key in _GAINS:
         return _GAINS[key]
     path = cache_dir() / f"gains-{task}-{key}.npz"

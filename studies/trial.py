@@ -274,6 +274,20 @@ def _fixed_parameters(mode: FeedbackMode, traits: ParticipantTraits) -> AssistPa
     return base
 
 
+_TRIAL_PARAMS: dict[tuple[int, int, int], tuple[Any, Any, Any, Any]] = {}
+
+
+def _trial_params(mode: FeedbackMode, world: TaskWorld, rendering: Any) -> Any:
+    """:func:`mode_teleop_params` of a mode in a task world, once per process (both are memoised
+    frozen records; the memo holds them, so their ids are not reused): the same TeleopParams
+    instance for every trial of a condition, whose fingerprint it then computes once."""
+    key = (id(mode), id(world), id(rendering))
+    hit = _TRIAL_PARAMS.get(key)
+    if hit is None or hit[0] is not mode or hit[1] is not world or hit[2] is not rendering:
+        hit = _TRIAL_PARAMS[key] = (mode, world, rendering, mode_teleop_params(mode, world.params, rendering))
+    return hit[3]
+
+
 @functools.cache
 def _simulated_log_config():
     """The plant's log config without the fsync on close: a simulated trial's logs can be made
@@ -333,7 +347,7 @@ class _ModelTrial:
         modes = cache.config(load_modes, context.modes_source or None)
         self.mode = modes[spec.mode]
         self.world_def = task_world(spec.task, cfg, spec.peg)
-        params = mode_teleop_params(self.mode, self.world_def.params, modes.rendering)
+        params = _trial_params(self.mode, self.world_def, modes.rendering)
         self.model = cache.teleop_model(params)
         self.dt = params.dt
         obs_nominal = cache.config(ObservationParams.from_config, cfg.teleop)

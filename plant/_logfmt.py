@@ -55,6 +55,18 @@ conversions overlap in the CPU instead of each waiting for the previous field's 
 time). The tests compare
 millions of values and times with Python (tests/plant/test_logfmt.py); :func:`self_check`
 does so on edge cases.
+
+Constant columns. Many columns of a block often hold one value in every row (the model-level
+logs: NaN joints, engaged states, a held quaternion, zeros — 48 of the arm log's 58 columns).
+In a block of at least ``_SHARE_MIN_ROWS`` rows the columns whose values are the same bit
+pattern in every row (NaN payloads and the sign of zero included) are found first; the first
+row the compiled path accepts is written in full (the template), and the rows after it
+convert and write only the other columns, copying the template's bytes of the constant fields
+between them (each run of adjacent constant fields a word at a time). A field's text depends
+only on its bits, its column's kind (integer or not) and the precision, so the copy is the
+text the full path writes; a constant value the compiled path cannot vouch for leaves every
+row to Python, as before (no row becomes a template). A real 140-row arm block: ~750 -> ~420
+ns per row (benchmarks/logfmt.py has a block of this kind).
 """
 
 from __future__ import annotations
@@ -81,6 +93,8 @@ MAX_PRECISION = 15
 _TIE_GUARD = 1e-12
 _EX_LO, _EX_HI = 1023 - 660, 1023 + 660  # biased exponents of the compiled magnitudes: 2**-660 .. 2**661
 _NUMBER, _ZERO, _INF, _NAN, _PYTHON = 0, 1, 2, 3, 4  # what a field's decimal form is
+#: blocks of at least this many rows copy their constant columns' text (module docstring)
+_SHARE_MIN_ROWS = 3
 
 
 def _pow10_table() -> tuple[np.ndarray, np.ndarray]:
@@ -100,6 +114,7 @@ _P2_MIN = -128
 _P2 = 2.0 ** np.arange(_P2_MIN, 1, dtype=float)  # 2**j, j = -128 .. 0 (exact)
 _PAIRS = np.frombuffer("".join("%02d" % i for i in range(100)).encode("ascii"), dtype=np.uint8).copy()  # "00".."99"
 _U = np.uint64
+_U8 = np.uint8
 _ASCII0 = _U(0x3030303030303030)  # b"00000000"
 _E4, _E8, _E16 = _U(10**4), _U(10**8), _U(10**16)
 
@@ -122,6 +137,27 @@ if _numba is not None:  # pragma: no cover - compiled
         return sig, codegen
 
     @_intrinsic
+    def _store1(typingctx, addr, byte):  # type: ignore[no-untyped-def]
+        """Store the byte ``byte`` at byte address ``addr``."""
+        sig = _types.void(_types.uintp, _types.uint8)
+
+        def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+            builder.store(args[1], builder.inttoptr(args[0], _ir.IntType(8).as_pointer()))
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    @_intrinsic
+    def _load1(typingctx, addr):  # type: ignore[no-untyped-def]
+        """The byte at byte address ``addr``."""
+        sig = _types.uint8(_types.uintp)
+
+        def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+            return builder.load(builder.inttoptr(args[0], _ir.IntType(8).as_pointer()))
+
+        return sig, codegen
+
+    @_intrinsic
     def _clz(typingctx, word):  # type: ignore[no-untyped-def]
         """Leading zero bits of a 64-bit word (64 for 0)."""
         sig = _types.uint64(_types.uint64)
@@ -135,6 +171,12 @@ else:  # pragma: no cover - without numba format_rows formats with Python and ne
         raise RuntimeError("the compiled row formatter needs numba")
 
     def _clz(word):  # type: ignore[no-untyped-def]
+        raise RuntimeError("the compiled row formatter needs numba")
+
+    def _store1(addr, byte):  # type: ignore[no-untyped-def]
+        raise RuntimeError("the compiled row formatter needs numba")
+
+    def _load1(addr):  # type: ignore[no-untyped-def]
         raise RuntimeError("the compiled row formatter needs numba")
 
 
@@ -316,11 +358,72 @@ def _int_decimal(x):  # pragma: no cover - compiled
     return _NUMBER, np.int64(x < 0.0), n, nd, nd - 1
 
 
+@_inline
+def _put_field(base, pos, kind, neg, n, width, X, fixed_below, dot0):  # pragma: no cover - compiled
+    """The text of one field (kind not _PYTHON) from its decimal form (``_g_decimal``,
+    ``_int_decimal``, ``_repr_decimal``) at byte ``pos`` of the buffer at address ``base``
+    (up to 24 bytes after it are overwritten); returns the position after it. Fixed notation
+    for ``-4 <= X < fixed_below``, ``dot0``: an integral value gets ``.0`` (repr)."""
+    _store1(base + _U(pos), _U8(45))  # '-', kept for a negative value only
+    pos += neg
+    if kind != _NUMBER:
+        if kind == _ZERO:  # 0 or 0.0
+            _store8(base + _U(pos), _U(0x302E30))  # "0.0"
+            return pos + (3 if dot0 else 1)
+        if kind == _INF:
+            _store8(base + _U(pos), _U(0x666E69))  # "inf"
+        else:
+            _store8(base + _U(pos), _U(0x6E616E))  # "nan"
+        return pos + 3
+    # the width digits of n, nd of them significant, placed for the layout
+    if X < 0 and X >= -4:  # 0.000ddd
+        _store8(base + _U(pos), _U(0x303030303030_2E30))  # "0.000000"
+        start = pos + 1 - X
+        tz, first = _put_digits(base + _U(start), n, width)
+        return start + width - tz
+    tz, first = _put_digits(base + _U(pos + 1), n, width)  # one place right: the integer
+    nd = width - tz
+    if X >= 0 and X < fixed_below:  # digits move left of the point: ddd.ddd, ddd or ddd.0
+        if X <= 5:  # the first 8 bytes at once: digits 0..X, '.', digits X+1..6
+            sh = _U(8 * (X + 1))
+            keep = (_U(1) << sh) - _U(1)
+            _store8(base + _U(pos), (first & keep) | (_U(46) << sh) | ((first << _U(8)) & ~((keep << _U(8)) | _U(255))))
+        else:
+            for j in range(X + 1):
+                _store1(base + _U(pos + j), _load1(base + _U(pos + 1 + j)))
+            _store1(base + _U(pos + X + 1), _U8(46))
+        if nd > X + 1:
+            return pos + 1 + nd
+        if dot0:
+            _store1(base + _U(pos + X + 2), _U8(48))
+            return pos + X + 3
+        return pos + X + 1
+    _store1(base + _U(pos), _U8(first & _U(255)))  # d.ddde+XX
+    _store1(base + _U(pos + 1), _U8(46))
+    pos += 1 + nd if nd > 1 else 1
+    _store1(base + _U(pos), _U8(101))
+    _store1(base + _U(pos + 1), _U8(43))
+    if X < 0:
+        _store1(base + _U(pos + 1), _U8(45))
+        X = -X
+    pos += 2
+    if X >= 100:
+        _store1(base + _U(pos), _U8(48 + X // 100))
+        X = X % 100
+        pos += 1
+    _store1(base + _U(pos), _PAIRS[2 * X])
+    _store1(base + _U(pos + 1), _PAIRS[2 * X + 1])
+    return pos + 2
+
+
 @njit(error_model="numpy")
-def _format_block(t, values, is_int, prec, buf, row_ok):  # pragma: no cover - compiled
+def _format_block(t, values, is_int, prec, buf, row_ok, share_min_rows):  # pragma: no cover - compiled
     """Rows ``t;v1;...;vn\\n`` into buf (which has 32 bytes of slack after the longest text);
-    returns (byte count, rows left out). A row with a field the compiled path cannot vouch for
-    is left out and flagged False in row_ok."""
+    returns (byte count, rows left out, rows written with the constant columns copied). A row
+    with a field the compiled path cannot vouch for is left out and flagged False in row_ok. In
+    a block of at least ``share_min_rows`` rows, the columns whose values are the same bit for
+    bit in every row are formatted in the first row the compiled path accepts (the template)
+    and their bytes copied into the rows after it."""
     pos = 0
     base = buf.ctypes.data
     tb = t.view(np.uint64)
@@ -328,116 +431,146 @@ def _format_block(t, values, is_int, prec, buf, row_ok):  # pragma: no cover - c
     top = 10.0**prec
     bottom = 10.0 ** (prec - 1)
     bad = 0
+    copied = 0
+    n = values.shape[0]
     m = values.shape[1]
-    kinds = np.empty(m, np.int64)  # a row's decimal forms first (independent of one another),
-    negs = np.empty(m, np.int64)  # then its text (each field's place depends on the last's length)
-    ns = np.empty(m, np.uint64)
-    widths = np.empty(m, np.int64)
-    exps = np.empty(m, np.int64)
-    for r in range(values.shape[0]):
+    # one allocation for the per-column scratch (each np.empty costs ~60 ns: a block of 20 rows
+    # formats in ~15 us)
+    scratch = np.empty(11 * m + 3, np.int64)
+    kinds = scratch[:m]  # a row's decimal forms first (independent of one another),
+    negs = scratch[m:2 * m]  # then its text (each field's place depends on the last's length)
+    ns = scratch[2 * m:3 * m].view(np.uint64)
+    widths = scratch[3 * m:4 * m]
+    exps = scratch[4 * m:5 * m]
+    fixed_below = scratch[5 * m:6 * m]
+    for c in range(m):
+        fixed_below[c] = 16 if is_int[c] else prec
+    # constant columns: found first; once the template row is written, rows format only the
+    # other columns, cols[:nvar], and copy the template's bytes of the constant runs between them
+    same = scratch[6 * m:7 * m]
+    pending = False  # constant columns found, the template row not yet written
+    if n >= share_min_rows and m > 0:
+        same[:] = 1
+        pending = True
+        for r in range(1, n):
+            for c in range(m):
+                same[c] &= np.int64(vb[r, c] == vb[0, c])
+            if r & (r - 1) == 0:  # after rows 1, 2, 4, 8, ...: stop when no column is left
+                left = 0
+                for c in range(m):
+                    left |= same[c]
+                if left == 0:
+                    pending = False
+                    break
+        if pending:
+            pending = False
+            for c in range(m):
+                if same[c]:
+                    pending = True
+    shared = False  # the template is written: rows take the short path
+    fstart = scratch[7 * m:8 * m + 1]  # where the template row's fields start (m: its end)
+    cols = scratch[8 * m + 1:9 * m + 1]
+    nvar = 0
+    run_len = scratch[9 * m + 1:10 * m + 2]  # bytes of the constant fields before cols[j] (j = nvar: after the last)
+    run_word = scratch[10 * m + 2:11 * m + 3]  # where they start in run_words
+    # a field is ';' and <= 22 bytes: a run of k fields fits in 3 k words, every run starts at a word
+    run_words = np.empty(4 * m + 1, np.uint64)
+    run_bytes = run_words.ctypes.data
+    for r in range(n):
         row_start = pos
         good = True
-        for c in range(m):
-            x = values[r, c]
-            if is_int[c]:
-                kind, neg, n, width, X = _int_decimal(x)
-            else:
-                kind, neg, n, X = _g_decimal(x, vb[r, c], prec, top, bottom)
-                width = prec
-            kinds[c] = kind
-            negs[c] = neg
-            ns[c] = n
-            widths[c] = width
-            exps[c] = X
-        for c in range(-1, m):
-            if c < 0:  # the time: repr
-                kind, neg, n, width, X = _repr_decimal(t[r], tb[r])
-                fixed_below = 16
-                dot0 = True
-            else:
-                buf[pos] = 59  # ;
-                pos += 1
-                kind = kinds[c]
-                neg = negs[c]
-                n = ns[c]
-                width = widths[c]
-                X = exps[c]
-                fixed_below = 16 if is_int[c] else prec
-                dot0 = False
+        if shared:
+            for j in range(nvar):
+                c = cols[j]
+                x = values[r, c]
+                if is_int[c]:
+                    kind, neg, nn, width, X = _int_decimal(x)
+                else:
+                    kind, neg, nn, X = _g_decimal(x, vb[r, c], prec, top, bottom)
+                    width = prec
+                kinds[j] = kind
+                negs[j] = neg
+                ns[j] = nn
+                widths[j] = width
+                exps[j] = X
+            kind, neg, nn, width, X = _repr_decimal(t[r], tb[r])  # the time: repr
             if kind == _PYTHON:
                 good = False
-                break
-            buf[pos] = 45  # '-', kept for a negative value only
-            pos += neg
-            if kind != _NUMBER:
-                if kind == _ZERO:  # 0 or 0.0
-                    buf[pos] = 48
-                    buf[pos + 1] = 46
-                    buf[pos + 2] = 48
-                    pos += 3 if dot0 else 1
-                elif kind == _INF:
-                    buf[pos] = 105
-                    buf[pos + 1] = 110
-                    buf[pos + 2] = 102
-                    pos += 3
-                else:
-                    buf[pos] = 110
-                    buf[pos + 1] = 97
-                    buf[pos + 2] = 110
-                    pos += 3
-                continue
-            # the width digits of n, nd of them significant, placed for the layout
-            if X < 0 and X >= -4:  # 0.000ddd
-                _store8(base + _U(pos), _U(0x303030303030_2E30))  # "0.000000"
-                start = pos + 1 - X
-                tz, first = _put_digits(base + _U(start), n, width)
-                nd = width - tz
-                pos = start + nd
-                continue
-            tz, first = _put_digits(base + _U(pos + 1), n, width)  # one place right: the integer
-            nd = width - tz
-            if X >= 0 and X < fixed_below:  # digits move left of the point: ddd.ddd, ddd or ddd.0
-                if X <= 5:  # the first 8 bytes at once: digits 0..X, '.', digits X+1..6
-                    sh = _U(8 * (X + 1))
-                    keep = (_U(1) << sh) - _U(1)
-                    _store8(base + _U(pos), (first & keep) | (_U(46) << sh) | ((first << _U(8)) & ~((keep << _U(8)) | _U(255))))
-                else:
-                    for j in range(X + 1):
-                        buf[pos + j] = buf[pos + 1 + j]
-                    buf[pos + X + 1] = 46
-                if nd > X + 1:
-                    pos += 1 + nd
-                elif dot0:
-                    buf[pos + X + 2] = 48
-                    pos += X + 3
-                else:
-                    pos += X + 1
-                continue
-            buf[pos] = buf[pos + 1]  # d.ddde+XX
-            buf[pos + 1] = 46
-            pos += 1 + nd if nd > 1 else 1
-            buf[pos] = 101
-            buf[pos + 1] = 43
-            if X < 0:
-                buf[pos + 1] = 45
-                X = -X
-            pos += 2
-            if X >= 100:
-                buf[pos] = np.uint8(48 + X // 100)
-                X = X % 100
-                pos += 1
-            buf[pos] = _PAIRS[2 * X]
-            buf[pos + 1] = _PAIRS[2 * X + 1]
-            pos += 2
-        if good:
-            buf[pos] = 10
-            pos += 1
-            row_ok[r] = True
+            else:
+                pos = _put_field(base, pos, kind, neg, nn, width, X, 16, True)
+                for j in range(nvar + 1):
+                    length = run_len[j]
+                    if length > 0:  # the constant fields before this one, a word at a time
+                        w0 = run_word[j]
+                        for w in range((length + 7) >> 3):
+                            _store8(base + _U(pos + 8 * w), run_words[w0 + w])
+                        pos += length
+                    if j == nvar:
+                        break
+                    if kinds[j] == _PYTHON:
+                        good = False
+                        break
+                    _store1(base + _U(pos), _U8(59))  # ;
+                    pos = _put_field(base, pos + 1, kinds[j], negs[j], ns[j], widths[j], exps[j], fixed_below[cols[j]], False)
         else:
+            for c in range(m):
+                x = values[r, c]
+                if is_int[c]:
+                    kind, neg, nn, width, X = _int_decimal(x)
+                else:
+                    kind, neg, nn, X = _g_decimal(x, vb[r, c], prec, top, bottom)
+                    width = prec
+                kinds[c] = kind
+                negs[c] = neg
+                ns[c] = nn
+                widths[c] = width
+                exps[c] = X
+            kind, neg, nn, width, X = _repr_decimal(t[r], tb[r])  # the time: repr
+            if kind == _PYTHON:
+                good = False
+            else:
+                pos = _put_field(base, pos, kind, neg, nn, width, X, 16, True)
+                for c in range(m):
+                    if kinds[c] == _PYTHON:
+                        good = False
+                        break
+                    fstart[c] = pos
+                    _store1(base + _U(pos), _U8(59))  # ;
+                    pos = _put_field(base, pos + 1, kinds[c], negs[c], ns[c], widths[c], exps[c], fixed_below[c], False)
+        if not good:
             pos = row_start
             row_ok[r] = False
             bad += 1
-    return pos, bad
+            continue
+        fstart[m] = pos
+        _store1(base + _U(pos), _U8(10))  # \n
+        pos += 1
+        row_ok[r] = True
+        if shared:
+            copied += 1
+        if pending:  # this row is the template: its constant fields' bytes, run by run
+            pending = False
+            shared = True
+            words = 0
+            run_start = -1
+            for c in range(m + 1):
+                if c < m and same[c]:
+                    if run_start < 0:
+                        run_start = fstart[c]
+                    continue
+                length = 0
+                if run_start >= 0:
+                    length = fstart[c] - run_start
+                    for k in range(length):
+                        _store1(run_bytes + _U(8 * words + k), buf[run_start + k])
+                run_len[nvar] = length
+                run_word[nvar] = words
+                words += (length + 7) >> 3
+                run_start = -1
+                if c < m:
+                    cols[nvar] = c
+                    nvar += 1
+    return pos, bad, copied
 
 
 @njit
@@ -467,7 +600,9 @@ def _python_row(row_format: str, t: float, row: list[float], is_int: np.ndarray)
 def format_rows(t: np.ndarray, values: np.ndarray, is_int: np.ndarray, prec: int, row_format: str) -> str:
     """The text of ``len(t)`` sensor-log rows (``repr`` times, ``%.{prec}g`` floats, integer
     columns of whole values as integers), identical to ``row_format % (t, *row)`` per row;
-    rows the compiled path flags are formatted with ``row_format``. Integer columns must hold
+    rows the compiled path flags are formatted with ``row_format``. Columns holding one value
+    (bit for bit) in every row of a block of 3 rows or more are formatted once and copied into
+    the other rows (module docstring): the same text, cheaper. Integer columns must hold
     finite whole numbers (:func:`block_fault` checks them; the writers call it first); the
     compiled path writes ``;`` between values and ``\n`` after a row, as the writers' formats do.
 
@@ -487,7 +622,7 @@ def format_rows(t: np.ndarray, values: np.ndarray, is_int: np.ndarray, prec: int
     # '-0.000' 15 digits; an integer < 1e15: '-' 15 digits), '\n'; 32 bytes of store slack
     buf = np.empty(n * (26 + vals.shape[1] * (max(prec, 15) + 8)) + 32, dtype=np.uint8)
     row_ok = np.empty(n, dtype=np.bool_)
-    used, bad = _format_block(tt, vals, is_int, prec, buf, row_ok)
+    used, bad, _ = _format_block(tt, vals, is_int, prec, buf, row_ok, _SHARE_MIN_ROWS)
     text = str(buf[:used], "ascii")
     if not bad:
         return text

@@ -181,13 +181,10 @@ class LinearTS:
         self._exploit = bool(params.exploit_only)
         # R~ (K, D, D): inverse Cholesky factors of the augmented matrices (module docstring)
         self._Rt = np.zeros((K, D, D))
-        self._Rt2 = self._Rt.reshape(K * D, D)  # a view: one mat-vec gives every R~_a [x; 0]
         # per-action multiplier of the mat-vec output: 1 on the R_a x rows (the pre-drawn
         # normals carry v), -ell_a on the last row, which holds -mu_a^T x / ell_a
         self._zmul = np.ones(K * D)
-        self._neg_ell = self._zmul[d::D]  # view: -ell_a for every a
         self._counts = [0] * K  # a list: incrementing a Python int is cheaper than a numpy scalar
-        self._reset_prior()
         # work buffers of the rank-one update (preallocated: the update allocates nothing big)
         self._xa = np.zeros(D)  # [x; 0] for decisions
         self._y = np.zeros(D)  # [x; r] for updates
@@ -195,26 +192,45 @@ class LinearTS:
         # one division by sqrt(t_prev t) gives [s; g] (module docstring)
         self._Q = np.zeros((2, D + 1))
         self._Q[0, 0] = 1.0
-        self._t = self._Q[0]
-        self._t_prev, self._t_cur = self._Q[0, :D], self._Q[0, 1:]
-        self._p = self._Q[1, :D]
-        self._tp_p = self._Q[:, :D]
         self._u = np.empty(D)
         self._sg = np.empty((2, D))
-        self._s, self._g = self._sg[0], self._sg[1]
         self._R_new = np.empty((D, D))
-        self._g_col = self._g[:, None]
         self._M = np.empty((D, D))
-        self._M_diag = self._M.reshape(-1)[:: D + 1]
         self._neg_strict_lower = -np.tril(np.ones((D, D)), -1)
         self._ones = np.ones(D)
         self._z_rows = 0  # rows of the current block of normals (0: none drawn yet)
         self._z_next = 0
         self._z_draw: np.ndarray | None = None  # (NORMAL_BLOCK, K, d) standard normals
         self._z_row = np.ones((K, D))  # one row scaled by v, 1 on the mean rows (_normals)
+        self.last_values: np.ndarray = np.zeros(K)
+        self._bind_views()
+        self._reset_prior()
+
+    #: the attributes that are views into the work arrays (rebuilt, not copied: a copy or a
+    #: pickle of the model would otherwise hold separate arrays that no longer move together)
+    _VIEWS = ("_Rt2", "_neg_ell", "_t", "_t_prev", "_t_cur", "_p", "_tp_p", "_s", "_g", "_g_col", "_M_diag",
+              "_z_row_flat", "_z_row_scaled")
+
+    def _bind_views(self) -> None:
+        K, d, D = self._K, self._d, self._D
+        self._Rt2 = self._Rt.reshape(K * D, D)  # one mat-vec gives every R~_a [x; 0]
+        self._neg_ell = self._zmul[d::D]  # -ell_a for every a
+        self._t = self._Q[0]
+        self._t_prev, self._t_cur = self._Q[0, :D], self._Q[0, 1:]
+        self._p = self._Q[1, :D]
+        self._tp_p = self._Q[:, :D]
+        self._s, self._g = self._sg[0], self._sg[1]
+        self._g_col = self._g[:, None]
+        self._M_diag = self._M.reshape(-1)[:: D + 1]
         self._z_row_flat = self._z_row.reshape(K * D)
         self._z_row_scaled = self._z_row[:, :d]
-        self.last_values: np.ndarray = np.zeros(K)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k not in self._VIEWS}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._bind_views()
 
     def _reset_prior(self) -> None:
         lam = self.params.regularization

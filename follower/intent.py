@@ -381,13 +381,19 @@ class IntentFilter:
     def __init__(self, config: IntentConfig = IntentConfig(), order: Sequence[Hashable] | None = None) -> None:
         if not isinstance(config, IntentConfig):
             raise ParameterError(f"config must be an IntentConfig, got {type(config).__name__}")
-        self.config = config
-        # the likelihood's squared scales (fixed by the frozen config; the same floats per update)
+        self._config = config
+        # the likelihood's squared scales (fixed by the frozen config, which the filter keeps
+        # read-only: the same floats at every update)
         self._near_radius2 = config.near_radius**2
         self._speed_threshold2 = config.speed_threshold**2
         self._order: tuple[Hashable, ...] = ()
         self.set_order(order)
         self.reset()
+
+    @property
+    def config(self) -> IntentConfig:
+        """The filter's configuration (read-only: make a new filter for another one)."""
+        return self._config
 
     def reset(self) -> None:
         """Forget the belief (the next update starts uniform over the parts it sees)."""

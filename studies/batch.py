@@ -42,8 +42,10 @@ of all trials per call (``tests/studies`` checks that both give the same logs to
 
 from __future__ import annotations
 
+import functools
 import math
 import os
+import sys
 import tempfile
 import time as _time
 import zipfile
@@ -107,7 +109,7 @@ class SteadyStateBelief:
             "format": self.FORMAT, "model": self.model.params.fingerprint(), "observation": repr(self.obs.params),
             "gains": self.gains.params.fingerprint(), "grid": hashlib.sha256(np.ascontiguousarray(self.gains.grid).tobytes()).hexdigest(),
             "phases": repr(self.gains.phases), "bands": DISTANCE_BANDS, "rows": _LINEAR_ROWS,
-            "numpy": np.__version__, "scipy": scipy.__version__,
+            "numpy": np.__version__, "scipy": scipy.__version__, "code": _regime_code_digest(),
         }, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
@@ -150,9 +152,10 @@ class SteadyStateBelief:
                 regimes, gain, post, alpha, std = z["regimes"], z["gain"], z["posterior"], z["alpha"], z["std"]
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # missing or torn
             return False
-        shape = (self.model.nx, self.obs.ny)
-        if gain.shape[1:] != shape or post.shape[1:] != (self.model.nx, self.model.nx):
-            return False
+        n, nx = regimes.shape[0], self.model.nx
+        if (regimes.shape != (n, 3) or gain.shape != (n, nx, self.obs.ny) or post.shape != (n, nx, nx)
+                or alpha.shape != (n,) or std.shape != (n,)):
+            return False  # written for other dimensions (or altered): nothing taken
         for j, (g, align, band) in enumerate(regimes.tolist()):
             self._cache[(int(g), bool(align), int(band))] = (gain[j], post[j], float(alpha[j]), float(std[j]))
         return True
@@ -234,7 +237,26 @@ def counter_normals(keys: np.ndarray, counters: np.ndarray, m: int) -> np.ndarra
     return z[:, :m] if n else np.zeros((0, m))
 
 
-_BELIEFS: dict[str, SteadyStateBelief] = {}
+_BELIEFS: dict[tuple[str, str, str, int], SteadyStateBelief] = {}
+
+
+@functools.cache
+def _regime_code_digest() -> str:
+    """SHA-256 of the source of the code a regime's numbers come from (this module, the
+    teleoperation and observation models, the phases' uncertainty factor) and of CasADi's
+    version: a regime file derived by other code is not taken for this code's."""
+    import hashlib
+    import inspect
+
+    import casadi
+
+    from teleonudge.follower import lqg
+    from teleonudge.models import observation, teleop
+
+    h = hashlib.sha256(casadi.__version__.encode())
+    for module in (sys.modules[__name__], teleop, observation, lqg):
+        h.update(Path(inspect.getsourcefile(module)).read_bytes())
+    return h.hexdigest()[:20]
 _FUNCS: dict[tuple, Any] = {}
 _FACTORS: dict[tuple[str, bytes], np.ndarray] = {}
 

@@ -358,7 +358,7 @@ static int numeric_step(ws_t* s, void** P, int64_t r, double tl) {
   }
   double sig0 = D(SIG0)[r], sig1 = D(SIG1)[r];
   for (int a = 0; a < NU; ++a) applied[a] = uexec[a] + (sig0 + sig1 * fabs(uexec[a])) * zu[a];
-  if (delay == 0) f_step(s, post, uexec, thi, mu_next); /* with a delay: the first predictor step */
+  if (delay <= 0) f_step(s, post, uexec, thi, mu_next); /* with a delay: the first predictor step */
   for (int i = 0; i < NX; ++i) mu[i] = mu_next[i];
   double xn[NX];
   f_step(s, x, applied, thd, xn);

@@ -6,14 +6,18 @@ into a scratch directory, packs the trial's log directory into bytes and returns
 ``(summary, packed logs)`` (or, on the same machine, the scratch directory's path); the driver
 unpacks them (or renames / copies the directory) under the study's ``logs/`` and then writes
 the trial's result file ``results/<arm>/<trial_id>.json`` atomically (temporary file, then
-``os.replace``). A result file exists only for a trial whose logs are complete, so after a crash
-:func:`pending` re-runs exactly the trials without one (their partial log directories are
-removed first). Trials are deterministic functions of their job (seeds, participant,
+``os.replace``; fsync'd first, on a background thread during a run). A result file exists
+only for a trial whose logs are complete, so after a crash of the process :func:`pending`
+re-runs exactly the trials without one (their partial log directories are removed first). The
+logs of a simulated trial are not fsync'd (they can be made again from the seed): after an OS
+crash or power loss, a result file may outlive its trial's logs — delete that trial's result
+to have it re-run. Trials are deterministic functions of their job (seeds, participant,
 recommender), so the order, the executor and interruptions change nothing in the results; the
 local and the Ray executor share this driver-side code and therefore write identical files.
 
-Scratch directories (``teleonudge-trial-<owner pid>-<worker pid>-*`` under /dev/shm when it
-exists) belong to the process that removes them: the worker when it packs the logs, else the
+Scratch directories (``teleonudge-trial-<owner pid>-<worker pid>-*``: under the study's hidden
+``.scratch`` for the local executor, so that a finished trial is renamed into place, and under
+/dev/shm when it exists for Ray workers) belong to the process that removes them: the worker when it packs the logs, else the
 driver, which removes every handed-over one whatever happens (a failed store, Ctrl-C, results of
 units not yet stored); those of a killed run are swept when the next run starts
 (:func:`sweep_scratch`: only directories whose owner and worker processes are both gone).
@@ -234,7 +238,8 @@ def run_unit(unit: WorkUnit, context: Any, packed: bool = True,
 def store(root: str | Path, job: Any, summary: dict[str, Any], logs: bytes | str) -> Path:
     """Driver side: put a trial's logs into the study (unpacked from bytes, or the worker's
     scratch directory: renamed into place on one filesystem, else copied and removed) and write
-    its result file atomically (fsync'd, then renamed). The trial's log directory appears only
+    its result file atomically (fsync'd, then renamed; inside a run, on the run's committing
+    thread, so the returned path may appear a little later). The trial's log directory appears only
     complete (one rename of a finished directory or of a ``.partial`` copy); a crash before the
     result file leaves a trial :func:`pending`, whose directories the next run removes."""
     final = log_dir(root, job)
@@ -308,7 +313,7 @@ class _ResultCommitter:
     before a commit leaves the trial pending (and a ``.tmp`` file, removed by the next run).
     Errors surface at the next submission or at :meth:`close`, which waits for every commit."""
 
-    MAX_PENDING = 256  # uncommitted results at most (a burst of a large unit's results)
+    MAX_PENDING = 32  # uncommitted results at most: a killed run re-runs at most these finished trials
 
     def __init__(self) -> None:
         from concurrent.futures import ThreadPoolExecutor

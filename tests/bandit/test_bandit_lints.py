@@ -230,3 +230,29 @@ def test_thompson_values_use_the_pre_drawn_block_in_stream_order():
         row = z[j % m.NORMAL_BLOCK]
         expected = m.mean() @ x + np.array([(v * row[a]) @ (R[a] @ x) for a in range(K)])
         np.testing.assert_allclose(q, expected, rtol=1e-12, atol=1e-12)  # float reassociation only
+
+
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_copied_model_continues_exactly_as_the_original(how):
+    """A copy or pickle taken mid-stream (after updates and some pre-drawn normals were used)
+    decides, samples and updates exactly as the original from the same generator state: the
+    work arrays' views are rebuilt in the copy, not copied apart from their arrays."""
+    import copy
+    import pickle
+
+    a = _model(3, 4, seed=5)
+    rng = np.random.default_rng(9)
+    for _ in range(7):
+        x = rng.standard_normal(4)
+        a.update(a.decide(x), x, float(rng.standard_normal()))
+    b = copy.deepcopy(a) if how == "deepcopy" else pickle.loads(pickle.dumps(a))
+    b.rng = copy.deepcopy(a.rng)  # the same stream state for both
+    for _ in range(20):
+        x = rng.standard_normal(4)
+        assert np.array_equal(a.sample_values(x), b.sample_values(x))
+        act = a.decide(x)
+        assert b.decide(x) == act
+        r = float(rng.standard_normal())
+        a.update(act, x, r)
+        b.update(act, x, r)
+    assert np.array_equal(a.mean(), b.mean()) and np.array_equal(a.inverse_factor(1), b.inverse_factor(1))

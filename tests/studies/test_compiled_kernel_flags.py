@@ -70,7 +70,7 @@ def test_compiled_libraries_equal_the_virtual_machine_over_a_wide_spread(task, p
 
 
 #: the belief's own step as the fused loop computed it before the reuse (always a separate f_step)
-_REUSE = "  if (delay == 0) f_step(s, post, uexec, thi, mu_next);"
+_REUSE = "  if (delay <= 0) f_step(s, post, uexec, thi, mu_next);"
 _NO_REUSE = "  f_step(s, post, uexec, thi, mu_next);"
 
 

@@ -281,3 +281,31 @@ def test_belief_regimes_saved_offline_are_reused_bit_for_bit(tmp_path):
     torn.write_bytes(path.read_bytes()[:1000])
     assert not SteadyStateBelief(model, obs, gains).load(torn)
     assert not SteadyStateBelief(model, obs, gains).load(tmp_path / "missing.npz")
+
+
+def test_trials_are_the_same_with_regimes_computed_on_use_or_loaded_from_prepare(tmp_path, monkeypatch):
+    """The batched engine gives byte-identical logs whether its belief regimes are computed when
+    a trial first needs them (no regime file) or loaded from the file prepare_beliefs derived."""
+    from teleonudge.studies import batch
+
+    monkeypatch.setattr(batch, "_regime_file", lambda task, belief: tmp_path / f"regimes-{task}.npz")
+    monkeypatch.setattr(batch, "_BELIEFS", {})
+    people = draw_participants(2, np.random.default_rng(6), mismatch=1.0)
+    jobs = [TrialJob(TrialSpec(p.participant_id, 1, "insertion", "full", 4.0, 700 + i, peg="peg_medium"), p,
+                     "heuristic", "") for i, p in enumerate(people)]
+
+    def run(tag):
+        run_batch([dataclasses.replace(j, out=str(tmp_path / tag / str(i))) for i, j in enumerate(jobs)])
+        return {p.relative_to(tmp_path / tag): p.read_bytes() for p in sorted((tmp_path / tag).rglob("*.*"))}
+
+    on_use = run("on_use")
+    assert not (tmp_path / "regimes-insertion.npz").exists()  # nothing was prepared: computed in the run
+    first = next(iter(batch._BELIEFS.values()))
+    monkeypatch.setattr(batch, "_BELIEFS", {})
+    batch.prepare_beliefs(first.model, first.obs, first.gains, "insertion")
+    assert (tmp_path / "regimes-insertion.npz").is_file()
+    monkeypatch.setattr(batch, "_BELIEFS", {})  # a fresh process: the regimes come from the file
+    loaded = run("loaded")
+    belief = next(iter(batch._BELIEFS.values()))
+    assert len(belief._cache) == first.gains.grid.shape[0] * 2 * len(batch.DISTANCE_BANDS)  # all of them, from the file
+    assert loaded.keys() == on_use.keys() and all(loaded[k] == on_use[k] for k in on_use)

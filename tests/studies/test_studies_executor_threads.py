@@ -21,7 +21,7 @@ def test_in_process_units_run_blas_on_one_thread(monkeypatch, without_threadpool
 
     seen = []
 
-    def fake_run_unit(unit, context, packed=True, owner=None):
+    def fake_run_unit(unit, context, packed=True, owner=None, scratch_base=None):
         seen.append(blas_threads())
         return []
 

@@ -185,12 +185,17 @@ def test_results_of_pool_units_never_stored_are_removed(tmp_path, shm, monkeypat
     assert _scratch(shm) == []
 
 
-def test_simulated_trials_close_their_logs_without_fsync():
+def test_simulated_trials_close_their_logs_without_fsync(tmp_path, monkeypatch):
     """A simulated trial's logs are the plant's format and flush policy without the fsync on
     close (they can be made again from the seed; four fsyncs cost milliseconds on a disk)."""
-    import dataclasses
+    from teleonudge.studies.trial import StudyContext, _ModelTrial
 
-    from teleonudge.plant.logs import LogConfig
-    from teleonudge.studies.trial import _simulated_log_config
-
-    assert _simulated_log_config() == dataclasses.replace(LogConfig.from_config(), fsync_on_close=False)
+    job = TrialJob(TrialSpec("P0", 1, "insertion", "base", 180.0, 3, peg="peg_medium"), model_matched("P0"), "none",
+                   str(tmp_path / "t"))
+    trial = _ModelTrial(job, StudyContext(), batched=True)
+    trial.logs.recommender.note(0.0, "x")
+    synced = []
+    monkeypatch.setattr(os, "fsync", lambda fd: synced.append(fd))
+    trial.logs.close()
+    assert synced == [] and trial.logs.arm.config.fsync_on_close is False
+    assert (tmp_path / "t" / "recommender.jsonl").read_bytes().endswith(b"\n")  # flushed on close all the same

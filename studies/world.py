@@ -53,7 +53,7 @@ class ModelLevelConfig:
     gearbox_start: tuple[float, float, float] = (0.38, 0.40, 0.15)  # tool point at the start {W} [m]
     training_start: tuple[float, float, float] = (0.38, 0.30, 0.12)  # [m]
     success_hold: float = 0.5  # [s] the trial ends this long after success (as the plant runtime)
-    operator_log_rate_hz: float = 10.0  # rate of the simulated participant's operator_input records
+    operator_log_rate_hz: float = 5.0  # [Hz] the simulated participant's operator_input records (as the packaged toml)
     sensor_log_decimation: int = 1  # write every n-th model step to the sensor logs (1 = 100 Hz)
     guidance_grid: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0)  # s_g grid of the derived gains
     workspace_grid: tuple[float, ...] = (1.0, 1.5, 2.0)  # s_ws grid

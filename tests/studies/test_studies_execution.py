@@ -182,3 +182,14 @@ def test_ray_with_two_workers_gives_the_local_results(tmp_path):
         local, on_ray = digest(tmp_path / f"local_{engine}"), digest(tmp_path / f"ray_{engine}")
         assert len(local) >= 12 and local == on_ray, engine  # 6 trials: logs and results
     assert digest(tmp_path / "local_exact") != digest(tmp_path / "local_batched")  # two engines, two results
+
+
+def test_the_model_level_defaults_are_the_packaged_config():
+    """StudyContext() (the default of the engines, the benchmark and the tests) runs what the CLI
+    runs: ModelLevelConfig's field defaults equal configs/studies/model_level.toml (they had
+    drifted: operator_input records at 10 Hz in code, 5 Hz in the packaged file)."""
+    from teleonudge.studies.trial import StudyContext
+    from teleonudge.studies.world import ModelLevelConfig
+
+    assert ModelLevelConfig() == ModelLevelConfig.load()
+    assert StudyContext().model_level.operator_log_rate_hz == 5.0

@@ -44,9 +44,7 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import sys
-import tempfile
 import time as _time
 import zipfile
 from pathlib import Path
@@ -122,7 +120,8 @@ class SteadyStateBelief:
         return len(keys)
 
     def save(self, path: str | Path) -> Path:
-        """Write the computed regimes to ``path`` (.npz, atomically: temporary file, then rename)."""
+        """Write the computed regimes to ``path`` (.npz; :func:`prepare_beliefs` writes the cache
+        file through :func:`~teleonudge.studies.cache.store_atomically`)."""
         path = Path(path)
         keys = sorted(self._cache)
         arrays = {
@@ -131,15 +130,8 @@ class SteadyStateBelief:
             "gain": np.array([self._cache[k][0] for k in keys]), "posterior": np.array([self._cache[k][1] for k in keys]),
             "alpha": np.array([self._cache[k][2] for k in keys]), "std": np.array([self._cache[k][3] for k in keys]),
         }
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        os.close(fd)
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **arrays)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with open(path, "wb") as fh:
+            np.savez(fh, **arrays)
         return path
 
     def load(self, path: str | Path) -> bool:
@@ -257,6 +249,8 @@ def _regime_code_digest() -> str:
     for module in (sys.modules[__name__], teleop, observation, lqg):
         h.update(Path(inspect.getsourcefile(module)).read_bytes())
     return h.hexdigest()[:20]
+
+
 _FUNCS: dict[tuple, Any] = {}
 _FACTORS: dict[tuple[str, bytes], np.ndarray] = {}
 
@@ -283,7 +277,7 @@ def prepare_beliefs(model: Any, obs: ObservationModel, gains: Any, task: str) ->
     path = _regime_file(task, belief)
     if not path.is_file() or not belief.load(path):
         belief.derive_all()
-        belief.save(path)
+        cache.store_atomically(path, belief.save)
     return path
 
 
@@ -406,7 +400,6 @@ class _Batch:
         self.reanchors: list[list[np.ndarray]] = [[] for _ in range(C)]
         self._keys: list[dict[str, Any]] = [{} for _ in range(C)]  # what each slot's arrays were last computed from
         self._grid: dict[bytes, int] = {}
-        self._vectors: dict[int, tuple[Any, np.ndarray]] = {}
         self._laws: dict[tuple[str, bytes], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # (x_ref, u_ref, K) per (phase, theta)
         self.results: list[dict[str, Any] | None] = [None] * len(self.jobs)
         self.next_job = 0
@@ -486,18 +479,6 @@ class _Batch:
         self._refresh(slot)
 
     # -- per-trial state that changes on events -------------------------------------------------
-    def _vector(self, assist: Any) -> np.ndarray:
-        """``assist.as_vector()``, memoised per object (AssistParams are frozen; a trial reuses
-        the few it has — the fixed set, the nudge manager's distributions, the perceived ones)."""
-        hit = self._vectors.get(id(assist))
-        if hit is not None and hit[0] is assist:
-            return hit[1]
-        if len(self._vectors) > 4096:  # keep the memo small: objects of finished trials go
-            self._vectors.clear()
-        vec = assist.as_vector()
-        self._vectors[id(assist)] = (assist, vec)
-        return vec
-
     def _refresh(self, i: int) -> None:
         """The slot's arrays from its trial's Python state (after an event or coordination).
         Each group of arrays is recomputed only when what it is computed from changed: the
@@ -513,7 +494,7 @@ class _Batch:
         goal = p.goal()
         perceived, assist = p.perceived, tr.assist
         if not (keys.get("phase") == phase and keys.get("goal") is goal and keys.get("perceived") is perceived):
-            th_int = np.concatenate([self._vector(perceived), goal])  # TeleopModel.theta(perceived, goal)
+            th_int = np.concatenate([perceived.as_vector(), goal])  # TeleopModel.theta(perceived, goal)
             key_int = (phase, th_int.tobytes())
             if keys.get("int") != key_int:  # the participant's law and gain-grid point
                 law = self._laws.get(key_int)  # every trial of the batch has the same internal model and gains
@@ -530,7 +511,7 @@ class _Batch:
                 keys["int"], keys["g"] = key_int, int(g)
             keys["phase"], keys["perceived"] = phase, perceived
         if not (keys.get("assist") is assist and keys.get("goal") is goal):
-            vec = self._vector(assist)
+            vec = assist.as_vector()
             self.TH_OBS[i] = np.concatenate([vec, goal])
             self.ASSIST[i] = vec
             keys["assist"] = assist

@@ -16,7 +16,7 @@ import hashlib
 import json
 import os
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from teleonudge.follower.lqg import GainSet, TaskPhases, derive_gains
@@ -25,7 +25,8 @@ from teleonudge.models.params import TeleopParams
 from teleonudge.models.teleop import TeleopModel
 from teleonudge.models.vocabulary import AssistParams
 
-__all__ = ["cache_dir", "scratch_root", "teleop_model", "observation_model", "task_phases", "gains_for", "config"]
+__all__ = ["cache_dir", "scratch_root", "teleop_model", "observation_model", "task_phases", "gains_for", "config",
+           "store_atomically"]
 
 
 def cache_dir() -> Path:
@@ -58,7 +59,6 @@ _MODELS: dict[str, TeleopModel] = {}
 _OBS: dict[tuple[str, str], ObservationModel] = {}
 _GAINS: dict[str, GainSet] = {}
 _GRID_KEYS: dict[tuple, str] = {}
-_GRID_VALUES: dict[int, tuple[Sequence[AssistParams], tuple[bytes, ...]]] = {}  # id -> (grid, its values)
 
 
 _FINGERPRINTS: dict[TeleopParams, str] = {}
@@ -110,12 +110,7 @@ def gains_for(params: TeleopParams, task: str, grid: Sequence[AssistParams]) -> 
     """The follower gains of ``task`` for the internal model ``params`` on ``grid`` (memory,
     then disk cache, else derived and stored)."""
     phases = task_phases(task)
-    held = _GRID_VALUES.get(id(grid))  # a tuple grid's values once per object (trials pass the same one)
-    if held is None or held[0] is not grid:
-        held = (grid, tuple(a.as_vector().tobytes() for a in grid))
-        if isinstance(grid, tuple):  # immutable (of frozen records): safe to remember
-            _GRID_VALUES[id(grid)] = held
-    memo = (params, task, held[1])
+    memo = (params, task, tuple(a.as_vector().tobytes() for a in grid))
     key = _GRID_KEYS.get(memo)
     if key is None:
         key = _GRID_KEYS[memo] = _grid_key(params, phases, grid)
@@ -130,13 +125,21 @@ def gains_for(params: TeleopParams, task: str, grid: Sequence[AssistParams]) -> 
             gains = None
     if gains is None:
         gains = derive_gains(params, phases, list(grid))
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        os.close(fd)
-        try:
-            gains.save(tmp)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        store_atomically(path, gains.save)
     _GAINS[key] = gains
     return gains
+
+
+def store_atomically(path: Path, write: Callable[[str], object]) -> Path:
+    """``write(name)`` into a temporary file beside ``path``, then rename it onto ``path``: a
+    reader (another worker) never sees a partial file, and concurrent writers race harmlessly.
+    The temporary file is removed if writing fails."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path

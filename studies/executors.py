@@ -255,13 +255,13 @@ def store(root: str | Path, job: Any, summary: dict[str, Any], logs: bytes | str
         final.parent.mkdir(parents=True, exist_ok=True)
         try:
             # the worker's finished trial directory becomes the study's in one rename when both
-            # are on one filesystem (scratch and study on /dev/shm, or a scratch root beside the
-            # study): atomic, so the final directory still only ever appears complete
+            # are on one filesystem (the local executor's scratch is the study's .scratch): atomic,
+            # so the final directory still only ever appears complete
             os.rename(logs, final)
         except OSError as exc:
             if exc.errno != errno.EXDEV:
                 raise
-            _copy_trial_dir(Path(logs), partial)  # /dev/shm scratch, study on disk: copied
+            shutil.copytree(logs, partial)  # a scratch directory on another filesystem: copied
             shutil.rmtree(logs, ignore_errors=True)
             os.replace(partial, final)
         try:
@@ -353,52 +353,6 @@ class _ResultCommitter:
 
 #: The committer of the running :func:`_drive` (None: :func:`store` commits inline).
 _COMMITTER: contextvars.ContextVar[_ResultCommitter | None] = contextvars.ContextVar("_COMMITTER", default=None)
-
-
-def _copy_trial_dir(src: Path, dst: Path) -> None:
-    """Copy the trial directory ``src`` to the new directory ``dst`` (another filesystem):
-    regular files by ``sendfile(2)`` inside the kernel (their bytes and permission bits; not
-    their times, which no reader uses), anything else as ``shutil.copytree`` / ``copy2`` would.
-    Why not copytree: its per-file stat / utime / chmod / xattr calls and Python file objects
-    cost ~1.1 ms per trial (5 files, ~220 kB) against ~0.45 ms here (/tmp/lg/copy_bench.py).
-    Like copytree, it does not fsync: the copies are as durable as before."""
-    os.mkdir(dst, os.stat(src).st_mode & 0o777)
-    with os.scandir(src) as entries:
-        for e in entries:
-            target = os.path.join(dst, e.name)
-            if e.is_dir(follow_symlinks=False):
-                shutil.copytree(e.path, target)
-            elif e.is_file(follow_symlinks=False):
-                _copy_file(e.path, target)
-            else:
-                shutil.copy2(e.path, target)
-
-
-def _copy_file(src: str, dst: str) -> None:
-    fin = os.open(src, os.O_RDONLY)
-    try:
-        st = os.fstat(fin)
-        fout = os.open(dst, os.O_WRONLY | os.O_CREAT | os.O_EXCL, st.st_mode & 0o777)
-        try:
-            done, size = 0, st.st_size
-            try:
-                while done < size:
-                    sent = os.sendfile(fout, fin, done, size - done)
-                    if sent == 0:
-                        break  # the source shrank (nothing writes it now): what is there is copied
-                    done += sent
-            except OSError as exc:
-                if exc.errno not in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP) or done:
-                    raise
-                os.lseek(fin, 0, os.SEEK_SET)  # no sendfile between these files: read and write
-                while chunk := os.read(fin, 1 << 20):
-                    view = memoryview(chunk)
-                    while view:
-                        view = view[os.write(fout, view):]
-        finally:
-            os.close(fout)
-    finally:
-        os.close(fin)
 
 
 class Progress:

@@ -175,6 +175,7 @@ def load_modes(source: str | Path | None = None) -> ModeSet:
     return _default_modes() if source is None else _load_modes(source)
 
 
+@functools.lru_cache(maxsize=256)  # frozen records in and out: every trial of a condition shares one
 def mode_teleop_params(mode: FeedbackMode, params: TeleopParams, rendering: RenderingConfig = RenderingConfig()) -> TeleopParams:
     """The teleoperation model of a trial in ``mode``: without coupling rendering the handle
     feels no coupling spring (k_c = 0, and no coupling damping); with contact rendering the

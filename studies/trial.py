@@ -274,20 +274,6 @@ def _fixed_parameters(mode: FeedbackMode, traits: ParticipantTraits) -> AssistPa
     return base
 
 
-_TRIAL_PARAMS: dict[tuple[int, int, int], tuple[Any, Any, Any, Any]] = {}
-
-
-def _trial_params(mode: FeedbackMode, world: TaskWorld, rendering: Any) -> Any:
-    """:func:`mode_teleop_params` of a mode in a task world, once per process (both are memoised
-    frozen records; the memo holds them, so their ids are not reused): the same TeleopParams
-    instance for every trial of a condition, whose fingerprint it then computes once."""
-    key = (id(mode), id(world), id(rendering))
-    hit = _TRIAL_PARAMS.get(key)
-    if hit is None or hit[0] is not mode or hit[1] is not world or hit[2] is not rendering:
-        hit = _TRIAL_PARAMS[key] = (mode, world, rendering, mode_teleop_params(mode, world.params, rendering))
-    return hit[3]
-
-
 @functools.cache
 def _simulated_log_config():
     """The plant's log config without the fsync on close: a simulated trial's logs can be made
@@ -347,7 +333,7 @@ class _ModelTrial:
         modes = cache.config(load_modes, context.modes_source or None)
         self.mode = modes[spec.mode]
         self.world_def = task_world(spec.task, cfg, spec.peg)
-        params = _trial_params(self.mode, self.world_def, modes.rendering)
+        params = mode_teleop_params(self.mode, self.world_def.params, modes.rendering)
         self.model = cache.teleop_model(params)
         self.dt = params.dt
         obs_nominal = cache.config(ObservationParams.from_config, cfg.teleop)
@@ -413,7 +399,6 @@ class _ModelTrial:
         self._progress_at = 0.0
         self._stalls = 0
         self._now = 0.0
-        self._perceived_record: tuple[AssistParams | None, list[float]] = (None, [])
 
     def _divider(self, rate: float, name: str) -> int:
         n = 1.0 / (rate * self.dt)
@@ -672,13 +657,10 @@ class _ModelTrial:
     def _log_operator(self, t: float) -> None:
         p = self.participant
         u = p.last_u
-        if self._perceived_record[0] is not p.perceived:  # AssistParams are frozen: listed once per object
-            self._perceived_record = (p.perceived, [float(v) for v in p.perceived.as_vector()])
         self.logs.recommender.operator_input(
             t, human_force=[float(u[0]), float(u[1]), float(u[2])], max_force=float(p.follower.params.max_force),
             belief_std=self._belief_std(), phase=p.phase, part=p.part,
-            noticed=sorted(c.value for c in p.noticed) if p.noticed else [],
-            perceived_assist=list(self._perceived_record[1]))
+            noticed=sorted(c.value for c in p.noticed), perceived_assist=p.perceived.as_vector().tolist())
 
     def _belief_std(self) -> float:
         """The participant's believed robot-position std [m] (the batched engine overrides it)."""

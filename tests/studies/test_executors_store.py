@@ -1,5 +1,5 @@
 """Storing a trial handed over as a scratch directory (studies/executors.py ``store``): renamed
-into the study on one filesystem, copied across filesystems — the same bytes either way, the
+into the study on one filesystem, copied (shutil.copytree) across filesystems — the same bytes either way, the
 final directory only ever complete, the result file as ``json.dump`` writes it."""
 
 from __future__ import annotations
@@ -7,6 +7,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import shutil
 import stat
 from pathlib import Path
 
@@ -57,7 +58,7 @@ SUMMARY = {"trial_id": "x", "simulated_time": 4.5, "nested": {"b": [1, 2.5], "a"
 def test_same_filesystem_is_one_rename(tmp_path, monkeypatch):
     src = _scratch_trial(tmp_path / "shm")
     copies = []
-    monkeypatch.setattr(executors, "_copy_trial_dir", lambda *a: copies.append(a))
+    monkeypatch.setattr(executors.shutil, "copytree", lambda *a, **k: copies.append(a))
     executors.store(tmp_path / "study", _job(), SUMMARY, str(src))
     _check_stored(tmp_path / "study", _job(), SUMMARY)
     assert copies == [] and not src.exists() and not src.parent.exists()  # the unit's scratch went with its last trial
@@ -96,34 +97,22 @@ def test_real_scratch_on_dev_shm_into_a_study_elsewhere(tmp_path):
         _check_stored(tmp_path / "study", _job(), SUMMARY)
         assert not src.exists()
     finally:
-        import shutil
-
         shutil.rmtree(base, ignore_errors=True)
-
-
-def test_copy_without_sendfile_reads_and_writes(tmp_path, monkeypatch):
-    def no_sendfile(*a):
-        raise OSError(errno.EINVAL, "not between these files")
-
-    monkeypatch.setattr(os, "sendfile", no_sendfile)
-    src = _scratch_trial(tmp_path / "shm")
-    executors._copy_trial_dir(src, tmp_path / "copy")
-    assert {p.name: p.read_bytes() for p in (tmp_path / "copy").iterdir()} == FILES
 
 
 def test_a_failed_copy_leaves_no_final_directory_and_the_trial_pending(tmp_path, monkeypatch):
     src = _scratch_trial(tmp_path / "shm")
     monkeypatch.setattr(os, "rename", lambda a, b: (_ for _ in ()).throw(OSError(errno.EXDEV, "cross-device")))
     calls = []
+    real_copytree = executors.shutil.copytree
 
-    def failing_copy(a, b):
+    def failing_copy(a, b):  # the third file does not fit
         calls.append(b)
         if len(calls) == 3:
             raise OSError(errno.ENOSPC, "disk full")
-        return real_copy(a, b)
+        return shutil.copy2(a, b)
 
-    real_copy = executors._copy_file
-    monkeypatch.setattr(executors, "_copy_file", failing_copy)
+    monkeypatch.setattr(executors.shutil, "copytree", lambda a, b: real_copytree(a, b, copy_function=failing_copy))
     root = tmp_path / "study"
     with pytest.raises(OSError, match="disk full"):
         executors.store(root, _job(), SUMMARY, str(src))

@@ -2,7 +2,7 @@
 Python's own ``%`` formatting (the per-row path of SensorLogWriter.write_values), same rows,
 same run.
 
-Two blocks: (1) 200 rows of 30 values ``normal * 0.3`` with times ``12.345 + 0.005 k`` (reprs
+Three blocks: (1) 200 rows of 30 values ``normal * 0.3`` with times ``12.345 + 0.005 k`` (reprs
 of 5..17 digits) — the kernel ``_format_block`` alone (best-of loop after a warm-up call) and
 ``format_rows`` including its Python part; (2) a drain-sized arm-log block, 20 rows of the
 ARM_SCHEMA's 58 columns (two integer columns) with grid times, as SensorLogWriter.write_rows

@@ -359,6 +359,16 @@ def _int_decimal(x):  # pragma: no cover - compiled
 
 
 @_inline
+def _field_decimal(x, bits, is_int, prec, top, bottom):  # pragma: no cover - compiled
+    """A field's decimal form (kind, negative, N, width, X): '%d' of an integer column's value
+    (:func:`_int_decimal`), else '%.{prec}g' (:func:`_g_decimal`, ``prec`` digits)."""
+    if is_int:
+        return _int_decimal(x)
+    kind, neg, n, X = _g_decimal(x, bits, prec, top, bottom)
+    return kind, neg, n, prec, X
+
+
+@_inline
 def _put_field(base, pos, kind, neg, n, width, X, fixed_below, dot0):  # pragma: no cover - compiled
     """The text of one field (kind not _PYTHON) from its decimal form (``_g_decimal``,
     ``_int_decimal``, ``_repr_decimal``) at byte ``pos`` of the buffer at address ``base``
@@ -479,25 +489,18 @@ def _format_block(t, values, is_int, prec, buf, row_ok, share_min_rows):  # prag
     for r in range(n):
         row_start = pos
         good = True
-        if shared:
-            for j in range(nvar):
-                c = cols[j]
-                x = values[r, c]
-                if is_int[c]:
-                    kind, neg, nn, width, X = _int_decimal(x)
-                else:
-                    kind, neg, nn, X = _g_decimal(x, vb[r, c], prec, top, bottom)
-                    width = prec
-                kinds[j] = kind
-                negs[j] = neg
-                ns[j] = nn
-                widths[j] = width
-                exps[j] = X
-            kind, neg, nn, width, X = _repr_decimal(t[r], tb[r])  # the time: repr
-            if kind == _PYTHON:
-                good = False
-            else:
-                pos = _put_field(base, pos, kind, neg, nn, width, X, 16, True)
+        # the decimal forms of the fields this row formats: every column, or once the template
+        # is written only the varying ones, cols[:nvar]
+        for j in range(nvar if shared else m):
+            c = cols[j] if shared else j
+            kinds[j], negs[j], ns[j], widths[j], exps[j] = _field_decimal(values[r, c], vb[r, c], is_int[c], prec, top,
+                                                                          bottom)
+        kind, neg, nn, width, X = _repr_decimal(t[r], tb[r])  # the time: repr
+        if kind == _PYTHON:
+            good = False
+        else:
+            pos = _put_field(base, pos, kind, neg, nn, width, X, 16, True)
+            if shared:
                 for j in range(nvar + 1):
                     length = run_len[j]
                     if length > 0:  # the constant fields before this one, a word at a time
@@ -512,24 +515,7 @@ def _format_block(t, values, is_int, prec, buf, row_ok, share_min_rows):  # prag
                         break
                     _store1(base + _U(pos), _U8(59))  # ;
                     pos = _put_field(base, pos + 1, kinds[j], negs[j], ns[j], widths[j], exps[j], fixed_below[cols[j]], False)
-        else:
-            for c in range(m):
-                x = values[r, c]
-                if is_int[c]:
-                    kind, neg, nn, width, X = _int_decimal(x)
-                else:
-                    kind, neg, nn, X = _g_decimal(x, vb[r, c], prec, top, bottom)
-                    width = prec
-                kinds[c] = kind
-                negs[c] = neg
-                ns[c] = nn
-                widths[c] = width
-                exps[c] = X
-            kind, neg, nn, width, X = _repr_decimal(t[r], tb[r])  # the time: repr
-            if kind == _PYTHON:
-                good = False
             else:
-                pos = _put_field(base, pos, kind, neg, nn, width, X, 16, True)
                 for c in range(m):
                     if kinds[c] == _PYTHON:
                         good = False

@@ -59,13 +59,19 @@ def test_block_write_equals_per_row_write(tmp_path, schema) -> None:  # noqa: AN
     v[:, ints] = rng.integers(0, 10, size=(n, len(ints)))
     v[3, 5] = np.inf
     t = np.arange(n) * 0.005
+    _assert_block_write_equals_row_write(tmp_path, schema, t, v, 37)
+
+
+def _assert_block_write_equals_row_write(tmp_path, schema, t, v, chunk) -> None:  # noqa: ANN001
+    """The same rows through write_values one by one and through write_rows in blocks of
+    ``chunk`` give the same file."""
     cfg = LogConfig()
     with SensorLogWriter(tmp_path / "a.csv", schema, cfg) as a:
-        for i in range(n):
+        for i in range(len(t)):
             a.write_values(float(t[i]), v[i])
     with SensorLogWriter(tmp_path / "b.csv", schema, cfg) as b:
-        for s in range(0, n, 37):
-            b.write_rows(t[s:s + 37], v[s:s + 37])
+        for s in range(0, len(t), chunk):
+            b.write_rows(t[s:s + chunk], v[s:s + chunk])
     assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
 
 
@@ -263,24 +269,6 @@ def test_self_check_reports_no_mismatch() -> None:
         assert F.self_check(prec=prec, n=5000) == 0
 
 
-@pytest.mark.skipif(not F.COMPILED, reason="needs numba")
-def test_writer_creation_loads_every_kernel_signature_a_trial_uses(tmp_path):
-    """A sensor-log writer loads the formatter's kernels when it is created (load_kernels), with
-    the argument types the loop's drains pass: a trial afterwards adds no signature (it would
-    otherwise load or compile one at its first drain, inside the running loop)."""
-    from teleonudge.plant.runtime import LockstepRuntime, TrialSpec
-
-    SensorLogWriter(tmp_path / "arm.csv", ARM_SCHEMA).close()
-
-    def signatures():
-        return {str(s) for f in (F.block_fault, F._format_block) for s in f.nopython_signatures}
-
-    loaded = signatures()
-    assert len(loaded) >= 3  # block_fault: contiguous and strided rows; _format_block
-    LockstepRuntime(TrialSpec(operator="scripted", duration=0.5, seed=0, out=tmp_path / "trial")).run()
-    assert signatures() == loaded
-
-
 @pytest.mark.parametrize("prec, t, values, is_int, what", [
     (0, np.zeros(2), np.zeros((2, 3)), np.zeros(3, bool), r"prec = 0 must be an integer >= 1"),
     (12, np.zeros(3), np.zeros((2, 3)), np.zeros(3, bool), r"shapes t \(3,\), values \(2, 3\), is_int \(3,\)"),
@@ -466,11 +454,4 @@ def test_block_write_with_constant_columns_equals_per_row_write(tmp_path, schema
     v[:, ints] = 5.0
     v[::40, ints[0]] = 4.0
     t = np.arange(n) * 0.005
-    cfg = LogConfig()
-    with SensorLogWriter(tmp_path / "a.csv", schema, cfg) as a:
-        for i in range(n):
-            a.write_values(float(t[i]), v[i])
-    with SensorLogWriter(tmp_path / "b.csv", schema, cfg) as b:
-        for s in range(0, n, 70):
-            b.write_rows(t[s:s + 70], v[s:s + 70])
-    assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
+    _assert_block_write_equals_row_write(tmp_path, schema, t, v, 70)

@@ -103,9 +103,7 @@ class ExponentialFilterBank:
         state, taus = self.state, self.taus
         for name, value in raw.items():
             prev = state.get(name)
-            tau = taus.get(name, 0.0)
-            # ema_step, inline (per feature and snapshot): the same operations
-            out[name] = value if prev is None or tau <= 0.0 else prev + (1.0 - math.exp(-dt / tau)) * (value - prev)
+            out[name] = value if prev is None else ema_step(prev, value, dt, taus.get(name, 0.0))
         state.update(out)
         self.t_last = t
         return out

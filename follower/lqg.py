@@ -279,22 +279,16 @@ class PhaseDesign:
 class _ReferenceConstants:
     """What :func:`phase_reference` reads of a model that never changes: the axis map (R, p)
     as ``TeleopParams.axis_rotation()/axis_offset()`` give it (the arrays TeleopModel.rest_state
-    uses hold the same values), the state layout's slices and each phase offset as an n-vector.
-    Recomputing them cost ~60 us of every reference (a new perception frame moves the target)."""
+    uses hold the same values) and each phase offset as an n-vector. Recomputing them cost
+    ~60 us of every reference (a new perception frame moves the target)."""
 
     def __init__(self, model: TeleopModel) -> None:
-        n = model.n
-        self.n, self.nx = n, model.nx
-        self.n_scaled = min(n, 3)
+        self.n = model.n
+        self.n_scaled = min(model.n, 3)
         self.rot = model.params.axis_rotation()
         self.off = model.params.axis_offset()
         self.rot.setflags(write=False)
         self.off.setflags(write=False)
-        lay = model.layout
-        self.hp, self.rp = lay["handle_position"], lay["robot_position"]
-        hh, rh = lay["handle_history"], lay["robot_history"]
-        self.d = (hh.stop - hh.start) // n if n else 0
-        self.hh, self.rh = hh, rh
         self._offsets: dict[tuple[float, ...], np.ndarray] = {}
 
     def offset(self, phase: PhaseSpec) -> np.ndarray:
@@ -323,26 +317,14 @@ def _reference_constants(model: TeleopModel) -> _ReferenceConstants:
 def phase_reference(model: TeleopModel, theta: np.ndarray, phase: PhaseSpec, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The phase's equilibrium (x_ref, u_ref): the robot at target + offset at rest, the handle at
     the pose that commands it, and the human force u_ref that holds the handle there against the
-    rendered forces (guidance towards the target, coupling, centering).
-
-    x_ref is ``model.rest_state(theta, handle_ref)`` computed here with the model's constants
-    looked up once (the same operations on the same values: the same bits, tested)."""
+    rendered forces (guidance towards the target, coupling, centering)."""
     c = _reference_constants(model)
     n, k = c.n, c.n_scaled
     robot_ref = np.asarray(target, dtype=float) + c.offset(phase)
     s_ws = float(theta[1])
     scale = np.array([s_ws] * k + [1.0] * (n - k))
-    rot, off = c.rot, c.off
-    handle_ref = rot.T @ (robot_ref - off) / scale
-    # TeleopModel.rest_state(theta, handle_ref): x_r = scale (R x_h) + p, zero velocities, the
-    # channel histories filled with x_h and x_r
-    x_r = scale * (rot @ handle_ref) + off
-    x_ref = np.zeros(c.nx)
-    x_ref[c.hp] = handle_ref
-    x_ref[c.rp] = x_r
-    if c.d:
-        x_ref[c.hh].reshape(c.d, n)[:] = handle_ref
-        x_ref[c.rh].reshape(c.d, n)[:] = x_r
+    handle_ref = c.rot.T @ (robot_ref - c.off) / scale
+    x_ref = model.rest_state(theta, handle_ref)
     u_ref = model.holding_force(x_ref, theta)
     return x_ref, u_ref
 

@@ -697,12 +697,19 @@ class TeleopModel:
         scale = np.array([s_ws] * min(self.n, 3) + [1.0] * (self.n - min(self.n, 3)))
         x_r = scale * (self._rot @ x_h) + self._offset
         x = np.zeros(self.nx)
-        lay = self.layout
-        x[lay["handle_position"]] = x_h
-        x[lay["robot_position"]] = x_r
-        x[lay["handle_history"]] = np.tile(x_h, self.d)
-        x[lay["robot_history"]] = np.tile(x_r, self.d)
+        hp, rp, hh, rh = self._pose_slices
+        x[hp] = x_h
+        x[rp] = x_r
+        if self.d:  # each history slot holds the pose (a broadcast copy: no tiled temporary)
+            x[hh].reshape(self.d, self.n)[:] = x_h
+            x[rh].reshape(self.d, self.n)[:] = x_r
         return x
+
+    @functools.cached_property
+    def _pose_slices(self) -> tuple[slice, slice, slice, slice]:
+        """The layout's handle / robot position and history slices (rest_state, per phase reference)."""
+        lay = self.layout
+        return lay["handle_position"], lay["robot_position"], lay["handle_history"], lay["robot_history"]
 
     def rollout(self, x0: np.ndarray, inputs: np.ndarray, theta: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
         """States x_0..x_T for inputs (T, nu); optional additive process noise (T, nx)."""

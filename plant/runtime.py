@@ -491,13 +491,10 @@ class LockstepRuntime:
         # observation): one new array per observation, the views below are its own
         c = self.core
         vec = observation_vectors(c.handle, c.mapping, c.fb_delayed, self._site_xpos, self._site_xmat, self.tool_offset)
-        tool0 = self._tool0 if self._tool0 is not None and c.counters[6] == self._clutch_seen else self._tool_origin()
-        h0, h1, h2 = vec[0:3].tolist()  # _handle_margin's arithmetic on the same handle position
-        margin = min(1.0 - math.hypot(h0, h1) / self._ws_radius, 1.0 - abs(h2) / self._ws_half_height)
         return OperatorObservation._make((
-            self.tick * self.dt, vec[0:3], vec[3:6], vec[6:9], vec[9:12], vec[12:15], tool0,
+            self.tick * self.dt, vec[0:3], vec[3:6], vec[6:9], vec[9:12], vec[12:15], self._tool_origin(),
             None if target is None else np.asarray(target, dtype=float), vec[15:21], self.R_WH, self.assist, self.cues,
-            targets, st.target if self.pick_and_place else self.peg, self.grasped is not None, margin,
+            targets, st.target if self.pick_and_place else self.peg, self.grasped is not None, self._handle_margin(),
             bool(self.pick_and_place and st.held_at_place)))
 
     def _handle_margin(self) -> float:
@@ -544,14 +541,17 @@ class LockstepRuntime:
             else:
                 self._pending_commands.append(name)
 
+    def _steady_now(self) -> bool:
+        """Steady teleoperation: supervisor and every device engaged, all connected, no command,
+        no scripted event, task not finished. Then device_transition is NO_CHANGE (engaged
+        requested while engaged; the pose flags are not consulted) and supervisor_transition
+        stays (engaged, all engaged, no command): a state step would change and record nothing."""
+        return (self._steady and not self._pending_commands and self.events_done >= len(self.scripted)
+                and not self._finished())
+
     def _state_step(self) -> None:
         GS = self._GlobalState
-        if self._steady and not self._pending_commands and self.events_done >= len(self.scripted) and not self._finished():
-            # steady teleoperation: supervisor and every device engaged, all connected, no
-            # command, no scripted event, task not finished. Then device_transition is
-            # NO_CHANGE (engaged requested while engaged; the pose flags are not consulted)
-            # and supervisor_transition stays (engaged, all engaged, no command): the step
-            # would change and record nothing, so it is skipped
+        if self._steady_now():
             return
         t = self.time
         if self.events_done < len(self.scripted):
@@ -625,6 +625,13 @@ class LockstepRuntime:
     def _finished(self, t: float | None = None) -> bool:
         """The task succeeded ``success_hold`` before ``t`` [s] (default: now)."""
         return self.success_at is not None and (self.time if t is None else t) >= self.success_at + self.config.success_hold
+
+    def _may_end(self) -> bool:
+        """Whether :meth:`_end_reason` can give a reason at any tick with the Python-side state
+        as it is now (else it is None for every tick until that state changes, which happens
+        only in the loop's Python tasks): a necessary condition of each of its cases."""
+        return (self.success_at is not None or self.spec.target_override is not None
+                or bool(self.pick_and_place and self.coordinator.state.end_reason))
 
     def _end_reason(self, tick: int) -> str | None:
         """Why the trial ends at ``tick`` (the Python-side state as it is now), or None."""
@@ -861,15 +868,10 @@ class LockstepRuntime:
         div_log, div_drain = self.div_log, self.div_drain
         core = self.core
         stop_when_done = spec.stop_when_done
-        n_scripted = len(self.scripted)
         ctl = core.ctl  # the loop's mode, ctl[C_MODE], is written by TeleopCore.set_mode only (whole numbers)
-        override, pick_and_place = spec.target_override is not None, self.pick_and_place
         while self.tick < until_tick:
             k = self.tick
-            # the state step returns at once in steady teleoperation (its first test); that
-            # test's cheap part here saves the call at 100 Hz (success pending: it decides)
-            if k % div_state == 0 and not (self._steady and not self._pending_commands and self.events_done >= n_scripted
-                                           and self.success_at is None):
+            if k % div_state == 0 and not self._steady_now():  # (the state step's own first test)
                 self._state_step()
             if k % div_coord == 0:
                 self._coordinate()
@@ -886,11 +888,7 @@ class LockstepRuntime:
                 if spec.video:
                     self._video_frame()
             end = min(k + step - (k % step), until_tick)
-            # whether _end_reason can give a reason at any tick with the Python-side state as it
-            # is now (else it is None for every tick of the chunk: that state changes only in
-            # the Python tasks above)
-            may_end = stop_when_done and (self.success_at is not None or override
-                                          or bool(pick_and_place and self.coordinator.state.end_reason))
+            may_end = stop_when_done and self._may_end()
             if may_end and check < step:
                 b = k + check - (k % check)
                 while b < end:

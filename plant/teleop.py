@@ -606,12 +606,11 @@ _TABLE = (
 _TABLE_NAMES = tuple(name for name, _ in _TABLE)
 _TABLE_KINDS = tuple(kind for _, kind in _TABLE)
 
-#: TeleopCore attributes whose (re)binding makes the fused loop's table stale (TeleopCore.__setattr__)
-_TABLE_ATTRIBUTES = frozenset({
-    "arm_gains", "haptic", "dev_params", "R_WH", "ctl", "mapping", "op", "grip", "tau", "tau_ext", "ee", "wext_raw",
-    "wext", "tare", "ref", "cmd", "handle", "hap", "cmd_line", "fb_line", "fb_delayed", "counters", "J", "grav", "L",
-    "_sv", "_sm", "_views", "head_i", "head_act", "head_cam", "head_tool_offset", "head_params", "head_state", "head_out",
-    "recorder", "_idle_recorder"})
+#: TeleopCore attributes whose (re)binding makes the fused loop's table stale (TeleopCore.__setattr__):
+#: the owners of the table's arrays after the plant's sixteen (qpos ... body_ids), and what the loop's
+#: arguments are built from besides them (the recorder views, the head's tool offset, the idle recorder)
+_TABLE_ATTRIBUTES = frozenset(name.split(".")[0] for name in _TABLE_NAMES[16:]) | {"_views", "head_tool_offset",
+                                                                                   "_idle_recorder"}
 
 
 def _pack_fused_args(args: tuple) -> tuple:

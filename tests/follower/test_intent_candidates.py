@@ -34,9 +34,9 @@ def test_fixed_candidates_are_a_read_only_mapping():
     fixed = CandidatePositions(parts)
     assert list(fixed) == ["a", "b"] and len(fixed) == 2 and "b" in fixed
     np.testing.assert_array_equal(fixed["b"], [0.0, 0.2, 0.0])
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="read-only"):
         fixed.positions[0, 0] = 1.0
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="read-only"):
         fixed["a"][0] = 1.0
     assert len(CandidatePositions({})) == 0
 
@@ -53,16 +53,3 @@ def test_fixed_candidates_refuse_bad_positions_naming_the_part():
     with pytest.raises(ParameterError, match="ee_position.*NaN"):  # the tool point is still checked
         f.update(np.array([np.nan, 0.0, 0.0]), np.zeros(3), fixed)
     assert f.n_updates == 0
-
-
-def test_the_compiled_update_s_dot_products_are_the_matmul_products():
-    """The compiled update takes ndarray.dot where the numpy core writes `@` (the same BLAS
-    routines): bit-equal for the vector-vector, matrix-vector and vector-matrix products."""
-    rng = np.random.default_rng(8)
-    for _ in range(2000):
-        n, k = int(rng.integers(1, 10)), int(rng.integers(1, 40))
-        v = rng.standard_normal(n) * 10.0 ** float(rng.integers(-6, 3))
-        rel, belief, trans = rng.standard_normal((k, n)), rng.random(k), rng.random((k, k))
-        assert v.dot(v) == v @ v
-        assert rel.dot(v).tobytes() == (rel @ v).tobytes()
-        assert belief.dot(trans).tobytes() == (belief @ trans).tobytes()

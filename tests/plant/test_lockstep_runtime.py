@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from teleonudge.models.config import ParameterError
 from teleonudge.plant.logs import read_recommender_log, read_sensor_log
 from teleonudge.plant.runtime import LockstepRuntime, TrialSpec, run_trial
 
@@ -180,7 +181,7 @@ def test_compiled_contact_queries_equal_the_scene_loops():
             seen_fingers.add(n)
             seen_force += f > 0.0
     assert seen_fingers >= {0, 2} and seen_force > 0  # both kinds of contact were queried
-    with pytest.raises(Exception, match="unknown part name"):
+    with pytest.raises(ParameterError, match="unknown part name"):
         plant.fingers_on("no_such_part")
 
 

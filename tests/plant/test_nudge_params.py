@@ -46,7 +46,7 @@ def test_replace_of_a_non_assist_field_validates_everything():
     p = AssistParams(workspace_scale=8.0, ranges=wide)
     with pytest.raises(ParameterError, match="workspace_scale"):
         p.replace(ranges=RANGES)
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="unexpected keyword argument 'gain'"):
         p.replace(gain=1.0)
 
 

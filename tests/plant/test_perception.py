@@ -338,16 +338,16 @@ def test_tag_offsets_are_read_only() -> None:
     det = P.SimulatedDetector(CAM, np.random.default_rng(0), NO_NOISE, tag_offsets=given)
     tracker = P.PoseTracker(CAM.T_WC, NO_NOISE, tag_offsets=given)
     for offsets in (det.tag_offsets, tracker.tag_offsets):
-        with pytest.raises(TypeError):
+        with pytest.raises(TypeError, match="does not support item assignment"):
             offsets["a"] = G.transform(np.eye(3), [0.05, 0.0, 0.0])
-        with pytest.raises(TypeError):
+        with pytest.raises(TypeError, match="does not support item assignment"):
             offsets["b"] = np.eye(4)
         with pytest.raises(ValueError, match="read-only"):
             offsets["a"][0, 3] = 0.05
         assert offsets["a"] is not given["a"] and np.array_equal(offsets["a"], given["a"])
-    with pytest.raises(AttributeError):
+    with pytest.raises(AttributeError, match="tag_offsets"):
         det.tag_offsets = {}
-    with pytest.raises(AttributeError):
+    with pytest.raises(AttributeError, match="tag_offsets"):
         tracker.tag_offsets = {}
     given["a"][0, 3] = 0.05  # the caller's array is untouched by the detector and tracker
     assert det.tag_offsets["a"][0, 3] == 0.0 and tracker.tag_offsets["a"][0, 3] == 0.0

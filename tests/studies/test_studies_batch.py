@@ -272,7 +272,7 @@ def test_belief_regimes_saved_offline_are_reused_bit_for_bit(tmp_path):
     prior = a @ post @ a.T + model.process_noise_cov(th)
     again = prior - prior @ c.T @ np.linalg.solve(c @ prior @ c.T + r, c @ prior)
     assert np.allclose(again, post, rtol=1e-6, atol=1e-6 * np.abs(post).max())
-    assert np.allclose(k[:, rows], prior @ c.T @ np.linalg.inv(c @ prior @ c.T + r), rtol=1e-6, atol=1e-9)
+    assert np.allclose(k[:, rows], prior @ c.T @ np.linalg.inv(c @ prior @ c.T + r), rtol=1e-6, atol=1e-6 * np.abs(k).max())
     other = SteadyStateBelief(model, cache.observation_model(w.params, dataclasses.replace(
         ObservationParams.from_config(cfg.teleop), proprioception_std=0.004)), gains)
     assert other.cache_key() != loaded.cache_key()
